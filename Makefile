@@ -1,0 +1,46 @@
+# abshape — every target creates the virtual environment it needs.
+# Override the torch requirement, e.g.:  make test TORCH=torch==2.14.1
+PYTHON ?= python3
+TORCH ?= torch==2.13.0
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+STORE ?= abshape-runs
+JOBS ?= 2
+
+.PHONY: help install test test-slow demo benchmarks results-mountaincar clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml Makefile
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet "$(TORCH)"
+	$(BIN)/pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+install: $(STAMP)  ## create .venv and install abshape (torch: $(TORCH))
+
+test: $(STAMP)  ## run the fast test suite (slow tests excluded)
+	$(BIN)/python -m pytest -q abshape_cli registry tests
+
+test-slow: $(STAMP)  ## run only the slow tests
+	$(BIN)/python -m pytest -q -m slow tests
+
+demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds, then the figure (about 10 min on 2 cores)
+	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 150 --jobs $(JOBS)
+	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 150 --jobs $(JOBS)
+	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --out docs/figures/demo-mountaincar
+
+benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQN comparison)
+	$(BIN)/pip install --quiet -e ".[test,benchmark]"
+	$(BIN)/python benchmarks/value_iteration_speed.py
+	$(BIN)/python benchmarks/exploration_speed.py
+	$(BIN)/python benchmarks/dqn_speed.py
+
+results-mountaincar: $(STAMP)  ## the 10-seed UPSA vs DQN comparison behind docs/results-mountaincar.md
+	$(BIN)/python benchmarks/mountaincar_results.py --store $(STORE) --jobs $(JOBS)
+
+clean:  ## remove the virtual environment (the run store is kept)
+	rm -rf $(VENV)

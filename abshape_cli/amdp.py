@@ -1,0 +1,87 @@
+"""The abstract MDP built from observed abstract transitions (thesis §4.2.3–4.2.5).
+
+A(s̄) = {s̄' : s̄ → s̄' was observed}; P is deterministic; the reward of an abstract transition is either
+a step penalty of −1 (Puddle World, Catcher) or the mean ground reward accumulated over it (Mountain
+Car, §4.6.4). Goal states are given by a mask (a predicate on abstract-state centres, §4.2.4).
+The AMDP is stored as an edge list sorted by source: ``src``, ``dst``, ``reward``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+REWARD_MODES = ("step-penalty", "mean-return")
+
+
+@dataclass(frozen=True)
+class AMDP:
+    n_states: int
+    src: np.ndarray
+    """Source abstract state of each abstract action, int64, sorted ascending."""
+    dst: np.ndarray
+    """Successor abstract state s̄' (the abstract action *is* its successor)."""
+    reward: np.ndarray
+    """R(s̄, s̄'), float64."""
+    goal: np.ndarray
+    """Goal mask, bool (n_states,): goals absorb with V = 0."""
+    seen: np.ndarray
+    """Abstract states observed during exploration (as a start, a source or a successor)."""
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {"n_states": np.array(self.n_states), "src": self.src, "dst": self.dst,
+                "reward": self.reward, "goal": self.goal, "seen": self.seen}
+
+    @classmethod
+    def from_arrays(cls, arrays) -> AMDP:
+        return cls(n_states=int(arrays["n_states"]), src=arrays["src"], dst=arrays["dst"],
+                   reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"])
+
+
+def build_amdp(
+    n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.ndarray, starts: np.ndarray,
+    goal: np.ndarray, reward_mode: str,
+) -> AMDP:
+    """Aggregate observed transitions (one row per occurrence) into the AMDP's edges."""
+    if reward_mode not in REWARD_MODES:
+        raise ValueError(f"Expect reward_mode in {REWARD_MODES}, actually: {reward_mode!r}")
+    keys, inverse = np.unique(src * n_states + dst, return_inverse=True)
+    if reward_mode == "mean-return":
+        edge_reward = np.bincount(inverse, weights=reward, minlength=len(keys)) / np.bincount(inverse)
+    else:
+        edge_reward = np.full(len(keys), -1.0)
+    seen = np.zeros(n_states, dtype=bool)
+    seen[src] = seen[dst] = seen[starts] = True
+    # np.unique sorts the keys, so the edges come out sorted by source
+    return AMDP(n_states=n_states, src=keys // n_states, dst=keys % n_states, reward=edge_reward,
+                goal=np.asarray(goal, dtype=bool), seen=seen)
+
+
+def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:
+    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision).
+
+    Transitions already present keep their reward; a new one takes the reward given for it. ``seen``
+    stays as exploration left it: it says which states exploration saw, and the unseen rule reads it."""
+    old = amdp.src * amdp.n_states + amdp.dst
+    new = np.asarray(src) * amdp.n_states + np.asarray(dst)
+    keys, first = np.unique(np.concatenate([old, new]), return_index=True)
+    rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
+    return AMDP(n_states=amdp.n_states, src=keys // amdp.n_states, dst=keys % amdp.n_states,
+                reward=rewards, goal=amdp.goal, seen=amdp.seen)
+
+
+def coverage(amdp: AMDP) -> dict:
+    """How much of the abstract state space exploration saw: report it with every AMDP (SPEC §2)."""
+    has_exit = np.zeros(amdp.n_states, dtype=bool)
+    has_exit[amdp.src] = True
+    reached_goals = amdp.goal & amdp.seen
+    return {
+        "abstract_states": amdp.n_states,
+        "states_seen": int(amdp.seen.sum()),
+        "fraction_seen": float(amdp.seen.mean()),
+        "abstract_transitions": int(len(amdp.src)),
+        "goal_states": int(amdp.goal.sum()),
+        "goal_states_reached": int(reached_goals.sum()),
+        "dead_ends": int((amdp.seen & ~has_exit & ~amdp.goal).sum()),
+    }

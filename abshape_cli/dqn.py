@@ -1,0 +1,183 @@
+"""Deep Q-Network (Mnih et al. 2015; thesis §2.4, the ground learner of Chapter 4).
+
+An MLP Q-network, uniform replay, soft (Polyak) target updates with rate τ, an ε-greedy policy with ε
+annealed linearly over the episodes (thesis §4.3), the Huber loss, and bootstrapping masked on
+termination only. Learning rate, γ, τ and the ε schedule come from thesis Table 4.1 through the
+presets; the network width, batch, replay size, warm-up and update frequency are ours (see
+:class:`DQNConfig`). One torch thread per process: a network this small gains nothing from more.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from abshape_cli.errors import check
+from abshape_cli.replay import Batch, ReplayBuffer
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    episodes: int = 500
+    """Training episodes (Table 4.1)."""
+    learning_rate: float = 1e-3
+    """Adam step size α (Table 4.1)."""
+    gamma: float = 0.995
+    """Discount γ (Table 4.1); also the γ of the shaping term."""
+    tau: float = 1e-2
+    """Soft target update rate τ (Table 4.1): target ← τ·online + (1 − τ)·target after each update."""
+    epsilon_start: float = 0.1
+    """ε at the first episode (Table 4.1)."""
+    epsilon_end: float = 0.01
+    """ε at the last episode (Table 4.1); linear in between (§4.3)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths. Ours: Figure 4.3 is lost; two layers of 64 are the usual choice for
+    low-dimensional control (SB3's default MLP) and keep an update well under a millisecond."""
+    batch_size: int = 64
+    """Ours: a common DQN batch size for small control tasks."""
+    buffer_size: int = 50_000
+    """Ours: half of a 500-episode Mountain Car run, so old exploratory data ages out."""
+    learning_starts: int = 1_000
+    """Ours: environment steps before the first update, enough for a first batch of varied data."""
+    train_frequency: int = 1
+    """Ours: one gradient step per environment step, as the thesis's per-step soft update suggests."""
+    max_grad_norm: float | None = None
+    """Gradient-norm clip, off by default. Ours: the Huber loss already bounds each sample's gradient,
+    and the clip costs a fifth of an update on a network this small."""
+
+    def __post_init__(self) -> None:
+        # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
+        check(self.episodes >= 1, "episodes >= 1", self.episodes)
+        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
+        check(0.0 < self.tau <= 1.0, "0 < tau <= 1", self.tau)
+        check(self.learning_rate > 0, "learning_rate > 0", self.learning_rate)
+        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
+              (self.epsilon_start, self.epsilon_end))
+        check(1 <= self.batch_size <= self.buffer_size, "1 <= batch_size <= buffer_size",
+              (self.batch_size, self.buffer_size))
+        check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
+
+
+class Episodes(NamedTuple):
+    """Per-episode metrics of a training run (one entry per episode)."""
+
+    episode_return: np.ndarray
+    """Unshaped ground return (from RecordEpisodeStatistics, inside any shaping wrapper)."""
+    learner_return: np.ndarray
+    """Return as the learner saw it (shaped, if a shaping wrapper is on)."""
+    length: np.ndarray
+    time: np.ndarray
+    """Seconds since training began, at the episode's end."""
+    epsilon: np.ndarray
+    td_loss: np.ndarray
+    """Mean Huber loss of the episode's updates (nan before learning starts)."""
+
+
+class DQNResult(NamedTuple):
+    q_network: dict
+    """The online network's state_dict."""
+    episodes: Episodes
+
+
+def q_network(n_inputs: int, n_actions: int, hidden: tuple[int, ...]) -> nn.Sequential:
+    sizes = (n_inputs, *hidden)
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes, sizes[1:]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(sizes[-1], n_actions))
+
+
+class QLearner(NamedTuple):
+    """The online and target Q-networks and the optimiser, with their parameter lists kept once
+    (``Module.parameters()`` walks the module tree, a tenth of an update's time if called per step)."""
+
+    online: nn.Module
+    target: nn.Module
+    optimizer: torch.optim.Optimizer
+    online_params: list[torch.Tensor]
+    target_params: list[torch.Tensor]
+
+
+def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig) -> QLearner:
+    online, target = q_network(n_inputs, n_actions, cfg.hidden), q_network(n_inputs, n_actions, cfg.hidden)
+    target.load_state_dict(online.state_dict())
+    # fused Adam: one kernel for all parameters, half the time of the foreach version on the CPU
+    optimizer = torch.optim.Adam(online.parameters(), lr=cfg.learning_rate, fused=True)
+    return QLearner(online, target, optimizer, list(online.parameters()), list(target.parameters()))
+
+
+def update(batch: Batch, learner: QLearner, cfg: DQNConfig) -> float:
+    """One gradient step on the Huber TD error; returns the loss."""
+    obs, action, reward, next_obs, terminated = (torch.from_numpy(x) for x in batch)
+    with torch.no_grad():
+        # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a')  (Mnih et al. 2015, eq. 2);
+        # a truncated transition is not terminated, so it bootstraps
+        next_q = learner.target(next_obs).max(dim=1).values
+        td_target = reward + cfg.gamma * (1.0 - terminated) * next_q
+    # Q(s, a) of the actions taken
+    q_taken = learner.online(obs).gather(1, action.unsqueeze(1)).squeeze(1)
+    loss = nn.functional.smooth_l1_loss(q_taken, td_target)
+    learner.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.max_grad_norm is not None:
+        nn.utils.clip_grad_norm_(learner.online_params, cfg.max_grad_norm, foreach=True)
+    learner.optimizer.step()
+    # soft target update θ' ← θ' + τ(θ − θ')
+    with torch.no_grad():
+        torch._foreach_lerp_(learner.target_params, learner.online_params, cfg.tau)
+    return loss.item()
+
+
+def epsilon_at(episode: int, cfg: DQNConfig) -> float:
+    """ε annealed linearly over the episodes (thesis §4.3)."""
+    fraction = episode / max(cfg.episodes - 1, 1)
+    return cfg.epsilon_start + fraction * (cfg.epsilon_end - cfg.epsilon_start)
+
+
+def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
+              on_episode: Callable[[int], None] | None = None) -> DQNResult:
+    """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    n_actions = int(env.action_space.n)
+    obs_shape = env.observation_space.shape
+    learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg)
+    online = learner.online
+    buffer = ReplayBuffer(cfg.buffer_size, obs_shape, rng)
+
+    metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
+    t0, steps = time.perf_counter(), 0
+    obs, _ = env.reset(seed=seed)
+    for episode in range(cfg.episodes):
+        if episode:
+            obs, _ = env.reset()
+        epsilon = epsilon_at(episode, cfg)
+        learner_return, losses, done, info = 0.0, [], False, {}
+        while not done:
+            if rng.random() < epsilon:
+                action = int(rng.integers(n_actions))
+            else:
+                with torch.inference_mode():
+                    action = int(online(torch.as_tensor(obs, dtype=torch.float32)).argmax())
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            buffer.add(obs, action, reward, next_obs, terminated)
+            obs, done = next_obs, terminated or truncated
+            learner_return += reward
+            steps += 1
+            if steps >= cfg.learning_starts and steps % cfg.train_frequency == 0:
+                losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
+        stats = info.get("episode", {"r": learner_return, "l": 0})
+        row = (float(stats["r"]), learner_return, int(stats["l"]), time.perf_counter() - t0, epsilon,
+               float(np.mean(losses)) if losses else float("nan"))
+        for key, value in zip(Episodes._fields, row):
+            metrics[key][episode] = value
+        if on_episode:
+            on_episode(episode + 1)
+    return DQNResult(q_network=online.state_dict(), episodes=Episodes(**metrics))

@@ -1,0 +1,73 @@
+"""The environments abshape knows, with what UPSA needs of each: dimension names and bounds.
+
+Composition is through Gymnasium wrappers: the base environment, then ``RecordEpisodeStatistics`` (so
+the unshaped ground return and the ground step count reach the metrics), then an optional
+:class:`ActionRepeat`. Shaping, when used, wraps the result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+
+from abshape_cli.errors import AbshapeError
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    env_id: str
+    names: tuple[str, ...]
+    """State dimension names, for partitions and goal expressions."""
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    """Partition bounds; values outside fall into the edge bins (thesis §4.2.1)."""
+
+
+ENVS: dict[str, EnvSpec] = {
+    # bounds: MountainCar-v0's own observation-space box
+    "MountainCar-v0": EnvSpec("MountainCar-v0", ("position", "velocity"), (-1.2, -0.07), (0.6, 0.07)),
+}
+
+
+def env_spec(env_id: str) -> EnvSpec:
+    try:
+        return ENVS[env_id]
+    except KeyError:
+        raise AbshapeError(f"unknown environment '{env_id}'; choose one of: {', '.join(ENVS)}") from None
+
+
+class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Repeat each action ``repeat`` times (stopping early at the episode's end) and sum the rewards.
+
+    Example:
+        >>> env = ActionRepeat(gym.make("MountainCar-v0"), repeat=4)
+        >>> _ = env.reset(seed=0)
+        >>> env.step(1)[1]
+        -4.0
+
+    Change logs:
+        v0.1.0 - first version.
+    """
+
+    def __init__(self, env: gym.Env, repeat: int):
+        if repeat < 1:
+            raise ValueError(f"Expect repeat >= 1, actually: {repeat}")
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat)
+        gym.Wrapper.__init__(self, env)
+        self.repeat = repeat
+
+    def step(self, action):
+        total = 0.0
+        for _ in range(self.repeat):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+        return obs, total, terminated, truncated, info
+
+
+def make_env(env_id: str, *, action_repeat: int = 1) -> gym.Env:
+    env_spec(env_id)
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id))
+    return ActionRepeat(env, action_repeat) if action_repeat > 1 else env

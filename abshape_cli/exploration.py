@@ -1,0 +1,105 @@
+"""UPSA's exploration phase (thesis §4.2.2, Algorithm 5): no ground learning, only observation.
+
+In the current *exploration state* (a coarse partition) the agent takes the action it has chosen least
+often there, ε-greedy, ties broken at random, and repeats it ``action_repeat`` ground steps (our reading
+of Table 4.1's "Action Rep.", SPEC §2). Every change of *abstract state* (the fine AMDP partition)
+s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entered and the number of steps.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+
+from abshape_cli.partition import UniformPartition
+
+
+class Exploration(NamedTuple):
+    """The observed abstract transitions (one row per change of abstract state) and the episodes."""
+
+    src: np.ndarray
+    """Abstract state left, int64 (n_transitions,)."""
+    dst: np.ndarray
+    """Abstract state entered."""
+    reward: np.ndarray
+    """Ground reward accumulated from entering ``src`` to entering ``dst``, float64."""
+    steps: np.ndarray
+    """Ground steps taken in ``src`` before leaving it, int64."""
+    starts: np.ndarray
+    """Abstract state of each episode's first observation, int64 (n_episodes,)."""
+    episode_return: np.ndarray
+    episode_length: np.ndarray
+    episode_time: np.ndarray
+    """Seconds since exploration began, at the end of each episode."""
+    episode_terminated: np.ndarray
+    """True where the episode ended by termination (the task's goal), not by the time limit."""
+
+
+def explore(
+    env: gym.Env,
+    partition: UniformPartition,
+    explore_partition: UniformPartition,
+    *,
+    episodes: int,
+    epsilon: float,
+    action_repeat: int,
+    seed: int,
+    on_episode: Callable[[int], None] | None = None,
+) -> Exploration:
+    """Run the least-count ε-greedy exploration policy for ``episodes`` episodes."""
+    rng = np.random.default_rng(seed)
+    n_actions = int(env.action_space.n)
+    counts = np.zeros((explore_partition.n_states, n_actions), dtype=np.int64)
+    src, dst, reward, steps = [], [], [], []
+    starts, returns, lengths, times, terminated_flags = [], [], [], [], []
+    z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
+    t0 = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    for episode in range(episodes):
+        if episode:
+            obs, _ = env.reset()
+        z = z_of(obs)
+        starts.append(z)
+        acc_reward, acc_steps, ep_return, ep_length = 0.0, 0, 0.0, 0
+        done = terminated = False
+        while not done:
+            row = counts[e_of(obs)]
+            if rng.random() < epsilon:
+                action = int(rng.integers(n_actions))
+            else:
+                least = np.flatnonzero(row == row.min())
+                action = int(least[rng.integers(len(least))]) if len(least) > 1 else int(least[0])
+            row[action] += 1
+            for _ in range(action_repeat):
+                obs, r, terminated, truncated, _ = env.step(action)
+                acc_reward += r
+                acc_steps += 1
+                z_next = z_of(obs)
+                if z_next != z:
+                    src.append(z)
+                    dst.append(z_next)
+                    reward.append(acc_reward)
+                    steps.append(acc_steps)
+                    ep_return += acc_reward
+                    ep_length += acc_steps
+                    acc_reward, acc_steps, z = 0.0, 0, z_next
+                if terminated or truncated:
+                    done = True
+                    break
+        returns.append(ep_return + acc_reward)
+        lengths.append(ep_length + acc_steps)
+        times.append(time.perf_counter() - t0)
+        terminated_flags.append(terminated)
+        if on_episode:
+            on_episode(episode + 1)
+    return Exploration(
+        src=np.array(src, dtype=np.int64), dst=np.array(dst, dtype=np.int64),
+        reward=np.array(reward, dtype=np.float64), steps=np.array(steps, dtype=np.int64),
+        starts=np.array(starts, dtype=np.int64), episode_return=np.array(returns, dtype=np.float64),
+        episode_length=np.array(lengths, dtype=np.int64), episode_time=np.array(times, dtype=np.float64),
+        episode_terminated=np.array(terminated_flags, dtype=bool),
+    )

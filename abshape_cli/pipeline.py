@@ -1,0 +1,193 @@
+"""UPSA's stages as pure functions: configuration in, :class:`StageOutput` (artifacts as bytes, metrics,
+summary) out. No run store here — :mod:`abshape_cli.stages` decides what to run and writes the outputs;
+these functions also run in worker processes, which never touch the store.
+
+explore → amdp → solve → train (thesis §4.1: partition, explore, build the AMDP, value iteration, shape).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from abshape_cli import __version__
+from abshape_cli.amdp import AMDP, build_amdp, coverage
+from abshape_cli.analysis import trailing_means
+from abshape_cli.dqn import train_dqn
+from abshape_cli.envs import env_spec, make_env
+from abshape_cli.errors import AbshapeError
+from abshape_cli.exploration import Exploration, explore
+from abshape_cli.goal import goal_mask
+from abshape_cli.partition import UniformPartition
+from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
+from abshape_cli.shaping import AMDPPotential, PotentialShaping
+from abshape_cli.value_iteration import VIResult, value_iteration
+from registry import derive_id
+
+METHODS = ("dqn", "upsa")
+Report = Callable[[str, int, int], None]
+"""A progress callback: (task label, done, total)."""
+
+
+@dataclass
+class StageOutput:
+    kind: str
+    config: dict
+    parents: tuple[str, ...] = ()
+    seed: int | None = None
+    artifacts: dict[str, bytes] = field(default_factory=dict)
+    metrics: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+    duration_s: float = 0.0
+
+    @property
+    def id(self) -> str:
+        return derive_id(self.kind, self.config, self.parents, __version__)
+
+
+def npz_bytes(**arrays: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def load_npz(data: bytes, what: str) -> dict[str, np.ndarray]:
+    try:
+        with np.load(io.BytesIO(data)) as npz:
+            return dict(npz)
+    except Exception:  # a truncated or foreign file: any numpy parse error means the same to the user
+        raise AbshapeError(f"{what} is not a readable .npz artifact; rerun its stage with --force") from None
+
+
+def long_metrics(columns: dict[str, np.ndarray]) -> list[dict]:
+    """Per-episode columns → long-format rows ``{"step": episode, "key", "value"}`` (nan → NULL)."""
+    return [{"step": i, "key": key, "value": None if np.isnan(v) else float(v)}
+            for key, values in columns.items() for i, v in enumerate(np.asarray(values, dtype=np.float64))]
+
+
+# -- configurations as stored (complete: everything that determines the result) -----------------------
+
+def partitions(cfg: ExploreConfig) -> tuple[UniformPartition, UniformPartition]:
+    spec = env_spec(cfg.env)
+    return (UniformPartition(spec.low, spec.high, cfg.partitions, spec.names),
+            UniformPartition(spec.low, spec.high, cfg.explore_partitions, spec.names))
+
+
+def explore_config(cfg: ExploreConfig, seed: int) -> dict:
+    spec = env_spec(cfg.env)
+    return {**dataclasses.asdict(cfg), "seed": seed, "low": list(spec.low), "high": list(spec.high),
+            "names": list(spec.names)}
+
+
+# -- the stages -------------------------------------------------------------------------------------
+
+def run_explore(cfg: ExploreConfig, seed: int, report: Report | None = None) -> tuple[StageOutput, Exploration]:
+    t0 = time.perf_counter()
+    partition, explore_partition = partitions(cfg)
+    label = f"explore seed {seed}"
+    result = explore(make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
+                     action_repeat=cfg.action_repeat, seed=seed,
+                     on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
+    duration = time.perf_counter() - t0
+    arrays = result._asdict()
+    out = StageOutput(
+        kind="explore", config=explore_config(cfg, seed), seed=seed,
+        artifacts={"transitions.npz": npz_bytes(**arrays),
+                   "partition.json": json.dumps({"abstract": partition.to_dict(),
+                                                 "exploration": explore_partition.to_dict()}).encode()},
+        metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
+                              "time_s": result.episode_time, "env_steps": np.cumsum(result.episode_length),
+                              "terminated": result.episode_terminated}),
+        summary={"episodes": cfg.episodes, "abstract_transitions_observed": int(len(result.src)),
+                 "env_steps": int(result.episode_length.sum()), "goal_episodes": int(result.episode_terminated.sum()),
+                 "steps_per_s": float(result.episode_length.sum() / duration)},
+        duration_s=duration,
+    )
+    return out, result
+
+
+def run_amdp(explore_id: str, exploration: Exploration, partition: UniformPartition,
+             cfg: AMDPConfig) -> tuple[StageOutput, AMDP]:
+    t0 = time.perf_counter()
+    goal = goal_mask(cfg.goal, partition.names, partition.centres())
+    amdp = build_amdp(partition.n_states, exploration.src, exploration.dst, exploration.reward,
+                      exploration.starts, goal, cfg.reward_mode)
+    out = StageOutput(
+        kind="amdp", config=dataclasses.asdict(cfg), parents=(explore_id,),
+        artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
+                   "partition.json": json.dumps(partition.to_dict()).encode()},
+        summary=coverage(amdp), duration_s=time.perf_counter() - t0,
+    )
+    return out, amdp
+
+
+def run_solve(amdp_id: str, amdp: AMDP, cfg: SolveConfig) -> tuple[StageOutput, VIResult]:
+    result = value_iteration(amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen)
+    out = StageOutput(
+        kind="solve", config=dataclasses.asdict(cfg), parents=(amdp_id,),
+        artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
+        summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
+                 "worst_value": result.worst,
+                 "seen_states_reaching_goal": int((result.reaches_goal & amdp.seen).sum())},
+        duration_s=result.seconds,
+    )
+    return out, result
+
+
+class Abstraction(NamedTuple):
+    """What a UPSA learner needs from upstream: the solve stage's id, the partition, AMDP and values."""
+
+    solve_id: str
+    partition: UniformPartition
+    amdp: AMDP
+    values: np.ndarray
+
+
+def train_config(method: str, preset: Preset, seed: int) -> dict:
+    config = {"method": method, "env": preset.explore.env, "seed": seed, "dqn": dataclasses.asdict(preset.dqn)}
+    if method == "upsa":
+        config["shaping"] = dataclasses.asdict(preset.shaping)
+    return config
+
+
+def run_train(method: str, preset: Preset, seed: int, abstraction: Abstraction | None = None,
+              report: Report | None = None) -> StageOutput:
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    env = make_env(preset.explore.env, action_repeat=preset.shaping.action_repeat)
+    potential = None
+    if method == "upsa":
+        potential = AMDPPotential(abstraction.partition, abstraction.amdp, abstraction.values,
+                                  gamma=preset.solve.gamma, reward_mode=preset.amdp.reward_mode,
+                                  unseen=preset.solve.unseen, tol=preset.solve.tol, revise=preset.shaping.revise)
+        env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
+                               shape_on=preset.shaping.shape_on)
+    label = f"{method} seed {seed}"
+    result = train_dqn(env, preset.dqn, seed=seed,
+                       on_episode=(lambda done: report(label, done, preset.dqn.episodes)) if report else None)
+    weights = io.BytesIO()
+    torch.save(result.q_network, weights)
+    ep = result.episodes
+    returns = ep.episode_return
+    means = trailing_means(returns, 100)
+    summary = {"episodes": len(returns), "env_steps": int(ep.length.sum()), "train_seconds": float(ep.time[-1]),
+               "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])}
+    if potential is not None:
+        summary |= {"revisions": potential.revisions, "abstract_transitions_after": int(len(potential.amdp.src))}
+    return StageOutput(
+        kind="train", config=train_config(method, preset, seed),
+        parents=(abstraction.solve_id,) if abstraction else (), seed=seed,
+        artifacts={"q_network.pt": weights.getvalue()},
+        metrics=long_metrics({"return": returns, "learner_return": ep.learner_return, "length": ep.length,
+                              "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
+                              "td_loss": ep.td_loss}),
+        summary=summary, duration_s=time.perf_counter() - t0,
+    )

@@ -1,0 +1,124 @@
+"""Reward against wall-clock time and against episodes, mean ± 95 % CI across seeds (thesis Fig 4.4).
+
+Pure plotting: it takes :class:`RunCurve` objects and writes figures; reading the store is the stages
+layer's job. On the time axis UPSA's curve includes its exploration phase (raw returns of the exploration
+episodes, a dotted line at its mean end) and every curve is cut at the fastest method's finish.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
+
+
+@dataclass(frozen=True)
+class RunCurve:
+    method: str
+    seed: int
+    returns: np.ndarray
+    """Unshaped return of each training episode."""
+    times: np.ndarray
+    """Wall-clock seconds at each training episode's end, counted from the start of the method
+    (for UPSA: from the start of exploration, so including exploration, AMDP building and solving)."""
+    explore_returns: np.ndarray
+    explore_times: np.ndarray
+    """The exploration episodes (empty for methods without one)."""
+    explore_end: float | None = None
+    """Seconds at which the learner began (UPSA: exploration + AMDP + solve), or None."""
+
+
+def t_quantile(p: float, df: int) -> float:
+    """Student's t quantile by integrating its density (no scipy needed): t(0.975, 9) = 2.262."""
+    x = np.linspace(0.0, 60.0, 600_001)
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    pdf = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df))
+    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))])
+    return float(np.interp(p, cdf, x))
+
+
+def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over axis 0 and the half-width of its t confidence interval (nan entries ignored; nan where
+    fewer than two values)."""
+    n = np.sum(~np.isnan(values), axis=0)
+    with warnings.catch_warnings():  # columns with no or one value: nan, by design
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(values, axis=0)
+        sd = np.nanstd(values, axis=0, ddof=1)
+    quantiles = np.array([t_quantile(0.5 + level / 2, k - 1) if k > 1 else np.nan for k in np.ravel(n)])
+    return mean, quantiles.reshape(np.shape(n)) * sd / np.sqrt(np.maximum(n, 1))
+
+
+def smooth(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving mean over ``window`` episodes (shorter at the start)."""
+    cumulative = np.concatenate([[0.0], np.cumsum(x, dtype=np.float64)])
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(i - window, 0)
+    return (cumulative[i] - cumulative[lo]) / (i - lo)
+
+
+def step_at(times: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """The value of the latest episode finished by each grid time (nan before the first)."""
+    i = np.searchsorted(times, grid, side="right") - 1
+    return np.where(i >= 0, values[np.maximum(i, 0)], np.nan)
+
+
+def time_series(curve: RunCurve, window: int | None) -> tuple[np.ndarray, np.ndarray]:
+    returns = smooth(curve.returns, window) if window else curve.returns
+    return (np.concatenate([curve.explore_times, curve.times]),
+            np.concatenate([curve.explore_returns, returns]))
+
+
+def plot_comparison(curves: list[RunCurve], out: Path, *, title: str, window: int = 25,
+                    points: int = 400) -> list[Path]:
+    """Three panels — raw and smoothed reward against time, smoothed reward against episode — saved as
+    ``out.png`` and ``out.pdf``."""
+    methods = sorted({c.method for c in curves}, key=lambda m: list(COLOURS).index(m) if m in COLOURS else 99)
+    by_method = {m: [c for c in curves if c.method == m] for m in methods}
+    t_end = min(min(c.times[-1] for c in runs) for runs in by_method.values())  # the fastest method's finish
+    grid = np.linspace(0.0, t_end, points)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6), constrained_layout=True)
+    for method, runs in by_method.items():
+        colour = COLOURS.get(method, None)
+        seeds = ",".join(str(c.seed) for c in sorted(runs, key=lambda c: c.seed))
+        label = f"{method.upper()} (n={len(runs)}; seeds {seeds})"
+        for ax, w in ((axes[0], None), (axes[1], window)):
+            mean, half = mean_ci(np.stack([step_at(*time_series(c, w), grid) for c in runs]))
+            ax.plot(grid, mean, color=colour, label=label)
+            ax.fill_between(grid, mean - half, mean + half, color=colour, alpha=0.25, linewidth=0)
+        episodes = min(len(c.returns) for c in runs)
+        mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], window) for c in runs]))
+        x = np.arange(1, episodes + 1)
+        axes[2].plot(x, mean, color=colour, label=label)
+        axes[2].fill_between(x, mean - half, mean + half, color=colour, alpha=0.25, linewidth=0)
+        ends = [c.explore_end for c in runs if c.explore_end is not None]
+        if ends:
+            for ax in axes[:2]:
+                ax.axvline(float(np.mean(ends)), color="black", linestyle=":", linewidth=1.2)
+    axes[0].set_title("raw (per episode)")
+    axes[1].set_title(f"smoothed (moving mean, window {window} episodes)")
+    axes[2].set_title(f"against training episodes (window {window})")
+    for ax in axes[:2]:
+        ax.set_xlabel("wall-clock time (s), exploration included")
+    axes[2].set_xlabel("training episode")
+    for ax in axes:
+        ax.set_ylabel("episode return (unshaped)")
+        ax.grid(alpha=0.3)
+    axes[2].legend(loc="lower right", fontsize=8)
+    fig.suptitle(f"{title} — mean ± 95 % CI (Student t) across seeds; dotted line: end of UPSA's exploration, "
+                 f"time axis cut at the fastest method's finish ({t_end:.0f} s)", fontsize=10)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
+    for path in paths:
+        fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return paths

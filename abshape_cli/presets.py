@@ -1,0 +1,125 @@
+"""Configurations of each UPSA stage, and presets that follow thesis Table 4.1.
+
+Every value that Table 4.1 or §4.6 gives is cited; every other value is marked *ours*, with the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from abshape_cli.amdp import REWARD_MODES
+from abshape_cli.dqn import DQNConfig
+from abshape_cli.envs import env_spec
+from abshape_cli.errors import AbshapeError, check
+from abshape_cli.shaping import SHAPE_ON
+from abshape_cli.value_iteration import UNSEEN_RULES
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    env: str
+    partitions: tuple[int, ...]
+    """Abstract-state bins per dimension (Table 4.1, "Abs. Size")."""
+    explore_partitions: tuple[int, ...]
+    """Exploration-state bins per dimension, coarser (Table 4.1, "Exp. Size"; §4.2.2)."""
+    episodes: int
+    """Exploration episodes (Table 4.1, "Exp. Episodes")."""
+    action_repeat: int
+    """Ground steps per exploratory action (Table 4.1, "Action Rep.", read as the exploration phase's
+    repeat: SPEC §2 found that without it exploration never reaches Mountain Car's goal)."""
+    epsilon: float = 0.1
+    """Ours: ε of the least-count exploration policy; the value of SPEC §2's first measurement."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "partitions", tuple(self.partitions))
+        object.__setattr__(self, "explore_partitions", tuple(self.explore_partitions))
+        spec = env_spec(self.env)
+        for name, bins in (("--partitions", self.partitions), ("--explore-partitions", self.explore_partitions)):
+            if len(bins) != len(spec.names):
+                raise AbshapeError(
+                    f"{name} has {len(bins)} bin counts but {self.env} has {len(spec.names)} dimensions "
+                    f"({', '.join(spec.names)}); give one count per dimension, e.g. {name} "
+                    + ",".join(["10"] * len(spec.names)))
+            check(all(b >= 1 for b in bins), f"{name} counts >= 1", bins)
+        check(self.episodes >= 1, "exploration episodes >= 1", self.episodes)
+        check(self.action_repeat >= 1, "exploration action repeat >= 1", self.action_repeat)
+        check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
+
+
+@dataclass(frozen=True)
+class AMDPConfig:
+    reward_mode: str
+    """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
+    goal: str
+    """Goal predicate on abstract-state centres (§4.6.1–4.6.3)."""
+
+    def __post_init__(self) -> None:
+        check(self.reward_mode in REWARD_MODES, f"reward mode in {REWARD_MODES}", self.reward_mode)
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    gamma: float
+    """Discount of the AMDP: the ground agent's γ (Table 4.1), so that F = γΦ(s') − Φ(s) is PBRS."""
+    tol: float = 1e-6
+    """Ours: stop when no value rises by more than this; far below any shaping term's size."""
+    unseen: str = "worst"
+    """Value of abstract states exploration never saw: ``zero`` (thesis §4.3) or ``worst``.
+    Ours: ``worst``, from SPEC §2's evidence (0 acts as a false goal under negative rewards)."""
+
+    def __post_init__(self) -> None:
+        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
+        check(self.tol > 0, "tol > 0", self.tol)
+        check(self.unseen in UNSEEN_RULES, f"unseen rule in {UNSEEN_RULES}", self.unseen)
+
+
+@dataclass(frozen=True)
+class ShapingConfig:
+    omega: float = 1.0
+    """Scale ω of F (Table 4.1: 1 in every domain)."""
+    shape_on: str = "every-step"
+    """Ours: shape every transition (standard PBRS); ``abstract-change`` is the thesis's wording (§4.3)."""
+    revise: bool = True
+    """Ours: add the learner's new abstract transitions to the AMDP and re-solve after each episode
+    (§4.3's re-solve, generalised as in §6.4.1) — so states first met in training get real values."""
+    action_repeat: int = 1
+    """Ours: ground steps per learner action in training; 1, since Table 4.1's repeat is read as the
+    exploration phase's (SPEC §2)."""
+
+    def __post_init__(self) -> None:
+        check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
+        check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
+
+
+@dataclass(frozen=True)
+class Preset:
+    explore: ExploreConfig
+    amdp: AMDPConfig
+    solve: SolveConfig
+    shaping: ShapingConfig
+    dqn: DQNConfig
+
+
+PRESETS: dict[str, Preset] = {
+    # Thesis Table 4.1, Mountain Car column; goal from §4.6.1; mean-return reward from §4.6.4.
+    "MountainCar-v0": Preset(
+        explore=ExploreConfig(env="MountainCar-v0", partitions=(50, 50), explore_partitions=(5, 5),
+                              episodes=500, action_repeat=64),
+        amdp=AMDPConfig(reward_mode="mean-return", goal="position > 0.5"),
+        solve=SolveConfig(gamma=0.995),
+        shaping=ShapingConfig(omega=1.0),
+        dqn=DQNConfig(episodes=500, learning_rate=1e-3, gamma=0.995, tau=1e-2, epsilon_start=0.1,
+                      epsilon_end=0.01),
+    ),
+}
+
+
+def preset(env: str) -> Preset:
+    env_spec(env)
+    return PRESETS[env]
+
+
+def replace(config, **changes):
+    """``dataclasses.replace`` that ignores ``None`` (an option the user did not give)."""
+    return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})

@@ -1,0 +1,131 @@
+"""Potential-based reward shaping (Ng, Harada & Russell 1999; thesis §2.5, §4.3) as a Gymnasium wrapper.
+
+The learner receives r + F with F = ω·(γ·Φ(s') − Φ(s)) and Φ(s) = V(Z(s)), the value of the abstract
+state of s. Φ(s') is 0 when s' is *terminal*; on time-limit *truncation* s' is not terminal and keeps
+its potential (domains.md §7), so the shaping never rewards where the clock ran out.
+
+A potential is any object with ``abstract_state(obs) -> int``, ``value(z) -> float`` and two hooks,
+``observe(z, z_next, reward)`` (called on every change of abstract state, with the ground reward
+accumulated in ``z``) and ``end_episode()``: UPSA's revised AMDP uses them to extend and re-solve its
+AMDP, MRL to learn its values online.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from abshape_cli.amdp import AMDP, extend
+from abshape_cli.partition import UniformPartition
+from abshape_cli.value_iteration import value_iteration
+
+SHAPE_ON = ("every-step", "abstract-change")
+
+
+class Potential(Protocol):
+    def abstract_state(self, obs) -> int: ...
+    def value(self, z: int) -> float: ...
+    def observe(self, z: int, z_next: int, reward: float) -> None: ...
+    def end_episode(self) -> None: ...
+
+
+class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Add F = ω(γΦ(s') − Φ(s)) to the reward; the unshaped reward stays in ``info``.
+
+    With ``shape_on="every-step"`` (standard PBRS, our default) F is added on every transition. With
+    ``shape_on="abstract-change"`` (the thesis's wording in §4.3) it is added only when the abstract
+    state changes, and on termination.
+
+    ``info["raw_reward"]`` holds the environment's reward and ``info["shaping"]`` the term F.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> class Constant:
+        ...     def abstract_state(self, obs): return 0
+        ...     def value(self, z): return -10.0
+        ...     def observe(self, z, z_next, reward): pass
+        ...     def end_episode(self): pass
+        >>> env = PotentialShaping(gym.make("MountainCar-v0"), Constant(), gamma=0.9, omega=1.0)
+        >>> _ = env.reset(seed=0)
+        >>> _, reward, _, _, info = env.step(0)
+        >>> round(reward, 6), info["raw_reward"], round(info["shaping"], 6)   # 0.9·(−10) − (−10) = 1
+        (0.0, -1.0, 1.0)
+
+    Change logs:
+        v0.1.0 - first version.
+    """
+
+    def __init__(self, env: gym.Env, potential: Potential, *, gamma: float, omega: float = 1.0,
+                 shape_on: str = "every-step"):
+        if shape_on not in SHAPE_ON:
+            raise ValueError(f"Expect shape_on in {SHAPE_ON}, actually: {shape_on!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, gamma=gamma, omega=omega, shape_on=shape_on)
+        gym.Wrapper.__init__(self, env)
+        self.potential, self.gamma, self.omega = potential, gamma, omega
+        self.every_step = shape_on == "every-step"
+        self._z, self._phi, self._tile_reward = 0, 0.0, 0.0
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._z = self.potential.abstract_state(obs)
+        self._phi = self.potential.value(self._z)
+        self._tile_reward = 0.0
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        z = self.potential.abstract_state(obs)
+        self._tile_reward += reward
+        changed = z != self._z
+        if changed:
+            self.potential.observe(self._z, z, self._tile_reward)
+            self._tile_reward = 0.0
+        phi_next = 0.0 if terminated else self.potential.value(z)
+        shaping = self.omega * (self.gamma * phi_next - self._phi) if self.every_step or changed or terminated else 0.0
+        if self.every_step or changed:
+            self._z, self._phi = z, phi_next
+        if terminated or truncated:
+            self.potential.end_episode()
+        info["raw_reward"], info["shaping"] = reward, shaping
+        return obs, reward + shaping, terminated, truncated, info
+
+
+class AMDPPotential:
+    """Φ from a solved AMDP over a uniform partition: UPSA's potential (thesis §4.3).
+
+    With ``revise=True`` every abstract transition the learner makes that the AMDP lacks is added to it,
+    and the AMDP is re-solved at the end of the episode: the thesis's re-solve on meeting an unseen
+    abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
+    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
+    """
+
+    def __init__(self, partition: UniformPartition, amdp: AMDP, values: np.ndarray, *, gamma: float,
+                 reward_mode: str, unseen: str, tol: float, revise: bool):
+        self.partition, self.amdp = partition, amdp
+        self.values = values.tolist()  # list indexing is faster than numpy scalar indexing
+        self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
+        self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
+        self._pending: dict[tuple[int, int], float] = {}
+        self.revisions = 0
+
+    def abstract_state(self, obs) -> int:
+        return self.partition.index(obs)
+
+    def value(self, z: int) -> float:
+        return self.values[z]
+
+    def observe(self, z: int, z_next: int, reward: float) -> None:
+        if self.revise and (z, z_next) not in self._known:
+            self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
+
+    def end_episode(self) -> None:
+        if not self._pending:
+            return
+        pairs = np.array(list(self._pending), dtype=np.int64)
+        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())))
+        self._known.update(self._pending)
+        self._pending.clear()
+        self.values = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen).values.tolist()
+        self.revisions += 1

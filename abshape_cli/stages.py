@@ -1,0 +1,367 @@
+"""The stages layer: ties the pure stage functions of :mod:`abshape_cli.pipeline` to the run store.
+
+Each public function validates its inputs and loads (checksum-verified) upstream artifacts *before* it
+writes anything, so a user's mistake leaves the store unchanged. A finished stage with the same id
+(kind + configuration + parents + code version) is reused unless ``force``. With ``jobs > 1`` seeds
+run in worker processes; only this, the coordinating process, writes to the store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import queue as queue_module
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
+
+import pandas as pd
+
+from abshape_cli import __version__
+from abshape_cli.amdp import AMDP
+from abshape_cli.errors import AbshapeError
+from abshape_cli.exploration import Exploration
+from abshape_cli.goal import goal_mask
+from abshape_cli.partition import UniformPartition
+from abshape_cli.plotting import RunCurve, plot_comparison
+from abshape_cli.pipeline import (
+    METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, run_amdp, run_explore, run_solve,
+    run_train, train_config,
+)
+from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
+from registry import RunStore
+
+STORE_ENV = "ABSHAPE_STORE"
+DEFAULT_STORE = "abshape-runs"
+
+
+def store_path(path: str | Path | None) -> Path:
+    return Path(path or os.environ.get(STORE_ENV) or DEFAULT_STORE)
+
+
+def open_store(path: str | Path | None = None) -> RunStore:
+    return RunStore(store_path(path), code_version=__version__)
+
+
+def existing_store(path: str | Path | None = None) -> RunStore:
+    """Open a store that must already exist (for reading commands): never create one by mistake."""
+    root = store_path(path)
+    if not (root / "index.db").exists():
+        raise AbshapeError(f"no run store at {root}; run a stage first or pass --store / set {STORE_ENV}")
+    return open_store(root)
+
+
+# -- reading upstream stages ------------------------------------------------------------------------
+
+def done_stage(store: RunStore, stage_id: str, kind: str) -> dict:
+    stage = store.get(stage_id)
+    if stage["kind"] != kind:
+        raise AbshapeError(f"run {stage['id']} is a {stage['kind']} stage, not a {kind} stage")
+    if stage["status"] != "done":
+        raise AbshapeError(f"run {stage['id']} is {stage['status']}, not done; rerun it with --force")
+    return stage
+
+
+def env_of(store: RunStore, stage_id: str, kind: str) -> str:
+    """The environment of a finished ``kind`` stage, read from the exploration at its lineage's root."""
+    stage = done_stage(store, stage_id, kind)
+    while stage["parents"]:
+        stage = store.get(stage["parents"][0])
+    return stage["config"]["env"]
+
+
+def load_exploration(store: RunStore, explore_id: str) -> tuple[Exploration, UniformPartition]:
+    sid = done_stage(store, explore_id, "explore")["id"]
+    arrays = load_npz(store.read_artifact(sid, "transitions.npz"), f"exploration {sid}")
+    partition = json.loads(store.read_artifact(sid, "partition.json"))["abstract"]
+    return Exploration(**{k: arrays[k] for k in Exploration._fields}), UniformPartition.from_dict(partition)
+
+
+def load_amdp(store: RunStore, amdp_id: str) -> tuple[AMDP, UniformPartition]:
+    sid = done_stage(store, amdp_id, "amdp")["id"]
+    amdp = AMDP.from_arrays(load_npz(store.read_artifact(sid, "amdp.npz"), f"AMDP {sid}"))
+    return amdp, UniformPartition.from_dict(json.loads(store.read_artifact(sid, "partition.json")))
+
+
+def load_abstraction(store: RunStore, solve_id: str) -> Abstraction:
+    stage = done_stage(store, solve_id, "solve")
+    values = load_npz(store.read_artifact(stage["id"], "values.npz"), f"values {stage['id']}")["values"]
+    amdp, partition = load_amdp(store, stage["parents"][0])
+    return Abstraction(stage["id"], partition, amdp, values)
+
+
+# -- writing ----------------------------------------------------------------------------------------
+
+def write_output(store: RunStore, out: StageOutput) -> None:
+    """Store a computed stage (already ``start``-ed under the same id) and mark it done."""
+    for name, data in out.artifacts.items():
+        store.put_artifact(out.id, name, data)
+    store.add_metrics(out.id, out.metrics)
+    store.finish(out.id, summary=out.summary, duration_s=out.duration_s)
+
+
+def _record(store: RunStore, kind: str, config: dict, parents: tuple[str, ...], seed: int | None,
+            force: bool, compute) -> dict:
+    """Reuse the finished stage for this request, or start it, compute it and store it."""
+    found = store.find_done(kind, config, parents)
+    if found and not force:
+        return {**store.get(found), "reused": True}
+    sid = store.start(kind, config, parents, seed=seed)
+    try:
+        with store.beating([sid]):
+            out = compute()
+        assert out.id == sid, "a stage's output must have the id it was started under"
+        write_output(store, out)
+    except BaseException as error:
+        store.fail(sid, f"{type(error).__name__}: {error}")
+        raise
+    return {**store.get(sid), "reused": False}
+
+
+# -- the stages -------------------------------------------------------------------------------------
+
+def explore_stage(store: RunStore, cfg: ExploreConfig, seed: int, *, force: bool = False,
+                  report: Report | None = None) -> dict:
+    return _record(store, "explore", explore_config(cfg, seed), (), seed, force,
+                   lambda: run_explore(cfg, seed, report)[0])
+
+
+def build_amdp_stage(store: RunStore, explore_id: str, cfg: AMDPConfig, *, force: bool = False) -> dict:
+    exploration, partition = load_exploration(store, explore_id)
+    sid = store.get(explore_id)["id"]
+    goal_mask(cfg.goal, partition.names, partition.centres())  # a bad goal fails here, before any write
+    return _record(store, "amdp", dataclasses.asdict(cfg), (sid,), None, force,
+                   lambda: run_amdp(sid, exploration, partition, cfg)[0])
+
+
+def solve_stage(store: RunStore, amdp_id: str, cfg: SolveConfig, *, force: bool = False) -> dict:
+    amdp, _ = load_amdp(store, amdp_id)
+    sid = store.get(amdp_id)["id"]
+    return _record(store, "solve", dataclasses.asdict(cfg), (sid,), None, force,
+                   lambda: run_solve(sid, amdp, cfg)[0])
+
+
+def check_method(method: str) -> None:
+    if method not in METHODS:
+        raise AbshapeError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
+
+
+def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None) -> list[StageOutput]:
+    """Everything one seed still needs, computed without the store (so it can run in a worker).
+
+    ``loaded`` holds the deepest finished upstream stage: ``{"abstraction": Abstraction}``,
+    ``{"amdp": (id, AMDP, partition)}``, ``{"exploration": (id, Exploration, partition)}`` or nothing.
+    ``progress`` is a callback, or a queue when this runs in a worker process.
+    """
+    report = progress
+    if hasattr(progress, "put_nowait"):
+        def report(label: str, done: int, total: int) -> None:
+            progress.put_nowait((label, done, total))
+    outputs: list[StageOutput] = []
+    abstraction = loaded.get("abstraction")
+    if method == "upsa" and abstraction is None:
+        if "amdp" in loaded:
+            amdp_id, amdp, partition = loaded["amdp"]
+        else:
+            if "exploration" in loaded:
+                explore_id, exploration, partition = loaded["exploration"]
+            else:
+                out, exploration = run_explore(preset.explore, seed, report)
+                explore_id = out.id
+                partition = UniformPartition.from_dict(json.loads(out.artifacts["partition.json"])["abstract"])
+                outputs.append(out)
+            out, amdp = run_amdp(explore_id, exploration, partition, preset.amdp)
+            amdp_id = out.id
+            outputs.append(out)
+        out, solved = run_solve(amdp_id, amdp, preset.solve)
+        outputs.append(out)
+        abstraction = Abstraction(out.id, partition, amdp, solved.values)
+    outputs.append(run_train(method, preset, seed, abstraction, report))
+    return outputs
+
+
+def _chain(store: RunStore, method: str, preset: Preset, seed: int) -> list[tuple]:
+    """The stages (kind, config, parents) that one seed's training consists of, upstream first."""
+    chain: list[tuple] = []
+    parents: tuple[str, ...] = ()
+    if method == "upsa":
+        for kind, config in (("explore", explore_config(preset.explore, seed)),
+                             ("amdp", dataclasses.asdict(preset.amdp)), ("solve", dataclasses.asdict(preset.solve))):
+            chain.append((kind, config, parents))
+            parents = (store.stage_id(kind, config, parents),)
+    return [*chain, ("train", train_config(method, preset, seed), parents)]
+
+
+def _plan(store: RunStore, chain: list[tuple], force: bool) -> tuple[list[tuple], dict]:
+    """The stages of ``chain`` still to compute, and the deepest finished upstream stage, loaded."""
+    done = [store.find_done(*link) is not None for link in chain]
+    if done[-1] and not force:
+        return [], {}
+    loaded: dict = {}
+    last_done = max((i for i, d in enumerate(done[:-1]) if d), default=-1)
+    if last_done >= 0:
+        sid = store.stage_id(*chain[last_done])
+        kind = chain[last_done][0]
+        if kind == "solve":
+            loaded["abstraction"] = load_abstraction(store, sid)
+        elif kind == "amdp":
+            loaded["amdp"] = (sid, *load_amdp(store, sid))
+        else:
+            loaded["exploration"] = (sid, *load_exploration(store, sid))
+    return chain[last_done + 1:], loaded
+
+
+def train_stage(store: RunStore, method: str, preset: Preset, seeds: list[int], *, jobs: int = 1,
+                force: bool = False, report: Report | None = None) -> list[dict]:
+    """Train ``method`` for each seed, running (or reusing) the upstream UPSA stages it needs."""
+    check_method(method)
+    chains = {seed: _chain(store, method, preset, seed) for seed in seeds}
+    plans = {seed: _plan(store, chains[seed], force) for seed in seeds}  # loads: may raise, writes nothing
+    to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
+    started = {seed: [store.start(kind, config, parents, seed=seed) for kind, config, parents in chain]
+               for seed, (chain, _) in to_run.items()}
+
+    def finish(outputs: list[StageOutput]) -> None:
+        for out in outputs:
+            write_output(store, out)
+
+    def failed(seed: int, error: BaseException) -> None:
+        for sid in started[seed]:
+            if store.get(sid)["status"] != "done":
+                store.fail(sid, f"{type(error).__name__}: {error}")
+
+    with store.beating([sid for ids in started.values() for sid in ids]):
+        if jobs <= 1 or len(to_run) <= 1:
+            for seed, (_, loaded) in to_run.items():
+                try:
+                    finish(seed_job(method, preset, seed, loaded, report))
+                except BaseException as error:
+                    failed(seed, error)
+                    raise
+        else:
+            _run_parallel(method, preset, to_run, jobs, report, finish, failed)
+
+    return [{**store.get(store.stage_id(*chains[seed][-1])), "reused": seed not in to_run} for seed in seeds]
+
+
+def _run_parallel(method, preset, to_run: dict, jobs: int, report, finish, failed) -> None:
+    context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
+    with context.Manager() as manager, ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        progress = manager.Queue()
+        futures = {pool.submit(seed_job, method, preset, seed, loaded, progress): seed
+                   for seed, (_, loaded) in to_run.items()}
+        error: BaseException | None = None
+        pending = set(futures)
+        while pending:
+            completed, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            _drain(progress, report)
+            for future in completed:
+                seed = futures[future]
+                if future.exception() is not None:
+                    failed(seed, future.exception())
+                    error = error or future.exception()
+                else:
+                    finish(future.result())
+        _drain(progress, report)
+        if error is not None:
+            raise error
+
+
+def _drain(progress, report: Report | None) -> None:
+    while True:
+        try:
+            message = progress.get_nowait()
+        except queue_module.Empty:
+            return
+        if report:
+            report(*message)
+
+
+def parse_seeds(seed: int | None, seeds: str | None) -> list[int]:
+    """``--seed 3`` → [3]; ``--seeds 0-9`` → [0..9]; ``--seeds 1,4,7`` → [1, 4, 7]."""
+    if seeds is None:
+        return [0 if seed is None else seed]
+    try:
+        result: list[int] = []
+        for part in seeds.split(","):
+            first, _, last = part.partition("-")
+            result += list(range(int(first), int(last or first) + 1))
+    except ValueError:
+        raise AbshapeError(f"seeds '{seeds}' are malformed; write e.g. --seeds 0-9 or --seeds 1,4,7") from None
+    if not result or min(result) < 0:
+        raise AbshapeError(f"seeds '{seeds}' must be non-negative integers, e.g. --seeds 0-9")
+    return sorted(set(result))
+
+# -- reading results: metrics, curves, figures, exports ---------------------------------------------
+
+def metrics_frame(store: RunStore, stage_id: str) -> pd.DataFrame:
+    """A stage's metrics, wide: one row per step (episode), one column per key."""
+    rows = store.metrics(stage_id)
+    if not rows:
+        return pd.DataFrame()
+    return pd.DataFrame(rows).pivot(index="step", columns="key", values="value").rename_axis(columns=None)
+
+
+def upstream(store: RunStore, train: dict) -> list[dict]:
+    """A UPSA training run's explore, amdp and solve stages (empty for other methods)."""
+    chain, stage = [], train
+    while stage["parents"]:
+        stage = store.get(stage["parents"][0])
+        chain.insert(0, stage)
+    return chain
+
+
+def run_curve(store: RunStore, train: dict) -> RunCurve:
+    m = metrics_frame(store, train["id"])
+    stages = upstream(store, train)
+    offset = sum(s["duration_s"] for s in stages)
+    explore = metrics_frame(store, stages[0]["id"]) if stages else pd.DataFrame({"return": [], "time_s": []})
+    return RunCurve(method=train["config"]["method"], seed=train["seed"], returns=m["return"].to_numpy(),
+                    times=offset + m["time_s"].to_numpy(), explore_returns=explore["return"].to_numpy(),
+                    explore_times=explore["time_s"].to_numpy(), explore_end=offset if stages else None)
+
+
+def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> list[dict]:
+    """The given training runs, or for each method the newest group of seeds (same configuration)."""
+    if run_ids:
+        runs = [done_stage(store, rid, "train") for rid in run_ids]
+    else:
+        groups: dict[str, list[dict]] = {}
+        for stage in store.stages(kind="train", status="done"):  # newest first
+            config = stage["config"]
+            if env and config["env"] != env:
+                continue
+            key = json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True)
+            newest = groups.setdefault(config["method"], [])
+            if not newest or newest[0]["group"] == key:
+                newest.append({**stage, "group": key})
+        runs = [run for group in groups.values() for run in group]
+    if not runs:
+        where = f" for {env}" if env else ""
+        raise AbshapeError(f"no finished training runs{where}; run `abshape train` first")
+    return runs
+
+
+def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int) -> list[Path]:
+    runs = select_runs(store, run_ids, env)
+    envs = sorted({run["config"]["env"] for run in runs})
+    return plot_comparison([run_curve(store, run) for run in runs], out, title=" + ".join(envs), window=window)
+
+
+def export_stage(store: RunStore, run_id: str, out_dir: Path) -> list[Path]:
+    """Write a stage's metrics (CSV), record (JSON) and artifacts (.npz, .json, .pt) into ``out_dir``."""
+    stage = store.get(run_id)
+    contents = {name: store.read_artifact(stage["id"], name) for name in
+                (a["name"] for a in store.artifacts(stage["id"]))}  # verify every checksum before writing
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / "stage.json"]
+    paths[0].write_text(json.dumps(stage, indent=2, default=str))
+    frame = metrics_frame(store, stage["id"])
+    if not frame.empty:
+        paths.append(out_dir / "metrics.csv")
+        frame.to_csv(paths[-1], index_label="episode")
+    for name, data in contents.items():
+        paths.append(out_dir / name)
+        paths[-1].write_bytes(data)
+    return paths

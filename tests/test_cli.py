@@ -1,0 +1,181 @@
+import hashlib
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import typer
+
+from abshape_cli.cli import app
+
+STORE = "abshape-runs"
+SMALL = ["--partitions", "10,10", "--explore-partitions", "3,3"]
+
+
+def store_state(root: Path):
+    """Everything a command could change in a store: its rows and its files (None if there is none)."""
+    if not root.exists():
+        return None
+    rows = {}
+    if (root / "index.db").exists():
+        conn = sqlite3.connect(f"file:{root / 'index.db'}?mode=ro", uri=True)
+        for table in ("stages", "lineage", "artifacts", "metrics"):
+            rows[table] = sorted(map(repr, conn.execute(f"SELECT * FROM {table}").fetchall()))
+        conn.close()
+    files = {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+             for p in root.rglob("*") if p.is_file() and "index.db" not in p.name}
+    return rows, files
+
+
+def run_json(cli, *args):
+    code, out, err = cli(*args, "--json")
+    assert code == 0, err
+    return json.loads(out)
+
+
+@pytest.fixture
+def pipeline(cli):
+    """A tiny explore → build-amdp → solve in the temporary folder's default store."""
+    explored = run_json(cli, "explore", *SMALL, "--episodes", "3", "--seed", "1")
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"])
+    solved = run_json(cli, "solve", "--amdp", amdp["id"])
+    return explored, amdp, solved
+
+
+def test_every_command_has_help(cli):
+    group = typer.main.get_command(app)
+    commands = [name for name in group.commands if name != "runs"] + ["runs list", "runs show", "runs export"]
+    assert {"explore", "build-amdp", "solve", "train", "plot"} <= set(commands)
+    for command in commands:
+        code, out, _ = cli(*command.split(), "--help")
+        assert code == 0 and "Usage" in out, command
+
+
+def test_stages_chain_and_are_reused(cli, pipeline):
+    explored, amdp, solved = pipeline
+    assert explored["status"] == amdp["status"] == solved["status"] == "done"
+    assert amdp["parents"] == [explored["id"]] and solved["parents"] == [amdp["id"]]
+    assert amdp["summary"]["abstract_states"] == 100
+    assert solved["summary"]["iterations"] >= 1
+    again = run_json(cli, "explore", *SMALL, "--episodes", "3", "--seed", "1")
+    assert again["id"] == explored["id"] and again["reused"]
+    forced = run_json(cli, "explore", *SMALL, "--episodes", "3", "--seed", "1", "--force")
+    assert forced["id"] == explored["id"] and not forced["reused"]
+
+
+def test_goal_and_reward_options_make_a_new_amdp(cli, pipeline):
+    explored, amdp, _ = pipeline
+    other = run_json(cli, "build-amdp", "--explore", explored["id"], "--reward", "step-penalty",
+                     "--goal", "position > 0.3 and velocity > 0")
+    assert other["id"] != amdp["id"] and other["config"] == {"reward_mode": "step-penalty",
+                                                             "goal": "position > 0.3 and velocity > 0"}
+
+
+def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
+    common = ["--env", "MountainCar-v0", "--episodes", "2", "--seeds", "0-1"]
+    upsa = run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL)
+    dqn = run_json(cli, "train", "--method", "dqn", *common)
+    assert [r["seed"] for r in upsa] == [0, 1] and all(r["status"] == "done" for r in upsa + dqn)
+    assert all(len(r["parents"]) == 1 for r in upsa) and all(r["parents"] == [] for r in dqn)
+    # the upstream stages exist, and a second request reuses everything
+    assert {s["kind"] for s in run_json(cli, "runs", "list")} == {"explore", "amdp", "solve", "train"}
+    assert all(r["reused"] for r in run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL))
+
+    paths = run_json(cli, "plot", "--out", "figs/cmp", "--window", "2")
+    assert sorted(Path(p).suffix for p in paths) == [".pdf", ".png"] and all(Path(p).stat().st_size for p in paths)
+
+    shown = run_json(cli, "runs", "show", upsa[0]["id"][:8])
+    assert shown["id"] == upsa[0]["id"] and [a["name"] for a in shown["artifacts"]] == ["q_network.pt"]
+    exported = run_json(cli, "runs", "export", upsa[0]["id"], "--out", "exp")
+    metrics = pd.read_csv(tmp_path / "exp" / "metrics.csv")
+    assert len(metrics) == 2 and {"return", "time_s", "env_steps", "td_loss"} <= set(metrics.columns)
+    amdp_id = run_json(cli, "runs", "show", shown["parents"][0])["parents"][0]
+    run_json(cli, "runs", "export", amdp_id, "--out", "amdp")
+    with np.load(tmp_path / "amdp" / "amdp.npz") as npz:
+        assert npz["goal"].shape == (100,) and len(npz["src"]) == len(npz["reward"])
+    assert len(exported) >= 3
+
+
+def test_runs_list_table(cli, pipeline):
+    code, out, _ = cli("runs", "list")
+    assert code == 0 and "explore" in out and "solve" in out
+
+
+BAD_INPUTS = [
+    (["explore", "--env", "NoSuchEnv-v9"], "unknown environment"),
+    (["train", "--method", "ppo"], "unknown method"),
+    (["explore", "--partitions", "5,x"], "malformed"),
+    (["explore", "--partitions", "5,5,5"], "one count per dimension"),
+    (["train", "--method", "upsa", "--explore-partitions", "4"], "one count per dimension"),
+    (["explore", "--episodes", "-3"], "episodes"),
+    (["train", "--episodes", "-1"], "episodes"),
+    (["train", "--explore-episodes", "0"], "episodes"),
+    (["train", "--seeds", "3-x"], "seeds"),
+    (["train", "--jobs", "0"], "--jobs"),
+    (["train", "--episodes", "abc"], "valid integer"),
+    (["train", "--no-such-option"], "No such option"),
+    (["build-amdp", "--explore", "deadbeef"], "does not exist"),
+    (["solve", "--amdp", "deadbeef"], "does not exist"),
+    (["runs", "show", "deadbeef"], "does not exist"),
+    (["runs", "export", "deadbeef"], "does not exist"),
+    (["plot", "--env", "MountainCar-v0", "--window", "0"], "--window"),
+]
+
+
+@pytest.mark.parametrize("args, message", BAD_INPUTS)
+@pytest.mark.parametrize("with_store", [False, True])
+def test_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message, with_store):
+    if with_store:
+        run_json(cli, "explore", *SMALL, "--episodes", "2")
+    before = store_state(tmp_path / STORE)
+    code, out, err = cli(*args)
+    assert code == 2, (out, err)
+    no_store = not with_store and "no run store" in err  # a reading command, before any store exists
+    assert err.startswith("error:") and (message in err or no_store) and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert store_state(tmp_path / STORE) == before
+
+
+def test_user_errors_about_stages_leave_the_store_unchanged(cli, tmp_path, pipeline):
+    explored, amdp, _ = pipeline
+    cases = [
+        (["build-amdp", "--explore", explored["id"], "--goal", "__import__('os').system('x')"], "not allow"),
+        (["build-amdp", "--explore", explored["id"], "--goal", "height > 3"], "unknown dimension"),
+        (["build-amdp", "--explore", explored["id"], "--reward", "bonus"], "reward mode"),
+        (["solve", "--amdp", explored["id"]], "not a amdp stage"),
+        (["solve", "--amdp", amdp["id"], "--unseen", "optimistic"], "unseen rule"),
+        (["solve", "--amdp", amdp["id"], "--gamma", "2"], "gamma"),
+    ]
+    for args, message in cases:
+        before = store_state(tmp_path / STORE)
+        code, _, err = cli(*args)
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, (args, err)
+        assert store_state(tmp_path / STORE) == before
+
+
+def test_corrupted_artifact_is_a_user_error(cli, tmp_path, pipeline):
+    explored, amdp, _ = pipeline
+    artifact = tmp_path / STORE / "artifacts" / explored["id"] / "transitions.npz"
+    artifact.write_bytes(artifact.read_bytes()[:-10])
+    before = store_state(tmp_path / STORE)
+    code, _, err = cli("build-amdp", "--explore", explored["id"], "--reward", "step-penalty")
+    assert code == 2 and "checksum" in err and "--force" in err
+    code, _, err = cli("runs", "export", explored["id"], "--out", "x")
+    assert code == 2 and "checksum" in err and not (tmp_path / "x").exists()
+    # training reuses the finished solve stage, so it reads the AMDP, not the exploration: corrupt that too
+    amdp_file = tmp_path / STORE / "artifacts" / amdp["id"] / "amdp.npz"
+    amdp_file.write_bytes(b"not an npz")
+    before = store_state(tmp_path / STORE)
+    code, _, err = cli("train", "--method", "upsa", "--episodes", "2", "--seeds", "1", "--explore-episodes", "3", *SMALL)
+    assert code == 2 and "checksum" in err
+    assert store_state(tmp_path / STORE) == before
+
+
+def test_store_option_and_environment_variable(cli, tmp_path, monkeypatch):
+    run_json(cli, "explore", *SMALL, "--episodes", "2", "--store", "elsewhere")
+    assert (tmp_path / "elsewhere" / "index.db").exists() and not (tmp_path / STORE).exists()
+    monkeypatch.setenv("ABSHAPE_STORE", str(tmp_path / "from-env"))
+    run_json(cli, "explore", *SMALL, "--episodes", "2")
+    assert (tmp_path / "from-env" / "index.db").exists()

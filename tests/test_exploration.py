@@ -1,0 +1,43 @@
+import gymnasium as gym
+import numpy as np
+
+from abshape_cli.exploration import explore
+from abshape_cli.partition import UniformPartition
+
+
+def mountain_car_partitions():
+    fine = UniformPartition((-1.2, -0.07), (0.6, 0.07), (20, 20), ("position", "velocity"))
+    coarse = UniformPartition((-1.2, -0.07), (0.6, 0.07), (3, 3), ("position", "velocity"))
+    return fine, coarse
+
+
+def test_transitions_account_for_every_step_and_reward():
+    fine, coarse = mountain_car_partitions()
+    result = explore(gym.make("MountainCar-v0"), fine, coarse, episodes=5, epsilon=0.1, action_repeat=8, seed=0)
+    assert len(result.episode_return) == 5
+    assert np.all(result.src != result.dst)
+    assert result.steps.sum() <= result.episode_length.sum()
+    assert np.all(result.reward == -result.steps)  # MountainCar: −1 per step
+    assert np.all(result.episode_length == 200) or result.episode_terminated.any()
+
+
+def test_exploration_is_seeded():
+    fine, coarse = mountain_car_partitions()
+    a = explore(gym.make("MountainCar-v0"), fine, coarse, episodes=3, epsilon=0.2, action_repeat=4, seed=7)
+    b = explore(gym.make("MountainCar-v0"), fine, coarse, episodes=3, epsilon=0.2, action_repeat=4, seed=7)
+    assert all(np.array_equal(x, y) for x, y in zip(a[:-2], b[:-2]))  # all but the timings
+
+
+def test_least_count_policy_spreads_actions_evenly_in_one_exploration_state(corridor):
+    one_state = UniformPartition((0.0,), (10.0,), (1,), ("x",))
+    fine = UniformPartition((0.0,), (10.0,), (10,), ("x",))
+    env = gym.wrappers.TimeLimit(corridor(10), 30)
+    counts = []
+
+    class Recorder(gym.Wrapper):
+        def step(self, action):
+            counts.append(action)
+            return super().step(action)
+
+    explore(Recorder(env), fine, one_state, episodes=2, epsilon=0.0, action_repeat=1, seed=0)
+    assert abs(counts.count(0) - counts.count(1)) <= 1  # with ε = 0 the least-chosen action alternates

@@ -1,0 +1,116 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from abshape_cli.amdp import AMDP
+from abshape_cli.partition import UniformPartition
+from abshape_cli.shaping import AMDPPotential, PotentialShaping
+
+
+class TablePotential:
+    """Φ from a table over the corridor's integer states; records the hooks' calls."""
+
+    def __init__(self, values):
+        self.values = values
+        self.observed, self.episodes = [], 0
+
+    def abstract_state(self, obs):
+        return int(obs[0])
+
+    def value(self, z):
+        return self.values[z]
+
+    def observe(self, z, z_next, reward):
+        self.observed.append((z, z_next, reward))
+
+    def end_episode(self):
+        self.episodes += 1
+
+
+def shaped_reward_table(env_cls, potential, gamma, n):
+    """R'(s, a) of the wrapped corridor, read off by stepping the wrapper from every state."""
+    env = PotentialShaping(env_cls(n), potential, gamma=gamma, omega=1.0)
+    table = np.zeros((n, 2))
+    for s in range(n - 1):
+        for a in range(2):
+            env.reset(options={"state": s})
+            table[s, a] = env.step(a)[1]
+    return table
+
+
+def greedy_policy(reward, gamma, n):
+    """Optimal policy of the deterministic corridor with reward table ``reward`` (Q value iteration)."""
+    nxt = np.array([[max(s - 1, 0), min(s + 1, n - 1)] for s in range(n)])
+    q = np.zeros((n, 2))
+    for _ in range(2000):
+        v = q.max(axis=1)
+        v[n - 1] = 0.0
+        q = reward + gamma * np.where(nxt == n - 1, 0.0, v[nxt])
+    return q[: n - 1].argmax(axis=1)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_pbrs_keeps_the_optimal_policy(corridor, seed):
+    n, gamma = 7, 0.95
+    rng = np.random.default_rng(seed)
+    # an adversarial potential: large, random, and pulling the wrong way on average
+    potential = TablePotential(list(rng.uniform(-50, 50, size=n) - 10 * np.arange(n)))
+    plain = np.full((n, 2), -1.0)
+    shaped = shaped_reward_table(corridor, potential, gamma, n)
+    assert not np.allclose(plain[: n - 1], shaped[: n - 1])
+    assert np.array_equal(greedy_policy(plain, gamma, n), greedy_policy(shaped, gamma, n))
+
+
+def test_potential_is_zero_at_termination(corridor):
+    potential = TablePotential([-5.0, -4.0, -3.0, -2.0])
+    env = PotentialShaping(corridor(4), potential, gamma=0.9, omega=2.0)
+    env.reset(options={"state": 2})
+    _, reward, terminated, _, info = env.step(1)
+    assert terminated
+    assert info["shaping"] == pytest.approx(2.0 * (0.9 * 0.0 - (-3.0)))
+    assert reward == pytest.approx(-1.0 + 6.0) and info["raw_reward"] == -1.0
+
+
+def test_potential_is_kept_at_truncation(corridor):
+    potential = TablePotential([-5.0, -4.0, -3.0, -2.0, -1.0, 0.0])
+    env = PotentialShaping(gym.wrappers.TimeLimit(corridor(6), max_episode_steps=3), potential, gamma=0.9)
+    env.reset()
+    for _ in range(3):
+        _, reward, terminated, truncated, info = env.step(1)
+    assert truncated and not terminated
+    assert info["shaping"] == pytest.approx(0.9 * -2.0 - (-3.0))  # Φ(s') of the true final state
+    assert potential.episodes == 1
+
+
+def test_abstract_change_mode_shapes_only_on_change(corridor):
+    potential = TablePotential([-5.0, -4.0, -3.0, -2.0])
+    env = PotentialShaping(corridor(4), potential, gamma=0.9, shape_on="abstract-change")
+    env.reset()
+    assert env.step(0)[4]["shaping"] == 0.0  # bumps the wall: same abstract state
+    assert env.step(1)[4]["shaping"] == pytest.approx(0.9 * -4.0 + 5.0)
+    every = PotentialShaping(corridor(4), potential, gamma=0.9)
+    every.reset()
+    assert every.step(0)[4]["shaping"] == pytest.approx(0.9 * -5.0 + 5.0)
+
+
+def test_hooks_see_each_abstract_change_with_the_reward_accumulated_in_the_tile(corridor):
+    potential = TablePotential([0.0] * 4)
+    env = PotentialShaping(corridor(4), potential, gamma=1.0)
+    env.reset()
+    for action in (0, 0, 1, 1, 1):
+        env.step(action)
+    assert potential.observed == [(0, 1, -3.0), (1, 2, -1.0), (2, 3, -1.0)]
+
+
+def test_amdp_potential_revises_with_new_transitions_after_the_episode():
+    partition = UniformPartition((0.0,), (4.0,), (4,), ("x",))
+    goal = np.array([False, False, False, True])
+    amdp = AMDP(4, np.array([0]), np.array([1]), np.array([-1.0]), goal, np.array([True, True, False, True]))
+    potential = AMDPPotential(partition, amdp, np.array([-9.0, -9.0, -9.0, 0.0]), gamma=1.0,
+                              reward_mode="step-penalty", unseen="worst", tol=1e-9, revise=True)
+    potential.observe(1, 2, -5.0)
+    potential.observe(2, 3, -5.0)
+    assert potential.value(1) == -9.0  # no change within the episode
+    potential.end_episode()
+    assert [potential.value(z) for z in range(4)] == [-3.0, -2.0, -1.0, 0.0]
+    assert potential.revisions == 1 and len(potential.amdp.src) == 3
