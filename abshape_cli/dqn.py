@@ -113,18 +113,38 @@ def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig) -> QLearner:
     return QLearner(online, target, optimizer, list(online.parameters()), list(target.parameters()))
 
 
+def greedy_action(weights: list[np.ndarray], obs: np.ndarray) -> int:
+    """argmax_a Q(obs, a) by the network's forward pass in numpy, on arrays that share the torch
+    parameters' memory (so they follow every optimiser step). For one observation this is ~6x faster
+    than a torch call, and it runs on every environment step. ``weights``: W1, b1, W2, b2, … as in
+    :func:`q_network` (Linear layers with ReLU between them)."""
+    h = np.asarray(obs, dtype=np.float32).ravel()
+    for i in range(0, len(weights) - 2, 2):
+        h = np.maximum(weights[i] @ h + weights[i + 1], 0.0)
+    return int(np.argmax(weights[-2] @ h + weights[-1]))
+
+
+def q_values(params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+    """The forward pass of :func:`q_network` on its parameter list. Same result as calling the module,
+    without nn.Module's per-call hooks: a tenth of an update's time on a network this small."""
+    for i in range(0, len(params) - 2, 2):
+        obs = torch.relu(nn.functional.linear(obs, params[i], params[i + 1]))
+    return nn.functional.linear(obs, params[-2], params[-1])
+
+
 def update(batch: Batch, learner: QLearner, cfg: DQNConfig) -> float:
     """One gradient step on the Huber TD error; returns the loss."""
     obs, action, reward, next_obs, terminated = (torch.from_numpy(x) for x in batch)
     with torch.no_grad():
         # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a')  (Mnih et al. 2015, eq. 2);
         # a truncated transition is not terminated, so it bootstraps
-        next_q = learner.target(next_obs).max(dim=1).values
+        next_q = q_values(learner.target_params, next_obs).max(dim=1).values
         td_target = reward + cfg.gamma * (1.0 - terminated) * next_q
     # Q(s, a) of the actions taken
-    q_taken = learner.online(obs).gather(1, action.unsqueeze(1)).squeeze(1)
+    q_taken = q_values(learner.online_params, obs).gather(1, action.unsqueeze(1)).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q_taken, td_target)
-    learner.optimizer.zero_grad(set_to_none=True)
+    for p in learner.online_params:  # = optimizer.zero_grad(set_to_none=True), without its profiler hooks
+        p.grad = None
     loss.backward()
     if cfg.max_grad_norm is not None:
         nn.utils.clip_grad_norm_(learner.online_params, cfg.max_grad_norm, foreach=True)
@@ -149,7 +169,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
     n_actions = int(env.action_space.n)
     obs_shape = env.observation_space.shape
     learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg)
-    online = learner.online
+    weights = [p.detach().numpy() for p in learner.online_params]
     buffer = ReplayBuffer(cfg.buffer_size, obs_shape, rng)
 
     metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
@@ -164,8 +184,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
             if rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                with torch.inference_mode():
-                    action = int(online(torch.as_tensor(obs, dtype=torch.float32)).argmax())
+                action = greedy_action(weights, obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
             buffer.add(obs, action, reward, next_obs, terminated)
             obs, done = next_obs, terminated or truncated
@@ -180,4 +199,4 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
             metrics[key][episode] = value
         if on_episode:
             on_episode(episode + 1)
-    return DQNResult(q_network=online.state_dict(), episodes=Episodes(**metrics))
+    return DQNResult(q_network=learner.online.state_dict(), episodes=Episodes(**metrics))

@@ -8,6 +8,7 @@ s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entere
 
 from __future__ import annotations
 
+import random
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -51,9 +52,11 @@ def explore(
     on_episode: Callable[[int], None] | None = None,
 ) -> Exploration:
     """Run the least-count ε-greedy exploration policy for ``episodes`` episodes."""
-    rng = np.random.default_rng(seed)
+    # Plain Python counts and generator: the choice runs every ground step at action_repeat 1, and on
+    # three-element rows list operations are several times faster than numpy's.
+    rng = random.Random(seed)
     n_actions = int(env.action_space.n)
-    counts = np.zeros((explore_partition.n_states, n_actions), dtype=np.int64)
+    counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
     src, dst, reward, steps = [], [], [], []
     starts, returns, lengths, times, terminated_flags = [], [], [], [], []
     z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
@@ -69,10 +72,11 @@ def explore(
         while not done:
             row = counts[e_of(obs)]
             if rng.random() < epsilon:
-                action = int(rng.integers(n_actions))
+                action = rng.randrange(n_actions)
             else:
-                least = np.flatnonzero(row == row.min())
-                action = int(least[rng.integers(len(least))]) if len(least) > 1 else int(least[0])
+                fewest = min(row)
+                least = [a for a, c in enumerate(row) if c == fewest]
+                action = least[0] if len(least) == 1 else rng.choice(least)  # ties at random
             row[action] += 1
             for _ in range(action_repeat):
                 obs, r, terminated, truncated, _ = env.step(action)

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from abshape_cli import __version__
+from abshape_cli import CODE_VERSION
 from abshape_cli.amdp import AMDP, build_amdp, coverage
 from abshape_cli.analysis import trailing_means
 from abshape_cli.dqn import train_dqn
@@ -50,7 +50,7 @@ class StageOutput:
 
     @property
     def id(self) -> str:
-        return derive_id(self.kind, self.config, self.parents, __version__)
+        return derive_id(self.kind, self.config, self.parents, CODE_VERSION)
 
 
 def npz_bytes(**arrays: np.ndarray) -> bytes:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from abshape_cli import __version__
+from abshape_cli import CODE_VERSION
 from abshape_cli.amdp import AMDP
 from abshape_cli.errors import AbshapeError
 from abshape_cli.exploration import Exploration
@@ -41,7 +41,7 @@ def store_path(path: str | Path | None) -> Path:
 
 
 def open_store(path: str | Path | None = None) -> RunStore:
-    return RunStore(store_path(path), code_version=__version__)
+    return RunStore(store_path(path), code_version=CODE_VERSION)
 
 
 def existing_store(path: str | Path | None = None) -> RunStore:

@@ -2,11 +2,14 @@
 
 V(s̄) = max_{s̄' ∈ A(s̄)} R(s̄, s̄') + γ·V(s̄'), with goal states fixed at V = 0.
 
-Each sweep is three numpy calls over the edges (gather V at the successors, multiply-add, a segmented
-max per source with ``np.maximum.reduceat``): no loop over states. Values start at −∞ outside the goals,
-so sweep k holds the best return over paths of at most k abstract transitions; the iteration is
-monotone and stops when no value rises by more than ``tol``. A state with no path to a goal keeps −∞
-and then gets a value by rule, never the goal's 0 (SPEC §2):
+Values start at −∞ outside the goals, so after sweep k each value is the best return over paths of at
+most k abstract transitions; values only rise. A sweep therefore only needs the edges *into* states
+whose value rose in the previous sweep: with the edges indexed by successor, each sweep gathers those
+edges, takes r + γ·V(s̄') and a segmented max per source (``np.maximum.reduceat``), and keeps the sources
+that rose by more than ``tol``. No loop over states, and a sweep costs the size of the changing frontier,
+not of the AMDP (docs/benchmarks.md has the timings).
+
+A state with no path to a goal keeps −∞ and then gets a value by rule, never the goal's 0 (SPEC §2):
 
 - *seen in exploration but no way to a goal* (a dead end, or a trap): the worst finite value, so it
   looks no better than the worst state that can reach a goal;
@@ -54,25 +57,33 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
         has_exit[amdp.src] = True
         fixed |= ~amdp.seen & ~has_exit
     keep = ~fixed[amdp.src]  # fixed states absorb: their own exits play no part
-    src, dst, reward = amdp.src[keep], amdp.dst[keep], amdp.reward[keep]
-    sources, starts = np.unique(src, return_index=True)  # src is sorted, so each source is a segment
+    by_successor = np.argsort(amdp.dst[keep], kind="stable")
+    src, dst, reward = (a[keep][by_successor] for a in (amdp.src, amdp.dst, amdp.reward))
+    first_in = np.searchsorted(dst, np.arange(n + 1))  # edges into s̄' are first_in[s̄'] : first_in[s̄' + 1]
 
     values = np.full(n, -np.inf)
     values[fixed] = 0.0
-    q = np.empty(len(dst))
+    rose = np.flatnonzero(fixed)
     iterations, residual = 0, 0.0
-    with np.errstate(invalid="ignore"):  # (−∞) − (−∞) for states still without a path: nan, ignored
-        while len(sources) and iterations < max_iterations:
-            iterations += 1
-            np.take(values, dst, out=q)
-            q *= gamma
-            q += reward
-            best = np.maximum.reduceat(q, starts)
-            rise = best - values[sources]
-            values[sources] = best
-            residual = float(np.max(rise, initial=0.0, where=~np.isnan(rise)))
-            if residual <= tol:
-                break
+    while len(rose) and iterations < max_iterations:
+        # the edges into the states that rose, as one index array (concatenated ranges)
+        counts = first_in[rose + 1] - first_in[rose]
+        total = int(counts.sum())
+        if total == 0:
+            break
+        iterations += 1
+        edges = np.repeat(first_in[rose] - np.cumsum(counts) + counts, counts) + np.arange(total)
+        edges = edges[np.argsort(src[edges], kind="stable")]
+        sorted_src = src[edges]
+        first = np.flatnonzero(np.r_[True, sorted_src[1:] != sorted_src[:-1]])  # each source's first edge
+        sources = sorted_src[first]
+        # Bellman backup over those edges: max of R(s̄, s̄') + γ·V(s̄') per source
+        best = np.maximum.reduceat(reward[edges] + gamma * values[dst[edges]], first)
+        old = values[sources]
+        improved = best > old + tol
+        rose = sources[improved]
+        residual = float(np.max(best[improved] - old[improved], initial=0.0))
+        values[rose] = best[improved]
 
     reaches_goal = np.isfinite(values)
     finite = values[reaches_goal & ~fixed]

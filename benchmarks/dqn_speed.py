@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import time
 
 import gymnasium as gym
 import torch
+
+from machine import describe
 
 from abshape_cli.dqn import DQNConfig, train_dqn
 
@@ -50,7 +51,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     cfg = DQNConfig()
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+    print(f"machine: {describe()}, torch {torch.__version__}, "
           f"{args.steps} steps, best of {args.repeats}")
     ours(400, cfg, 0), sb3(400, cfg, 0)  # warm-up: one-time imports and first calls stay out of the timing
     ours_rate = max(ours(args.steps, cfg, seed) for seed in range(args.repeats))

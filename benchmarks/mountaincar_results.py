@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
+
+from machine import describe
 
 from abshape_cli.analysis import reaching
 from abshape_cli.plotting import mean_ci
@@ -55,7 +56,7 @@ def main() -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     config = preset("MountainCar-v0")
-    report = {"machine": f"{platform.machine()}, {platform.processor()}", "seeds": seeds, "threshold": args.threshold,
+    report = {"machine": describe(), "seeds": seeds, "threshold": args.threshold,
               "jobs": args.jobs, "methods": {}}
     for method in ("dqn", "upsa"):
         t0 = time.perf_counter()

@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from abshape_cli import __version__
+from abshape_cli import CODE_VERSION
 from registry import RunStore
 
 
 @pytest.fixture
 def fresh_store():
-    store = RunStore(memory=True, code_version=__version__)
+    store = RunStore(memory=True, code_version=CODE_VERSION)
     yield store
     store.close()
 

@@ -63,3 +63,15 @@ def test_training_is_seeded_and_learns_a_corridor(corridor):
     np.testing.assert_array_equal(a.episodes.episode_return, b.episodes.episode_return)
     assert a.episodes.episode_return[-5:].mean() == pytest.approx(-5.0)  # the shortest path: 5 steps
     assert np.isnan(a.episodes.td_loss[0]) and np.isfinite(a.episodes.td_loss[-1])
+
+
+def test_functional_and_numpy_forward_passes_match_the_module():
+    from abshape_cli.dqn import greedy_action, q_values
+
+    learner = q_learner(3, 4, DQNConfig(hidden=(16, 8)))
+    obs = torch.randn(50, 3)
+    torch.testing.assert_close(q_values(learner.online_params, obs), learner.online(obs))
+    weights = [p.detach().numpy() for p in learner.online_params]
+    with torch.no_grad():
+        expected = learner.online(obs).argmax(dim=1).tolist()
+    assert [greedy_action(weights, o) for o in obs.numpy()] == expected

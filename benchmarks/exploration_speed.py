@@ -1,0 +1,59 @@
+"""The exploration phase's steps/s as a fraction of the raw environment step rate (target: >= 70 %).
+
+Raw rate: `gym.make("MountainCar-v0")` (with RecordEpisodeStatistics, as abshape builds it) stepped with
+random actions and reset at episode ends, nothing else. Exploration rate: `explore()` with the preset
+(50×50 abstract states, 5×5 exploration states, action repeat 64, ε = 0.1): every ground step is
+partitioned and every abstract change recorded. Run: `python benchmarks/exploration_speed.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from machine import describe
+
+from abshape_cli.envs import make_env
+from abshape_cli.exploration import explore
+from abshape_cli.pipeline import partitions
+from abshape_cli.presets import preset
+
+
+def raw_rate(steps: int) -> float:
+    env = make_env("MountainCar-v0")
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(3, size=steps).tolist()
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def exploration_rate(episodes: int, action_repeat: int) -> float:
+    cfg = preset("MountainCar-v0").explore
+    fine, coarse = partitions(cfg)
+    t0 = time.perf_counter()
+    result = explore(make_env(cfg.env), fine, coarse, episodes=episodes, epsilon=cfg.epsilon,
+                     action_repeat=action_repeat, seed=0)
+    return float(result.episode_length.sum()) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    print(f"machine: {describe()}; best of {args.repeats}")
+    raw = max(raw_rate(args.episodes * 200) for _ in range(args.repeats))
+    print(f"raw MountainCar-v0: {raw:,.0f} steps/s")
+    for repeat in (64, 16, 1):
+        rate = max(exploration_rate(args.episodes, repeat) for _ in range(args.repeats))
+        print(f"exploration, action repeat {repeat:2d}: {rate:,.0f} steps/s = {rate / raw:.0%} of raw")
+
+
+if __name__ == "__main__":
+    main()

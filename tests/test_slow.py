@@ -1,0 +1,21 @@
+"""Slow checks at the preset's scale: `make test-slow` (excluded from `make test`)."""
+
+import numpy as np
+import pytest
+
+from abshape_cli.presets import preset, replace
+from abshape_cli.stages import seed_job
+
+pytestmark = pytest.mark.slow
+
+
+def test_preset_exploration_reaches_the_goal_and_upsa_learns_early():
+    """At the preset (Table 4.1) exploration finds Mountain Car's goal, and within 150 episodes the
+    shaped DQN beats the −200 of a car that never gets out (SPEC §2's first measurement)."""
+    config = preset("MountainCar-v0")
+    explored, built, solved, trained = seed_job("upsa", replace(config, dqn=replace(config.dqn, episodes=150)), 0, {})
+    assert explored.summary["goal_episodes"] >= 1
+    assert built.summary["goal_states_reached"] >= 1
+    assert solved.summary["seen_states_reaching_goal"] > 100
+    returns = np.array([m["value"] for m in trained.metrics if m["key"] == "return"])
+    assert returns.max() > -200 and returns[50:150].mean() > -195
