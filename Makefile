@@ -7,8 +7,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 STORE ?= abshape-runs
 JOBS ?= 2
+SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks results-mountaincar clean
+.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -20,7 +21,7 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-install: $(STAMP)  ## create .venv and install abshape (torch: $(TORCH))
+install: $(STAMP)  ## create .venv and install abshape (torch pinned; override with TORCH=...)
 
 test: $(STAMP)  ## run the fast test suite (slow tests excluded)
 	$(BIN)/python -m pytest -q abshape_cli registry tests
@@ -28,9 +29,9 @@ test: $(STAMP)  ## run the fast test suite (slow tests excluded)
 test-slow: $(STAMP)  ## run only the slow tests
 	$(BIN)/python -m pytest -q -m slow tests
 
-demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds, then the figure (about 10 min on 2 cores)
-	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 150 --jobs $(JOBS)
-	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 150 --jobs $(JOBS)
+demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (~6 min on 2 cores)
+	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
+	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
 	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --out docs/figures/demo-mountaincar
 
 benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQN comparison)
@@ -39,8 +40,13 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/exploration_speed.py
 	$(BIN)/python benchmarks/dqn_speed.py
 
-results-mountaincar: $(STAMP)  ## the 10-seed UPSA vs DQN comparison behind docs/results-mountaincar.md
-	$(BIN)/python benchmarks/mountaincar_results.py --store $(STORE) --jobs $(JOBS)
+reproduce: results-mountaincar upsa-readings  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+
+results-mountaincar: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, Table 4.1 budget (~15 min for 10 seeds)
+	$(BIN)/python benchmarks/mountaincar_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS)
+
+upsa-readings: $(STAMP)  ## the open readings of SPEC §2 on MountainCar-v0, 5 seeds (~25 min)
+	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4
 
 clean:  ## remove the virtual environment (the run store is kept)
 	rm -rf $(VENV)

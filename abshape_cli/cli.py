@@ -159,7 +159,7 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
 
 
 @app.command()
-def train(method: Annotated[str, typer.Option(help="dqn or upsa.")] = "upsa", env: Env = "MountainCar-v0",
+def train(method: Annotated[str, typer.Option(help="dqn, upsa or mrl.")] = "upsa", env: Env = "MountainCar-v0",
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
@@ -173,7 +173,7 @@ def train(method: Annotated[str, typer.Option(help="dqn or upsa.")] = "upsa", en
           shape_on: Annotated[str | None, typer.Option(help="every-step or abstract-change [preset].")] = None,
           omega: Annotated[float | None, typer.Option(help="Shaping scale ω [preset].")] = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train DQN, plain or shaped by UPSA; upsa runs or reuses explore → build-amdp → solve first."""
+    """Train DQN: plain, shaped by UPSA (runs or reuses explore → build-amdp → solve first) or by MRL."""
     with user_errors():
         stages.check_method(method)
         base = preset(env)

@@ -25,9 +25,18 @@ class EnvSpec:
 
 
 ENVS: dict[str, EnvSpec] = {
-    # bounds: MountainCar-v0's own observation-space box
+    # bounds: each environment's own observation-space box
     "MountainCar-v0": EnvSpec("MountainCar-v0", ("position", "velocity"), (-1.2, -0.07), (0.6, 0.07)),
+    "abshape/PuddleWorld-v0": EnvSpec("abshape/PuddleWorld-v0", ("x", "y"), (0.0, 0.0), (1.0, 1.0)),
+    "abshape/Catcher-v0": EnvSpec("abshape/Catcher-v0", ("paddle_x", "paddle_velocity", "fruit_x", "fruit_y"),
+                                  (0.0, -12.1, 8.0, -28.0), (51.0, 12.1, 52.0, 66.0)),
 }
+
+# Gymnasium's convention: registering is what importing an environment package does.
+gym.register(id="abshape/PuddleWorld-v0", entry_point="abshape_cli.puddle_world:PuddleWorldEnv",
+             max_episode_steps=250)  # thesis §4.6.2
+gym.register(id="abshape/Catcher-v0", entry_point="abshape_cli.catcher:CatcherEnv",
+             max_episode_steps=500)  # thesis §4.6.3
 
 
 def env_spec(env_id: str) -> EnvSpec:

@@ -26,13 +26,14 @@ from abshape_cli.envs import env_spec, make_env
 from abshape_cli.errors import AbshapeError
 from abshape_cli.exploration import Exploration, explore
 from abshape_cli.goal import goal_mask
+from abshape_cli.mrl import MRLPotential
 from abshape_cli.partition import UniformPartition
 from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from abshape_cli.value_iteration import VIResult, value_iteration
 from registry import derive_id
 
-METHODS = ("dqn", "upsa")
+METHODS = ("dqn", "upsa", "mrl")
 Report = Callable[[str, int, int], None]
 """A progress callback: (task label, done, total)."""
 
@@ -153,8 +154,10 @@ class Abstraction(NamedTuple):
 
 def train_config(method: str, preset: Preset, seed: int) -> dict:
     config = {"method": method, "env": preset.explore.env, "seed": seed, "dqn": dataclasses.asdict(preset.dqn)}
-    if method == "upsa":
+    if method in ("upsa", "mrl"):
         config["shaping"] = dataclasses.asdict(preset.shaping)
+    if method == "mrl":
+        config["mrl"] = {**dataclasses.asdict(preset.mrl), "partitions": list(preset.explore.partitions)}
     return config
 
 
@@ -168,6 +171,9 @@ def run_train(method: str, preset: Preset, seed: int, abstraction: Abstraction |
         potential = AMDPPotential(abstraction.partition, abstraction.amdp, abstraction.values,
                                   gamma=preset.solve.gamma, reward_mode=preset.amdp.reward_mode,
                                   unseen=preset.solve.unseen, tol=preset.solve.tol, revise=preset.shaping.revise)
+    elif method == "mrl":
+        potential = MRLPotential(partitions(preset.explore)[0], gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
+    if potential is not None:
         env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
                                shape_on=preset.shaping.shape_on)
     label = f"{method} seed {seed}"
@@ -180,8 +186,10 @@ def run_train(method: str, preset: Preset, seed: int, abstraction: Abstraction |
     means = trailing_means(returns, 100)
     summary = {"episodes": len(returns), "env_steps": int(ep.length.sum()), "train_seconds": float(ep.time[-1]),
                "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])}
-    if potential is not None:
+    if method == "upsa":
         summary |= {"revisions": potential.revisions, "abstract_transitions_after": int(len(potential.amdp.src))}
+    elif method == "mrl":
+        summary |= {"td_updates": potential.updates}
     return StageOutput(
         kind="train", config=train_config(method, preset, seed),
         parents=(abstraction.solve_id,) if abstraction else (), seed=seed,

@@ -93,12 +93,24 @@ class ShapingConfig:
 
 
 @dataclass(frozen=True)
+class MRLConfig:
+    alpha: float = 0.1
+    """Ours: step size α_v of MRL's TD update over coarse tiles (the papers' values could not be
+    recovered, domains.md §4). The tiles are the preset's abstract partition ("Abs. Size"): MRL's
+    "second partition, the same way that we do" (thesis §4.4)."""
+
+    def __post_init__(self) -> None:
+        check(0.0 < self.alpha <= 1.0, "0 < MRL alpha <= 1", self.alpha)
+
+
+@dataclass(frozen=True)
 class Preset:
     explore: ExploreConfig
     amdp: AMDPConfig
     solve: SolveConfig
     shaping: ShapingConfig
     dqn: DQNConfig
+    mrl: MRLConfig = MRLConfig()
 
 
 PRESETS: dict[str, Preset] = {
@@ -110,6 +122,27 @@ PRESETS: dict[str, Preset] = {
         solve=SolveConfig(gamma=0.995),
         shaping=ShapingConfig(omega=1.0),
         dqn=DQNConfig(episodes=500, learning_rate=1e-3, gamma=0.995, tau=1e-2, epsilon_start=0.1,
+                      epsilon_end=0.01),
+    ),
+    # Thesis Table 4.1, Puddle World column; goal from §4.6.2; step-penalty reward from §4.6.4.
+    "abshape/PuddleWorld-v0": Preset(
+        explore=ExploreConfig(env="abshape/PuddleWorld-v0", partitions=(50, 50), explore_partitions=(5, 5),
+                              episodes=1000, action_repeat=64),
+        amdp=AMDPConfig(reward_mode="step-penalty", goal="x > 0.9 and y > 0.9"),
+        solve=SolveConfig(gamma=0.99),
+        shaping=ShapingConfig(omega=1.0),
+        dqn=DQNConfig(episodes=1000, learning_rate=5e-4, gamma=0.99, tau=1e-2, epsilon_start=0.2,
+                      epsilon_end=0.05),
+    ),
+    # Thesis Table 4.1, Catcher column; goal from §4.6.3; step-penalty reward from §4.6.4.
+    "abshape/Catcher-v0": Preset(
+        explore=ExploreConfig(env="abshape/Catcher-v0", partitions=(20, 10, 20, 10),
+                              explore_partitions=(10, 5, 10, 5), episodes=500, action_repeat=16),
+        amdp=AMDPConfig(reward_mode="step-penalty",
+                        goal="abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"),
+        solve=SolveConfig(gamma=0.95),
+        shaping=ShapingConfig(omega=1.0),
+        dqn=DQNConfig(episodes=1000, learning_rate=1e-5, gamma=0.95, tau=1e-2, epsilon_start=0.1,
                       epsilon_end=0.01),
     ),
 }

@@ -5,9 +5,9 @@ state of s. Φ(s') is 0 when s' is *terminal*; on time-limit *truncation* s' is 
 its potential (domains.md §7), so the shaping never rewards where the clock ran out.
 
 A potential is any object with ``abstract_state(obs) -> int``, ``value(z) -> float`` and two hooks,
-``observe(z, z_next, reward)`` (called on every change of abstract state, with the ground reward
-accumulated in ``z``) and ``end_episode()``: UPSA's revised AMDP uses them to extend and re-solve its
-AMDP, MRL to learn its values online.
+``observe(z, z_next, reward, steps, terminated)`` (called when the abstract state changes or the episode
+terminates, with the ground reward accumulated and the steps spent in ``z``) and ``end_episode()``:
+UPSA's revised AMDP uses them to extend and re-solve its AMDP, MRL to learn its values online.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ SHAPE_ON = ("every-step", "abstract-change")
 class Potential(Protocol):
     def abstract_state(self, obs) -> int: ...
     def value(self, z: int) -> float: ...
-    def observe(self, z: int, z_next: int, reward: float) -> None: ...
+    def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None: ...
     def end_episode(self) -> None: ...
 
 
@@ -45,7 +45,7 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> class Constant:
         ...     def abstract_state(self, obs): return 0
         ...     def value(self, z): return -10.0
-        ...     def observe(self, z, z_next, reward): pass
+        ...     def observe(self, z, z_next, reward, steps, terminated): pass
         ...     def end_episode(self): pass
         >>> env = PotentialShaping(gym.make("MountainCar-v0"), Constant(), gamma=0.9, omega=1.0)
         >>> _ = env.reset(seed=0)
@@ -65,23 +65,24 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         self.potential, self.gamma, self.omega = potential, gamma, omega
         self.every_step = shape_on == "every-step"
-        self._z, self._phi, self._tile_reward = 0, 0.0, 0.0
+        self._z, self._phi, self._tile_reward, self._tile_steps = 0, 0.0, 0.0, 0
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self._z = self.potential.abstract_state(obs)
         self._phi = self.potential.value(self._z)
-        self._tile_reward = 0.0
+        self._tile_reward, self._tile_steps = 0.0, 0
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         z = self.potential.abstract_state(obs)
         self._tile_reward += reward
+        self._tile_steps += 1
         changed = z != self._z
-        if changed:
-            self.potential.observe(self._z, z, self._tile_reward)
-            self._tile_reward = 0.0
+        if changed or terminated:
+            self.potential.observe(self._z, z, self._tile_reward, self._tile_steps, terminated)
+            self._tile_reward, self._tile_steps = 0.0, 0
         phi_next = 0.0 if terminated else self.potential.value(z)
         shaping = self.omega * (self.gamma * phi_next - self._phi) if self.every_step or changed or terminated else 0.0
         if self.every_step or changed:
@@ -116,8 +117,8 @@ class AMDPPotential:
     def value(self, z: int) -> float:
         return self.values[z]
 
-    def observe(self, z: int, z_next: int, reward: float) -> None:
-        if self.revise and (z, z_next) not in self._known:
+    def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
+        if self.revise and z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
 
     def end_episode(self) -> None:

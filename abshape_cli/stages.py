@@ -147,13 +147,17 @@ def check_method(method: str) -> None:
         raise AbshapeError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
 
 
-def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None) -> list[StageOutput]:
+def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None,
+             code_version: str = CODE_VERSION) -> list[StageOutput]:
     """Everything one seed still needs, computed without the store (so it can run in a worker).
 
     ``loaded`` holds the deepest finished upstream stage: ``{"abstraction": Abstraction}``,
     ``{"amdp": (id, AMDP, partition)}``, ``{"exploration": (id, Exploration, partition)}`` or nothing.
-    ``progress`` is a callback, or a queue when this runs in a worker process.
+    ``progress`` is a callback, or a queue when this runs in a worker process. ``code_version`` is the
+    coordinator's: a worker started after abshape's source changed must not store under old ids.
     """
+    if code_version != CODE_VERSION:
+        raise AbshapeError("abshape's source changed while this command was running; run it again")
     report = progress
     if hasattr(progress, "put_nowait"):
         def report(label: str, done: int, total: int) -> None:
@@ -249,7 +253,7 @@ def _run_parallel(method, preset, to_run: dict, jobs: int, report, finish, faile
     context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
     with context.Manager() as manager, ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
         progress = manager.Queue()
-        futures = {pool.submit(seed_job, method, preset, seed, loaded, progress): seed
+        futures = {pool.submit(seed_job, method, preset, seed, loaded, progress, CODE_VERSION): seed
                    for seed, (_, loaded) in to_run.items()}
         error: BaseException | None = None
         pending = set(futures)

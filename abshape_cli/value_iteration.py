@@ -37,7 +37,7 @@ class VIResult(NamedTuple):
     """bool (n_states,): the state has a path to a goal in the AMDP (its value is not a rule's)."""
     iterations: int
     residual: float
-    """The largest change of a value in the last sweep."""
+    """The largest rise of a finite value in the last sweep that changed anything."""
     seconds: float
     worst: float
     """The worst finite value, given to dead ends (and to unseen states under ``unseen="worst"``)."""
@@ -82,7 +82,8 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
         old = values[sources]
         improved = best > old + tol
         rose = sources[improved]
-        residual = float(np.max(best[improved] - old[improved], initial=0.0))
+        rise = best[improved] - old[improved]
+        residual = float(np.max(rise[np.isfinite(rise)], initial=0.0))  # a first value, from −∞, is no residual
         values[rose] = best[improved]
 
     reaches_goal = np.isfinite(values)

@@ -1,4 +1,4 @@
-"""UPSA against DQN on MountainCar-v0 over many seeds: the numbers and figure of docs/results-mountaincar.md.
+"""UPSA against DQN and MRL on MountainCar-v0 over many seeds: the numbers and figure of docs/results-mountaincar.md.
 
 Trains (or reuses, from the run store) both methods with the preset (thesis Table 4.1), then reports per
 method: how many seeds bring the 100-episode mean return to the threshold, the wall-clock time and
@@ -58,7 +58,7 @@ def main() -> None:
     config = preset("MountainCar-v0")
     report = {"machine": describe(), "seeds": seeds, "threshold": args.threshold,
               "jobs": args.jobs, "methods": {}}
-    for method in ("dqn", "upsa"):
+    for method in ("dqn", "mrl", "upsa"):
         t0 = time.perf_counter()
         runs = train_stage(store, method, config, seeds, jobs=args.jobs)
         numbers = [run_numbers(store, run, args.threshold) for run in runs]

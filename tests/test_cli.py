@@ -98,6 +98,13 @@ def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
     assert len(exported) >= 3
 
 
+@pytest.mark.parametrize("env", ["abshape/PuddleWorld-v0", "abshape/Catcher-v0", "MountainCar-v0"])
+def test_every_method_runs_on_every_environment(cli, env):
+    for method in ("dqn", "mrl", "upsa"):
+        [run] = run_json(cli, "train", "--method", method, "--env", env, "--episodes", "1", "--explore-episodes", "2")
+        assert run["status"] == "done" and run["config"]["method"] == method and run["summary"]["episodes"] == 1
+
+
 def test_runs_list_table(cli, pipeline):
     code, out, _ = cli("runs", "list")
     assert code == 0 and "explore" in out and "solve" in out

@@ -20,8 +20,8 @@ class TablePotential:
     def value(self, z):
         return self.values[z]
 
-    def observe(self, z, z_next, reward):
-        self.observed.append((z, z_next, reward))
+    def observe(self, z, z_next, reward, steps, terminated):
+        self.observed.append((z, z_next, reward, steps, terminated))
 
     def end_episode(self):
         self.episodes += 1
@@ -99,7 +99,7 @@ def test_hooks_see_each_abstract_change_with_the_reward_accumulated_in_the_tile(
     env.reset()
     for action in (0, 0, 1, 1, 1):
         env.step(action)
-    assert potential.observed == [(0, 1, -3.0), (1, 2, -1.0), (2, 3, -1.0)]
+    assert potential.observed == [(0, 1, -3.0, 3, False), (1, 2, -1.0, 1, False), (2, 3, -1.0, 1, True)]
 
 
 def test_amdp_potential_revises_with_new_transitions_after_the_episode():
@@ -108,9 +108,35 @@ def test_amdp_potential_revises_with_new_transitions_after_the_episode():
     amdp = AMDP(4, np.array([0]), np.array([1]), np.array([-1.0]), goal, np.array([True, True, False, True]))
     potential = AMDPPotential(partition, amdp, np.array([-9.0, -9.0, -9.0, 0.0]), gamma=1.0,
                               reward_mode="step-penalty", unseen="worst", tol=1e-9, revise=True)
-    potential.observe(1, 2, -5.0)
-    potential.observe(2, 3, -5.0)
+    potential.observe(1, 2, -5.0, 5, False)
+    potential.observe(2, 3, -5.0, 5, True)
+    potential.observe(3, 3, -1.0, 1, True)  # terminated inside a tile: no abstract transition
     assert potential.value(1) == -9.0  # no change within the episode
     potential.end_episode()
     assert [potential.value(z) for z in range(4)] == [-3.0, -2.0, -1.0, 0.0]
     assert potential.revisions == 1 and len(potential.amdp.src) == 3
+
+
+def test_mrl_learns_tile_values_by_smdp_td_and_zero_at_termination():
+    from abshape_cli.mrl import MRLPotential
+
+    partition = UniformPartition((0.0,), (4.0,), (4,), ("x",))
+    mrl = MRLPotential(partition, gamma=0.9, alpha=0.5)
+    mrl.values[2] = -10.0
+    mrl.observe(1, 2, -3.0, 3, False)  # V(1) ← 0 + 0.5·(−3 + 0.9³·(−10) − 0)
+    assert mrl.value(1) == pytest.approx(0.5 * (-3.0 - 7.29))
+    mrl.observe(2, 3, -1.0, 1, True)  # terminal: V(z') = 0
+    assert mrl.value(2) == pytest.approx(-10.0 + 0.5 * (-1.0 + 10.0))
+    assert mrl.updates == 2
+
+
+def test_mrl_shapes_from_the_first_step_with_a_potential_that_changes(corridor):
+    from abshape_cli.mrl import MRLPotential
+
+    partition = UniformPartition((0.0,), (6.0,), (3,), ("x",))  # tiles of two corridor cells
+    mrl = MRLPotential(partition, gamma=0.9, alpha=0.5)
+    env = PotentialShaping(corridor(6), mrl, gamma=0.9)
+    env.reset()
+    for action in (1, 1):
+        env.step(action)
+    assert mrl.updates == 1 and mrl.value(0) == pytest.approx(0.5 * -2.0)

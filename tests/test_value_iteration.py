@@ -107,3 +107,10 @@ def test_extend_keeps_known_rewards_and_adds_new_edges():
     amdp = extend(chain(), np.array([0, 2]), np.array([1, 0]), np.array([-9.0, -2.0]))
     assert list(zip(amdp.src.tolist(), amdp.dst.tolist(), amdp.reward.tolist())) == [
         (0, 1, -1.0), (1, 2, -1.0), (2, 0, -2.0), (2, 3, -1.0), (3, 4, -1.0)]
+
+
+def test_residual_is_finite_when_values_first_appear():
+    """Regression: a state's first value (a rise from −∞) made the residual infinite, which the
+    store's JSON refuses."""
+    result = value_iteration(chain(3), 0.9)
+    assert np.isfinite(result.residual) and result.residual == 0.0
