@@ -9,7 +9,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar results-ch4 upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -42,8 +42,12 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 
 reproduce: results-mountaincar upsa-readings  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
-results-mountaincar: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, Table 4.1 budget (~15 min for 10 seeds)
-	$(BIN)/python benchmarks/mountaincar_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS)
+results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
+
+results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (hours on 2 cores; SEEDS=0-2 ...)
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS)
 
 upsa-readings: $(STAMP)  ## the open readings of SPEC §2 on MountainCar-v0, 5 seeds (~25 min)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4

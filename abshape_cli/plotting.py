@@ -23,6 +23,7 @@ COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
 
 @dataclass(frozen=True)
 class RunCurve:
+    env: str
     method: str
     seed: int
     returns: np.ndarray
@@ -78,15 +79,12 @@ def time_series(curve: RunCurve, window: int | None) -> tuple[np.ndarray, np.nda
             np.concatenate([curve.explore_returns, returns]))
 
 
-def plot_comparison(curves: list[RunCurve], out: Path, *, title: str, window: int = 25,
-                    points: int = 400) -> list[Path]:
-    """Three panels — raw and smoothed reward against time, smoothed reward against episode — saved as
-    ``out.png`` and ``out.pdf``."""
+def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
+    """One environment's three panels; returns the time at which its axis was cut."""
     methods = sorted({c.method for c in curves}, key=lambda m: list(COLOURS).index(m) if m in COLOURS else 99)
     by_method = {m: [c for c in curves if c.method == m] for m in methods}
     t_end = min(min(c.times[-1] for c in runs) for runs in by_method.values())  # the fastest method's finish
     grid = np.linspace(0.0, t_end, points)
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6), constrained_layout=True)
     for method, runs in by_method.items():
         colour = COLOURS.get(method, None)
         seeds = ",".join(str(c.seed) for c in sorted(runs, key=lambda c: c.seed))
@@ -104,18 +102,29 @@ def plot_comparison(curves: list[RunCurve], out: Path, *, title: str, window: in
         if ends:
             for ax in axes[:2]:
                 ax.axvline(float(np.mean(ends)), color="black", linestyle=":", linewidth=1.2)
-    axes[0].set_title("raw (per episode)")
-    axes[1].set_title(f"smoothed (moving mean, window {window} episodes)")
-    axes[2].set_title(f"against training episodes (window {window})")
+    env = curves[0].env
+    axes[0].set_title(f"{env}: raw (per episode)")
+    axes[1].set_title(f"{env}: smoothed (window {window} episodes)")
+    axes[2].set_title(f"{env}: against training episodes (window {window})")
     for ax in axes[:2]:
-        ax.set_xlabel("wall-clock time (s), exploration included")
+        ax.set_xlabel(f"wall-clock time (s), exploration included; cut at {t_end:.0f} s")
     axes[2].set_xlabel("training episode")
     for ax in axes:
         ax.set_ylabel("episode return (unshaped)")
         ax.grid(alpha=0.3)
     axes[2].legend(loc="lower right", fontsize=8)
-    fig.suptitle(f"{title} — mean ± 95 % CI (Student t) across seeds; dotted line: end of UPSA's exploration, "
-                 f"time axis cut at the fastest method's finish ({t_end:.0f} s)", fontsize=10)
+    return t_end
+
+
+def plot_comparison(curves: list[RunCurve], out: Path, *, window: int = 25, points: int = 400) -> list[Path]:
+    """One row per environment (thesis Fig 4.4): raw and smoothed reward against time, and smoothed reward
+    against training episodes. Saved as ``out.png`` and ``out.pdf``."""
+    envs = sorted({c.env for c in curves})
+    fig, axes = plt.subplots(len(envs), 3, figsize=(16, 4.6 * len(envs)), constrained_layout=True, squeeze=False)
+    for row, env in zip(axes, envs):
+        _draw_row(row, [c for c in curves if c.env == env], window, points)
+    fig.suptitle("mean ± 95 % CI (Student t) across seeds; dotted line: end of UPSA's exploration (AMDP built "
+                 "and solved); time axes cut at the fastest method's finish", fontsize=10)
     out.parent.mkdir(parents=True, exist_ok=True)
     paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
     for path in paths:

@@ -321,23 +321,24 @@ def run_curve(store: RunStore, train: dict) -> RunCurve:
     stages = upstream(store, train)
     offset = sum(s["duration_s"] for s in stages)
     explore = metrics_frame(store, stages[0]["id"]) if stages else pd.DataFrame({"return": [], "time_s": []})
-    return RunCurve(method=train["config"]["method"], seed=train["seed"], returns=m["return"].to_numpy(),
+    return RunCurve(env=train["config"]["env"], method=train["config"]["method"], seed=train["seed"], returns=m["return"].to_numpy(),
                     times=offset + m["time_s"].to_numpy(), explore_returns=explore["return"].to_numpy(),
                     explore_times=explore["time_s"].to_numpy(), explore_end=offset if stages else None)
 
 
 def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> list[dict]:
-    """The given training runs, or for each method the newest group of seeds (same configuration)."""
+    """The given training runs, or for each environment and method the newest group of seeds (same
+    configuration but the seed)."""
     if run_ids:
         runs = [done_stage(store, rid, "train") for rid in run_ids]
     else:
-        groups: dict[str, list[dict]] = {}
+        groups: dict[tuple[str, str], list[dict]] = {}
         for stage in store.stages(kind="train", status="done"):  # newest first
             config = stage["config"]
             if env and config["env"] != env:
                 continue
             key = json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True)
-            newest = groups.setdefault(config["method"], [])
+            newest = groups.setdefault((config["env"], config["method"]), [])
             if not newest or newest[0]["group"] == key:
                 newest.append({**stage, "group": key})
         runs = [run for group in groups.values() for run in group]
@@ -349,8 +350,7 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> 
 
 def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int) -> list[Path]:
     runs = select_runs(store, run_ids, env)
-    envs = sorted({run["config"]["env"] for run in runs})
-    return plot_comparison([run_curve(store, run) for run in runs], out, title=" + ".join(envs), window=window)
+    return plot_comparison([run_curve(store, run) for run in runs], out, window=window)
 
 
 def export_stage(store: RunStore, run_id: str, out_dir: Path) -> list[Path]:

@@ -12,8 +12,9 @@ import argparse
 import json
 from pathlib import Path
 
-from mountaincar_results import ci, run_numbers
+from chapter4_results import ci, curve
 
+from abshape_cli.analysis import reaching
 from abshape_cli.presets import preset, replace
 from abshape_cli.stages import open_store, parse_seeds, train_stage
 
@@ -44,7 +45,11 @@ def main() -> None:
           "abstract states seen | goal states reached |")
     print("|---|---|---|---|---|---|")
     for name, config in VARIANTS.items():
-        numbers = [run_numbers(store, run, args.threshold) for run in train_stage(store, "upsa", config, seeds, jobs=args.jobs)]
+        numbers = []
+        for run in train_stage(store, "upsa", config, seeds, jobs=args.jobs):
+            c = curve(store, run)
+            numbers.append({**reaching(c["returns"], c["seconds"], c["env_steps"], args.threshold)._asdict(),
+                            "coverage": c["coverage"]})
         results[name] = numbers
         print(f"| {name} | {sum(r['reached'] for r in numbers)} of {len(numbers)} | "
               f"{ci([r['seconds'] for r in numbers])} | {ci([r['best_mean'] for r in numbers])} | "

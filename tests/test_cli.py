@@ -186,3 +186,14 @@ def test_store_option_and_environment_variable(cli, tmp_path, monkeypatch):
     monkeypatch.setenv("ABSHAPE_STORE", str(tmp_path / "from-env"))
     run_json(cli, "explore", *SMALL, "--episodes", "2")
     assert (tmp_path / "from-env" / "index.db").exists()
+
+
+def test_plot_draws_one_row_per_environment(cli, tmp_path):
+    import matplotlib.image
+
+    for env in ("MountainCar-v0", "abshape/PuddleWorld-v0"):
+        run_json(cli, "train", "--method", "dqn", "--env", env, "--episodes", "2", "--seeds", "0-1")
+    one = run_json(cli, "plot", "--env", "MountainCar-v0", "--out", "one", "--window", "1")
+    both = run_json(cli, "plot", "--out", "both", "--window", "1")
+    height = {name: matplotlib.image.imread(tmp_path / f"{name}.png").shape[0] for name in ("one", "both")}
+    assert len(one) == len(both) == 2 and height["both"] > 1.8 * height["one"]

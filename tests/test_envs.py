@@ -112,3 +112,10 @@ def test_catcher_respawns_fruit_on_ple_grid():
         xs.add(env.fx)
         ys.add(env.fy)
     assert xs <= set(range(8, 56, 4)) and ys <= {-4, -8, -12, -16, -20, -24, -28} and len(xs) > 8
+
+
+def test_catcher_fruit_falls_three_pixels_a_frame_above_the_screen():
+    """Truncation towards zero (our rounding rule) rounds y + 2.03 up while y < 0."""
+    env = catcher_at(x=0, fx=52, fy=-28)
+    ys = [int(env.step(2)[0][3]) for _ in range(10)]
+    assert ys == [-25, -22, -19, -16, -13, -10, -7, -4, -1, 1]

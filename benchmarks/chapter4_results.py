@@ -1,0 +1,114 @@
+"""Chapter 4's comparison — DQN, MRL and UPSA — on chosen domains: the numbers and Figure 4.4.
+
+Trains (or reuses, from the run store) each method on each environment with its preset (thesis
+Table 4.1), then reports per domain and method: how many seeds bring the trailing 100-episode mean
+return to the domain's threshold, the wall-clock time and environment steps until then (UPSA's include
+exploration, AMDP building and solving), the best 100-episode mean, and the area under the
+reward-against-time curve up to the fastest method's finish (mean return over that time), each as
+mean ± 95 % CI (Student t) over the seeds. Thresholds are ours: Mountain Car's −110 is the usual
+"solved" mark; Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
+
+Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
+`python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from machine import describe
+
+from abshape_cli.analysis import reaching
+from abshape_cli.plotting import mean_ci, step_at
+from abshape_cli.presets import preset, replace
+from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, train_stage, upstream
+
+THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
+METHODS = ("dqn", "mrl", "upsa")
+
+
+def curve(store, run: dict) -> dict:
+    """A run's returns against its own clock (UPSA's offset by exploration, AMDP and solve) and steps."""
+    m = metrics_frame(store, run["id"])
+    chain = upstream(store, run)
+    offset_s = sum(s["duration_s"] for s in chain)
+    offset_steps = chain[0]["summary"]["env_steps"] if chain else 0
+    return {"returns": m["return"].to_numpy(), "seconds": offset_s + m["time_s"].to_numpy(),
+            "env_steps": offset_steps + m["env_steps"].to_numpy(), "explore_s": offset_s,
+            "coverage": chain[1]["summary"] if chain else None}
+
+
+def mean_return_until(c: dict, t_end: float, points: int = 400) -> float:
+    """Area under the reward-against-time step curve up to ``t_end``, divided by ``t_end``."""
+    grid = np.linspace(0.0, t_end, points)
+    values = step_at(c["seconds"], c["returns"], grid)
+    return float(np.nanmean(values)) if np.isfinite(values).any() else float("nan")
+
+
+def ci(values) -> str:
+    values = np.array([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    if len(values) == 0:
+        return "—"
+    if len(values) == 1:
+        return f"{values[0]:.1f} (n=1)"
+    mean, half = mean_ci(values[:, None])
+    return f"{mean[0]:.1f} ± {half[0]:.1f} (n={len(values)})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--envs", default=",".join(THRESHOLDS))
+    parser.add_argument("--seeds", default="0-9")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset]")
+    parser.add_argument("--figure", default="docs/figures/figure-4-4")
+    parser.add_argument("--json", default="docs/results/chapter4.json")
+    args = parser.parse_args()
+    store = open_store(args.store)
+    seeds = parse_seeds(None, args.seeds)
+    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "envs": {}}
+    ids = []
+    for env in args.envs.split(","):
+        config = preset(env)
+        config = replace(config, dqn=replace(config.dqn, episodes=args.episodes))
+        domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "methods": {}}
+        curves = {}
+        for method in METHODS:
+            t0 = time.perf_counter()
+            runs = train_stage(store, method, config, seeds, jobs=args.jobs)
+            ids += [r["id"] for r in runs]
+            curves[method] = [curve(store, r) for r in runs]
+            domain["methods"][method] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}
+        t_end = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())
+        domain["cut_s"] = t_end
+        for method, cs in curves.items():
+            rows = []
+            for c in cs:
+                r = reaching(c["returns"], c["seconds"], c["env_steps"], THRESHOLDS[env])
+                rows.append({**r._asdict(), "mean_return_until_cut": mean_return_until(c, t_end),
+                             "finish_s": float(c["seconds"][-1]), "explore_s": c["explore_s"],
+                             "coverage": c["coverage"]})
+            domain["methods"][method]["runs"] = rows
+        print(f"\n### {env} (threshold {THRESHOLDS[env]:g}, time axis cut at {t_end:.0f} s)\n")
+        print("| method | seeds reaching | time to reach (s) | env steps to reach | best 100-episode mean | "
+              "mean return until the cut (AUC / time) | time for all episodes (s) |")
+        print("|---|---|---|---|---|---|---|")
+        for method, data in domain["methods"].items():
+            rows = data["runs"]
+            print(f"| {method.upper()} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
+                  f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
+                  f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
+                  f"{ci([r['finish_s'] for r in rows])} |", flush=True)
+    paths = plot_stage(store, ids, None, Path(args.figure), 25)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2, default=float))
+    print("\nfigures:", *paths)
+
+
+if __name__ == "__main__":
+    main()
