@@ -38,6 +38,7 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/pip install --quiet -e ".[test,benchmark]"
 	$(BIN)/python benchmarks/value_iteration_speed.py
 	$(BIN)/python benchmarks/exploration_speed.py
+	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/dqn_speed.py
 
 reproduce: results-mountaincar upsa-readings  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)

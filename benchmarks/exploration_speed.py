@@ -11,26 +11,14 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
 
+from env_speed import rate
 from machine import describe
 
 from abshape_cli.envs import make_env
 from abshape_cli.exploration import explore
 from abshape_cli.pipeline import partitions
 from abshape_cli.presets import preset
-
-
-def raw_rate(steps: int) -> float:
-    env = make_env("MountainCar-v0")
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(3, size=steps).tolist()
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    return steps / (time.perf_counter() - t0)
 
 
 def exploration_rate(episodes: int, action_repeat: int) -> float:
@@ -48,7 +36,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     print(f"machine: {describe()}; best of {args.repeats}")
-    raw = max(raw_rate(args.episodes * 200) for _ in range(args.repeats))
+    raw = max(rate("MountainCar-v0", args.episodes * 200, make=make_env) for _ in range(args.repeats))
     print(f"raw MountainCar-v0: {raw:,.0f} steps/s")
     for repeat in (64, 16, 1):
         rate = max(exploration_rate(args.episodes, repeat) for _ in range(args.repeats))

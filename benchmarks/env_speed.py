@@ -1,0 +1,40 @@
+"""Environment step rates: our Puddle World and Catcher beside Gymnasium's MountainCar-v0.
+
+Each environment as `gym.make` builds it (with its TimeLimit and checker wrappers), random actions,
+reset at episode ends; best of 3 runs of 100 000 steps. Run: `python benchmarks/env_speed.py`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gymnasium as gym
+import numpy as np
+from machine import describe
+
+import abshape_cli.envs  # noqa: F401  (registers abshape/…)
+
+
+def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:
+    """Steps/s of ``make(env_id)`` under random actions."""
+    env = make(env_id)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(env.action_space.n, size=steps).tolist()
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    print(f"machine: {describe()}")
+    print("| environment | steps/s |")
+    print("|---|---|")
+    for env_id in ("MountainCar-v0", "abshape/PuddleWorld-v0", "abshape/Catcher-v0"):
+        print(f"| {env_id} | {max(rate(env_id) for _ in range(3)):,.0f} |")
+
+
+if __name__ == "__main__":
+    main()
