@@ -26,8 +26,8 @@ from abshape_cli.goal import goal_mask
 from abshape_cli.partition import UniformPartition
 from abshape_cli.plotting import RunCurve, plot_comparison
 from abshape_cli.pipeline import (
-    METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, run_amdp, run_explore, run_solve,
-    run_train, train_config,
+    METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
+    run_solve, run_train, train_config,
 )
 from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
 from registry import RunStore
@@ -173,7 +173,7 @@ def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None
             else:
                 out, exploration = run_explore(preset.explore, seed, report)
                 explore_id = out.id
-                partition = UniformPartition.from_dict(json.loads(out.artifacts["partition.json"])["abstract"])
+                partition = partitions(preset.explore)[0]
                 outputs.append(out)
             out, amdp = run_amdp(explore_id, exploration, partition, preset.amdp)
             amdp_id = out.id
