@@ -24,11 +24,29 @@ from machine import describe
 
 from abshape_cli.analysis import reaching
 from abshape_cli.plotting import mean_ci, step_at
-from abshape_cli.presets import preset, replace
+from abshape_cli.presets import Preset, preset, replace
 from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, train_stage, upstream
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
+
+
+def variants(base: Preset) -> dict[str, tuple[str, Preset]]:
+    """Variant key -> (row label, configuration)."""
+    repeat = max(1, base.explore.action_repeat // 4)
+    return {
+        "preset": (f"preset (worst, revise, every step, repeat {base.explore.action_repeat})", base),
+        "no-revise": ("no revision", replace(base, shaping=replace(base.shaping, revise=False))),
+        "unseen-zero": ("unseen = zero (thesis §4.3)", replace(base, solve=replace(base.solve, unseen="zero"))),
+        "unseen-zero-no-revise": ("unseen = zero, no revision",
+                                  replace(base, solve=replace(base.solve, unseen="zero"),
+                                          shaping=replace(base.shaping, revise=False))),
+        "abstract-change": ("shape on abstract change (§4.3 wording)",
+                            replace(base, shaping=replace(base.shaping, shape_on="abstract-change"))),
+        "repeat-quarter": (f"exploration action repeat {repeat}",
+                           replace(base, explore=replace(base.explore, action_repeat=repeat))),
+        "omega-0.1": ("ω = 0.1 (diagnostic: shaping scale)", replace(base, shaping=replace(base.shaping, omega=0.1))),
+    }
 
 
 def curve(store, run: dict) -> dict:
@@ -66,12 +84,13 @@ def main() -> None:
     parser.add_argument("--seeds", default="0-9")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset]")
+    parser.add_argument("--upsa", default="preset", help="UPSA variant of SPEC §2 (see variants()) [preset]")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
     args = parser.parse_args()
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
-    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "envs": {}}
+    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "envs": {}}
     ids = []
     for env in args.envs.split(","):
         config = preset(env)
@@ -80,7 +99,8 @@ def main() -> None:
         curves = {}
         for method in METHODS:
             t0 = time.perf_counter()
-            runs = train_stage(store, method, config, seeds, jobs=args.jobs)
+            method_config = variants(config)[args.upsa][1] if method == "upsa" else config
+            runs = train_stage(store, method, method_config, seeds, jobs=args.jobs)
             ids += [r["id"] for r in runs]
             curves[method] = [curve(store, r) for r in runs]
             domain["methods"][method] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}
