@@ -21,7 +21,7 @@ from typer.core import TyperGroup
 from abshape_cli import stages
 from abshape_cli.errors import AbshapeError
 from abshape_cli.partition import parse_bins
-from abshape_cli.presets import preset, replace
+from abshape_cli.presets import flag_preset, is_flag_env, preset, replace, solve_preset
 from registry import StoreError
 
 
@@ -60,6 +60,10 @@ Env = Annotated[str, typer.Option("--env", help="Environment id, e.g. MountainCa
 Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default 0).")]
 Partitions = Annotated[str | None, typer.Option("--partitions", help="Abstract-state bins per dimension, e.g. 50,50 [preset].")]
 ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help="Exploration-state bins, e.g. 5,5 [preset].")]
+
+Tiling = Annotated[int | None, typer.Option("--tiling", help="Flag Collection: k×k tiles as the abstraction (thesis §3.2).")]
+Abstraction = Annotated[str | None, typer.Option("--abstraction", help="Flag Collection: tiling or rooms (the map's hand labels).")]
+MapFile = Annotated[str | None, typer.Option("--map", help="A map file of your own (with --env abshape/FlagCollection-v0).")]
 
 console = Console(stderr=True)
 
@@ -124,6 +128,9 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
             seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Explore without learning and record every abstract transition (thesis §4.2.2)."""
     with user_errors():
+        if is_flag_env(env):
+            raise AbshapeError("Flag Collection AMDPs come from domain knowledge, not exploration: "
+                               f"abshape build-amdp --env {env} --tiling 5")
         cfg = replace(preset(env).explore, partitions=_bins(partitions), explore_partitions=_bins(explore_partitions),
                       episodes=episodes, epsilon=epsilon, action_repeat=action_repeat)
         with progress_bars(as_json) as report:
@@ -132,15 +139,28 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
 
 
 @app.command("build-amdp")
-def build_amdp(explore_id: Annotated[str, typer.Option("--explore", help="Id of a finished explore stage.")],
+def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help="Id of a finished explore stage (UPSA).")] = None,
                reward: Annotated[str | None, typer.Option(help="step-penalty or mean-return [preset].")] = None,
                goal: Annotated[str | None, typer.Option(help="Goal expression on state centres, e.g. \"position > 0.5\" [preset].")] = None,
+               env: Annotated[str | None, typer.Option("--env", help="Flag Collection map to build a domain-knowledge AMDP for.")] = None,
+               tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
                force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Build the AMDP from an exploration: successors, rewards, goals (thesis §4.2.3–4.2.5)."""
+    """Build the AMDP: from an exploration (thesis §4.2.3–4.2.5) or, on Flag Collection, from domain knowledge (§3.2)."""
     with user_errors():
-        run_store = stages.existing_store(store)
-        cfg = replace(preset(stages.env_of(run_store, explore_id, "explore")).amdp, reward_mode=reward, goal=goal)
-        result = stages.build_amdp_stage(run_store, explore_id, cfg, force=force)
+        if explore_id is not None:
+            if env or tiling or abstraction or map_file:
+                raise AbshapeError("--explore builds a UPSA AMDP; --env/--tiling/--abstraction/--map are for Flag Collection")
+            run_store = stages.existing_store(store)
+            cfg = replace(preset(stages.env_of(run_store, explore_id, "explore")).amdp, reward_mode=reward, goal=goal)
+            result = stages.build_amdp_stage(run_store, explore_id, cfg, force=force)
+        elif env is not None and is_flag_env(env):
+            if reward or goal:
+                raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
+            cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
+            result = stages.knowledge_amdp_stage(stages.open_store(store), cfg, force=force)
+        else:
+            raise AbshapeError("give --explore ID (UPSA) or --env abshape/FlagCollection-<map>-v0 with --tiling K or "
+                               "--abstraction rooms" + (f"; '{env}' is not a Flag Collection map" if env else ""))
     show(result, as_json)
 
 
@@ -153,13 +173,13 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
     """Solve the AMDP by value iteration: V over abstract states (thesis §4.3)."""
     with user_errors():
         run_store = stages.existing_store(store)
-        cfg = replace(preset(stages.env_of(run_store, amdp_id, "amdp")).solve, gamma=gamma, tol=tol, unseen=unseen)
+        cfg = replace(solve_preset(stages.env_of(run_store, amdp_id, "amdp")), gamma=gamma, tol=tol, unseen=unseen)
         result = stages.solve_stage(run_store, amdp_id, cfg, force=force)
     show(result, as_json)
 
 
 @app.command()
-def train(method: Annotated[str, typer.Option(help="dqn, upsa or mrl.")] = "upsa", env: Env = "MountainCar-v0",
+def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl, or qlambda (Flag Collection).")] = "upsa", env: Env = "MountainCar-v0",
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
@@ -172,20 +192,30 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa or mrl.")] = "upsa
           revise: Annotated[bool | None, typer.Option("--revise/--no-revise", help="Extend and re-solve the AMDP with the learner's transitions [preset].")] = None,
           shape_on: Annotated[str | None, typer.Option(help="every-step or abstract-change [preset].")] = None,
           omega: Annotated[float | None, typer.Option(help="Shaping scale ω [preset].")] = None,
+          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train DQN: plain, shaped by UPSA (runs or reuses explore → build-amdp → solve first) or by MRL."""
+    """Train DQN (plain, shaped by UPSA or by MRL), or Q(λ) on Flag Collection (plain, tiling or rooms).
+
+    Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
-        stages.check_method(method)
-        base = preset(env)
+        stages.check_method(method, env)
         chosen = stages.parse_seeds(seed, seeds)
         if jobs < 1:
             raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
-        config = replace(base, dqn=replace(base.dqn, episodes=episodes),
-                         explore=replace(base.explore, episodes=explore_episodes, partitions=_bins(partitions),
-                                         explore_partitions=_bins(explore_partitions), action_repeat=explore_action_repeat),
-                         solve=replace(base.solve, unseen=unseen),
-                         shaping=replace(base.shaping, revise=revise, shape_on=shape_on, omega=omega,
-                                         action_repeat=action_repeat))
+        if method == "qlambda":
+            base = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling)
+            config = replace(base, qlambda=replace(base.qlambda, episodes=episodes), omega=omega)
+        elif tiling or abstraction or map_file:
+            raise AbshapeError("--tiling, --abstraction and --map are for --method qlambda on Flag Collection")
+        else:
+            base = preset(env)
+            config = replace(base, dqn=replace(base.dqn, episodes=episodes),
+                             explore=replace(base.explore, episodes=explore_episodes, partitions=_bins(partitions),
+                                             explore_partitions=_bins(explore_partitions),
+                                             action_repeat=explore_action_repeat),
+                             solve=replace(base.solve, unseen=unseen),
+                             shaping=replace(base.shaping, revise=revise, shape_on=shape_on, omega=omega,
+                                             action_repeat=action_repeat))
         with progress_bars(as_json) as report:
             result = stages.train_stage(stages.open_store(store), method, config, chosen, jobs=jobs, force=force,
                                         report=report)
@@ -196,13 +226,23 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa or mrl.")] = "upsa
 def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot [default: newest of each method].")] = None,
          env: Annotated[str | None, typer.Option(help="Only runs on this environment.")] = None,
          out: Annotated[Path, typer.Option(help="Output path without suffix: writes .png and .pdf.")] = Path("figures/comparison"),
-         window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25).")] = 25,
+         window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
+         figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
+                                                  "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
+         tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
-    """Reward against wall-clock time (exploration included) and against episodes, mean ± 95 % CI."""
+    """Reward against wall-clock time and episodes (mean ± 95 % CI), or Chapter 3's figures."""
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
-        paths = stages.plot_stage(stages.existing_store(store), run_ids, env, out, window)
+        if figure == "maps":
+            paths = stages.plot_maps_stage(out)
+        elif figure == "partition":
+            if env is None or not is_flag_env(env):
+                raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
+            paths = stages.plot_partition_stage(flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp, out)
+        else:
+            paths = stages.plot_stage(stages.existing_store(store), run_ids, env, out, window, figure)
     if as_json:
         typer.echo(json.dumps([str(p) for p in paths]))
     else:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 
 from abshape_cli.errors import AbshapeError
+from abshape_cli.flag_collection import MAPS, parse_layout
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,8 @@ def env_spec(env_id: str) -> EnvSpec:
     try:
         return ENVS[env_id]
     except KeyError:
-        raise AbshapeError(f"unknown environment '{env_id}'; choose one of: {', '.join(ENVS)}") from None
+        raise AbshapeError(f"unknown environment '{env_id}'; choose one of: {', '.join(ENVS)}, "
+                           f"or a Flag Collection map: abshape/FlagCollection-{{{','.join(MAPS)}}}-v0") from None
 
 
 class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -76,7 +78,10 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, total, terminated, truncated, info
 
 
-def make_env(env_id: str, *, action_repeat: int = 1) -> gym.Env:
-    env_spec(env_id)
-    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id))
+def make_env(env: str, *, action_repeat: int = 1, layout: str | None = None) -> gym.Env:
+    """``env`` wrapped for training; ``layout`` is a Flag Collection map's text (Chapter 3)."""
+    if layout is None:
+        env_spec(env)
+    base = gym.make(env) if layout is None else gym.make(env, layout=parse_layout(layout))
+    env = gym.wrappers.RecordEpisodeStatistics(base)
     return ActionRepeat(env, action_repeat) if action_repeat > 1 else env

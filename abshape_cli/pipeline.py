@@ -3,6 +3,7 @@ summary) out. No run store here — :mod:`abshape_cli.stages` decides what to ru
 these functions also run in worker processes, which never touch the store.
 
 explore → amdp → solve → train (thesis §4.1: partition, explore, build the AMDP, value iteration, shape).
+Chapter 3's Flag Collection runs skip exploration: amdp (from domain knowledge, §3.2) → solve → train.
 """
 
 from __future__ import annotations
@@ -25,15 +26,18 @@ from abshape_cli.dqn import train_dqn
 from abshape_cli.envs import env_spec, make_env
 from abshape_cli.errors import AbshapeError
 from abshape_cli.exploration import Exploration, explore
+from abshape_cli.flag_collection import parse_layout
 from abshape_cli.goal import goal_mask
+from abshape_cli.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.mrl import MRLPotential
 from abshape_cli.partition import UniformPartition
-from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
+from abshape_cli.presets import AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig
+from abshape_cli.qlambda import train_qlambda
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from abshape_cli.value_iteration import VIResult, value_iteration
 from registry import derive_id
 
-METHODS = ("dqn", "upsa", "mrl")
+METHODS = ("dqn", "upsa", "mrl", "qlambda")
 Report = Callable[[str, int, int], None]
 """A progress callback: (task label, done, total)."""
 
@@ -130,6 +134,23 @@ def run_amdp(explore_id: str, exploration: Exploration, partition: UniformPartit
     return out, amdp
 
 
+def run_knowledge_amdp(cfg: KnowledgeAMDPConfig) -> tuple[StageOutput, AMDP, RegionPartition]:
+    """Chapter 3's AMDP (§3.2) over k×k tiles or the map's rooms."""
+    t0 = time.perf_counter()
+    layout = parse_layout(cfg.layout, cfg.env)
+    partition = tile_partition(layout, cfg.tile) if cfg.abstraction == "tiling" else room_partition(layout)
+    amdp = knowledge_amdp(layout, partition)
+    out = StageOutput(
+        kind="amdp", config=dataclasses.asdict(cfg),
+        artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
+                   "partition.json": json.dumps(partition.to_dict()).encode()},
+        summary={"abstract_states": amdp.n_states, "regions": partition.n_regions,
+                 "abstract_actions": int(len(amdp.src))},
+        duration_s=time.perf_counter() - t0,
+    )
+    return out, amdp, partition
+
+
 def run_solve(amdp_id: str, amdp: AMDP, cfg: SolveConfig) -> tuple[StageOutput, VIResult]:
     result = value_iteration(amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen)
     out = StageOutput(
@@ -144,15 +165,21 @@ def run_solve(amdp_id: str, amdp: AMDP, cfg: SolveConfig) -> tuple[StageOutput, 
 
 
 class Abstraction(NamedTuple):
-    """What a UPSA learner needs from upstream: the solve stage's id, the partition, AMDP and values."""
+    """What a shaped learner needs from upstream: the solve stage's id, the partition (uniform, or
+    Chapter 3's regions), the AMDP and its values."""
 
     solve_id: str
-    partition: UniformPartition
+    partition: UniformPartition | RegionPartition
     amdp: AMDP
     values: np.ndarray
 
 
-def train_config(method: str, preset: Preset, seed: int) -> dict:
+def train_config(method: str, preset: Preset | FlagPreset, seed: int) -> dict:
+    if method == "qlambda":
+        config = {"method": method, "env": preset.env, "seed": seed, "layout": preset.amdp.layout,
+                  "abstraction": preset.amdp.abstraction, "tile": preset.amdp.tile,
+                  "qlambda": dataclasses.asdict(preset.qlambda)}
+        return config | ({"omega": preset.omega} if preset.amdp.abstraction != "none" else {})
     config = {"method": method, "env": preset.explore.env, "seed": seed, "dqn": dataclasses.asdict(preset.dqn)}
     if method in ("upsa", "mrl"):
         config["shaping"] = dataclasses.asdict(preset.shaping)
@@ -161,8 +188,10 @@ def train_config(method: str, preset: Preset, seed: int) -> dict:
     return config
 
 
-def run_train(method: str, preset: Preset, seed: int, abstraction: Abstraction | None = None,
+def run_train(method: str, preset: Preset | FlagPreset, seed: int, abstraction: Abstraction | None = None,
               report: Report | None = None) -> StageOutput:
+    if method == "qlambda":
+        return run_train_qlambda(preset, seed, abstraction, report)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     env = make_env(preset.explore.env, action_repeat=preset.shaping.action_repeat)
@@ -198,4 +227,33 @@ def run_train(method: str, preset: Preset, seed: int, abstraction: Abstraction |
                               "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
                               "td_loss": ep.td_loss}),
         summary=summary, duration_s=time.perf_counter() - t0,
+    )
+
+
+def run_train_qlambda(preset: FlagPreset, seed: int, abstraction: Abstraction | None,
+                      report: Report | None = None) -> StageOutput:
+    """Watkins' Q(λ) on a Flag Collection map, unshaped or shaped by a solved AMDP (§3.3)."""
+    t0 = time.perf_counter()
+    env = make_env(preset.env, layout=preset.amdp.layout)
+    if abstraction is not None:
+        potential = AMDPPotential(abstraction.partition, abstraction.amdp, abstraction.values,
+                                  gamma=preset.solve.gamma, reward_mode="step-penalty", unseen=preset.solve.unseen,
+                                  tol=preset.solve.tol, revise=False)
+        env = PotentialShaping(env, potential, gamma=preset.qlambda.gamma, omega=preset.omega)
+    label = f"qlambda {preset.amdp.abstraction}{preset.amdp.tile or ''} seed {seed}"
+    episodes = preset.qlambda.episodes
+    result = train_qlambda(env, preset.qlambda, seed=seed,
+                           on_episode=(lambda done: report(label, done, episodes)) if report else None)
+    means = trailing_means(result.episode_return, 100)
+    return StageOutput(
+        kind="train", config=train_config("qlambda", preset, seed),
+        parents=(abstraction.solve_id,) if abstraction else (), seed=seed,
+        artifacts={"q_table.npz": npz_bytes(q=result.q)},
+        metrics=long_metrics({"return": result.episode_return, "learner_return": result.learner_return,
+                              "length": result.length, "time_s": result.time,
+                              "env_steps": np.cumsum(result.length), "epsilon": result.epsilon}),
+        summary={"episodes": episodes, "env_steps": int(result.length.sum()), "train_seconds": float(result.time[-1]),
+                 "steps_per_s": float(result.length.sum() / result.time[-1]),
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
+        duration_s=time.perf_counter() - t0,
     )

@@ -12,6 +12,8 @@ from abshape_cli.amdp import REWARD_MODES
 from abshape_cli.dqn import DQNConfig
 from abshape_cli.envs import env_spec
 from abshape_cli.errors import AbshapeError, check
+from abshape_cli.flag_collection import MAPS, env_id, load_layout
+from abshape_cli.qlambda import QLambdaConfig
 from abshape_cli.shaping import SHAPE_ON
 from abshape_cli.value_iteration import UNSEEN_RULES
 
@@ -148,7 +150,80 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-def preset(env: str) -> Preset:
+ABSTRACTIONS = ("none", "tiling", "rooms")
+
+
+@dataclass(frozen=True)
+class KnowledgeAMDPConfig:
+    """Chapter 3's AMDP from domain knowledge (§3.2) over a Flag Collection map."""
+
+    env: str
+    layout: str
+    """The map's text (stored whole, so a run records the exact map it learned on)."""
+    abstraction: str = "none"
+    """``none`` (no shaping), ``tiling`` (k×k tiles, §3.2) or ``rooms`` (hand-labelled, §3.4)."""
+    tile: int | None = None
+    """k of a ``tiling``."""
+
+    def __post_init__(self) -> None:
+        check(self.abstraction in ABSTRACTIONS, f"abstraction in {ABSTRACTIONS}", self.abstraction)
+        if self.abstraction == "tiling":
+            check(self.tile is not None and self.tile >= 1, "a tiling's tile size k >= 1", self.tile)
+        elif self.tile is not None:
+            raise AbshapeError(f"--tiling {self.tile} and --abstraction {self.abstraction} contradict each other; "
+                               "give one of them")
+
+
+@dataclass(frozen=True)
+class FlagPreset:
+    """Everything a Chapter 3 run needs: the map, its abstraction, value iteration, shaping and Q(λ)."""
+
+    amdp: KnowledgeAMDPConfig
+    solve: SolveConfig
+    qlambda: QLambdaConfig
+    omega: float = 20.0
+    """Shaping scale ω (§3.4)."""
+
+    @property
+    def env(self) -> str:
+        return self.amdp.env
+
+
+FLAG_EPISODES = {"Standard": 3000, "Big": 3000, "Open": 1500, "Strips": 1500, "HighConnectivity": 1500,
+                 "LowConnectivity": 1500}
+"""Episodes per map. The thesis tunes them per map and does not print them (§3.4). Ours: where the
+shaped runs at ω = 20 have settled on our reconstructions, kept small enough for 10 seeds on 2 cores."""
+
+FLAG_ENVS = {env_id(name): name for name in MAPS} | {"abshape/FlagCollection-v0": None}
+FLAG_SOLVE = SolveConfig(gamma=0.99)
+"""§3.4: γ = 0.99, the ground learner's (so that F is PBRS)."""
+
+
+def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | None = None,
+                tile: int | None = None) -> FlagPreset:
+    """The §3.4 settings on a shipped map (``env``) or on a map file of the user's own."""
+    name = FLAG_ENVS[env]
+    if (name is None) == (map_file is None):
+        raise AbshapeError("give --map FILE with --env abshape/FlagCollection-v0 (and only with it)")
+    layout = load_layout(map_file or name)
+    episodes = FLAG_EPISODES.get(name, 1500)
+    kind = abstraction or ("tiling" if tile is not None else "none")
+    return FlagPreset(amdp=KnowledgeAMDPConfig(env=env, layout=layout.text, abstraction=kind, tile=tile),
+                      solve=FLAG_SOLVE, qlambda=QLambdaConfig(episodes=episodes))
+
+
+def is_flag_env(env: str) -> bool:
+    return env in FLAG_ENVS
+
+
+def solve_preset(env: str) -> SolveConfig:
+    return FLAG_SOLVE if is_flag_env(env) else preset(env).solve
+
+
+def preset(env: str) -> Preset | FlagPreset:
+    """The thesis's settings for ``env``: Table 4.1 (UPSA domains) or §3.4 (Flag Collection maps)."""
+    if is_flag_env(env):
+        return flag_preset(env)
     env_spec(env)
     return PRESETS[env]
 

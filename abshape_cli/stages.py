@@ -22,14 +22,19 @@ from abshape_cli import CODE_VERSION
 from abshape_cli.amdp import AMDP
 from abshape_cli.errors import AbshapeError
 from abshape_cli.exploration import Exploration
+from abshape_cli.flag_collection import MAPS, load_layout, parse_layout
 from abshape_cli.goal import goal_mask
+from abshape_cli.gridworld_plots import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.knowledge_amdp import RegionPartition, room_partition, tile_partition
 from abshape_cli.partition import UniformPartition
 from abshape_cli.plotting import RunCurve, plot_comparison
 from abshape_cli.pipeline import (
     METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
-    run_solve, run_train, train_config,
+    run_knowledge_amdp, run_solve, run_train, train_config,
 )
-from abshape_cli.presets import AMDPConfig, ExploreConfig, Preset, SolveConfig
+from abshape_cli.presets import (
+    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig, is_flag_env,
+)
 from registry import RunStore
 
 STORE_ENV = "ABSHAPE_STORE"
@@ -78,10 +83,12 @@ def load_exploration(store: RunStore, explore_id: str) -> tuple[Exploration, Uni
     return Exploration(**{k: arrays[k] for k in Exploration._fields}), UniformPartition.from_dict(partition)
 
 
-def load_amdp(store: RunStore, amdp_id: str) -> tuple[AMDP, UniformPartition]:
+def load_amdp(store: RunStore, amdp_id: str) -> tuple[AMDP, UniformPartition | RegionPartition]:
     sid = done_stage(store, amdp_id, "amdp")["id"]
     amdp = AMDP.from_arrays(load_npz(store.read_artifact(sid, "amdp.npz"), f"AMDP {sid}"))
-    return amdp, UniformPartition.from_dict(json.loads(store.read_artifact(sid, "partition.json")))
+    partition = json.loads(store.read_artifact(sid, "partition.json"))
+    kind = RegionPartition if partition.get("type") == "regions" else UniformPartition
+    return amdp, kind.from_dict(partition)
 
 
 def load_abstraction(store: RunStore, solve_id: str) -> Abstraction:
@@ -135,6 +142,13 @@ def build_amdp_stage(store: RunStore, explore_id: str, cfg: AMDPConfig, *, force
                    lambda: run_amdp(sid, exploration, partition, cfg)[0])
 
 
+def knowledge_amdp_stage(store: RunStore, cfg: KnowledgeAMDPConfig, *, force: bool = False) -> dict:
+    """Chapter 3: the AMDP of a Flag Collection map from domain knowledge (§3.2)."""
+    if cfg.abstraction == "none":
+        raise AbshapeError("build-amdp needs an abstraction: --tiling K or --abstraction rooms")
+    return _record(store, "amdp", dataclasses.asdict(cfg), (), None, force, lambda: run_knowledge_amdp(cfg)[0])
+
+
 def solve_stage(store: RunStore, amdp_id: str, cfg: SolveConfig, *, force: bool = False) -> dict:
     amdp, _ = load_amdp(store, amdp_id)
     sid = store.get(amdp_id)["id"]
@@ -142,9 +156,12 @@ def solve_stage(store: RunStore, amdp_id: str, cfg: SolveConfig, *, force: bool 
                    lambda: run_solve(sid, amdp, cfg)[0])
 
 
-def check_method(method: str) -> None:
+def check_method(method: str, env: str | None = None) -> None:
     if method not in METHODS:
         raise AbshapeError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
+    if env is not None and (method == "qlambda") != is_flag_env(env):
+        raise AbshapeError("Flag Collection maps are learned by --method qlambda, and qlambda learns only on them "
+                           f"(got --method {method} --env {env})")
 
 
 def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None,
@@ -164,9 +181,13 @@ def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None
             progress.put_nowait((label, done, total))
     outputs: list[StageOutput] = []
     abstraction = loaded.get("abstraction")
-    if method == "upsa" and abstraction is None:
+    if abstraction is None and _shaped_by_amdp(method, preset):
         if "amdp" in loaded:
             amdp_id, amdp, partition = loaded["amdp"]
+        elif method == "qlambda":
+            out, amdp, partition = run_knowledge_amdp(preset.amdp)
+            amdp_id = out.id
+            outputs.append(out)
         else:
             if "exploration" in loaded:
                 explore_id, exploration, partition = loaded["exploration"]
@@ -185,15 +206,23 @@ def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None
     return outputs
 
 
+def _shaped_by_amdp(method: str, preset: Preset | FlagPreset) -> bool:
+    return method == "upsa" or (method == "qlambda" and preset.amdp.abstraction != "none")
+
+
 def _chain(store: RunStore, method: str, preset: Preset, seed: int) -> list[tuple]:
     """The stages (kind, config, parents) that one seed's training consists of, upstream first."""
     chain: list[tuple] = []
     parents: tuple[str, ...] = ()
+    upstream_stages = []
     if method == "upsa":
-        for kind, config in (("explore", explore_config(preset.explore, seed)),
-                             ("amdp", dataclasses.asdict(preset.amdp)), ("solve", dataclasses.asdict(preset.solve))):
-            chain.append((kind, config, parents))
-            parents = (store.stage_id(kind, config, parents),)
+        upstream_stages = [("explore", explore_config(preset.explore, seed)), ("amdp", dataclasses.asdict(preset.amdp)),
+                           ("solve", dataclasses.asdict(preset.solve))]
+    elif _shaped_by_amdp(method, preset):
+        upstream_stages = [("amdp", dataclasses.asdict(preset.amdp)), ("solve", dataclasses.asdict(preset.solve))]
+    for kind, config in upstream_stages:
+        chain.append((kind, config, parents))
+        parents = (store.stage_id(kind, config, parents),)
     return [*chain, ("train", train_config(method, preset, seed), parents)]
 
 
@@ -216,10 +245,10 @@ def _plan(store: RunStore, chain: list[tuple], force: bool) -> tuple[list[tuple]
     return chain[last_done + 1:], loaded
 
 
-def train_stage(store: RunStore, method: str, preset: Preset, seeds: list[int], *, jobs: int = 1,
+def train_stage(store: RunStore, method: str, preset: Preset | FlagPreset, seeds: list[int], *, jobs: int = 1,
                 force: bool = False, report: Report | None = None) -> list[dict]:
-    """Train ``method`` for each seed, running (or reusing) the upstream UPSA stages it needs."""
-    check_method(method)
+    """Train ``method`` for each seed, running (or reusing) the upstream stages it needs."""
+    check_method(method, preset.env if isinstance(preset, FlagPreset) else preset.explore.env)
     chains = {seed: _chain(store, method, preset, seed) for seed in seeds}
     plans = {seed: _plan(store, chains[seed], force) for seed in seeds}  # loads: may raise, writes nothing
     to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
@@ -338,7 +367,7 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> 
             if env and config["env"] != env:
                 continue
             key = json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True)
-            newest = groups.setdefault((config["env"], config["method"]), [])
+            newest = groups.setdefault((config["env"], run_label(config)), [])
             if not newest or newest[0]["group"] == key:
                 newest.append({**stage, "group": key})
         runs = [run for group in groups.values() for run in group]
@@ -348,9 +377,53 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> 
     return runs
 
 
-def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int) -> list[Path]:
+def run_label(config: dict) -> str:
+    """What a training run is, for legends: its method, or for Q(λ) its abstraction."""
+    if config["method"] != "qlambda":
+        return config["method"]
+    return {"none": "Q(λ)", "rooms": "rooms"}.get(config["abstraction"], f"{config['tile']}×{config['tile']} tiles")
+
+
+def episode_curve(store: RunStore, train: dict) -> EpisodeCurve:
+    seconds = train["duration_s"] + sum(s["duration_s"] for s in upstream(store, train))
+    return EpisodeCurve(env=train["config"]["env"], label=run_label(train["config"]), seed=train["seed"],
+                        returns=metrics_frame(store, train["id"])["return"].to_numpy(), seconds=seconds)
+
+
+FIGURES = ("curves", "timing", "maps", "partition")
+
+
+def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int,
+               figure: str = "curves") -> list[Path]:
+    """``curves``: Fig 4.4 for DQN/MRL/UPSA runs, Fig 3.3 for Q(λ) runs; ``timing``: Fig 3.4."""
+    if figure not in ("curves", "timing"):
+        raise AbshapeError(f"unknown figure '{figure}'; choose one of: {', '.join(FIGURES)}")
     runs = select_runs(store, run_ids, env)
+    tabular = [run["config"]["method"] == "qlambda" for run in runs]
+    if any(tabular) and not all(tabular):
+        raise AbshapeError("Q(λ) runs (Flag Collection) and DQN runs have different axes; plot them apart with --env")
+    if figure == "timing":
+        if not all(tabular):
+            raise AbshapeError("--figure timing is Fig 3.4, for Q(λ) runs on Flag Collection")
+        return plot_timing([episode_curve(store, run) for run in runs], out)
+    if all(tabular):
+        return plot_episodes([episode_curve(store, run) for run in runs], out)
     return plot_comparison([run_curve(store, run) for run in runs], out, window=window)
+
+
+def plot_maps_stage(out: Path) -> list[Path]:
+    """Fig 3.1: the six shipped maps (needs no run store)."""
+    return plot_maps({name: load_layout(name) for name in MAPS}, out)
+
+
+def plot_partition_stage(cfg: KnowledgeAMDPConfig, out: Path) -> list[Path]:
+    """Fig 3.2: a map with its tiling (or rooms) drawn over it (needs no run store)."""
+    layout = parse_layout(cfg.layout, cfg.env)
+    if cfg.abstraction == "tiling":
+        return plot_partition(layout, tile_partition(layout, cfg.tile), f"{cfg.env}: {cfg.tile}×{cfg.tile} tiles", out)
+    if cfg.abstraction == "rooms":
+        return plot_partition(layout, room_partition(layout), f"{cfg.env}: hand-labelled rooms", out)
+    raise AbshapeError("--figure partition needs --tiling K or --abstraction rooms")
 
 
 def export_stage(store: RunStore, run_id: str, out_dir: Path) -> list[Path]:

@@ -1,0 +1,117 @@
+"""Chapter 3's figures: the maps (Fig 3.1), a tiling drawn over a map (Fig 3.2), reward per episode for
+each abstraction (Fig 3.3) and the time each abstraction costs (Fig 3.4).
+
+Pure plotting, as :mod:`abshape_cli.plotting`: layouts, partitions and per-run arrays in, files out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from abshape_cli.flag_collection import Layout
+from abshape_cli.knowledge_amdp import RegionPartition
+from abshape_cli.plotting import mean_ci, plt, smooth
+
+
+@dataclass(frozen=True)
+class EpisodeCurve:
+    env: str
+    label: str
+    """The abstraction: ``Q(λ)`` (no shaping), ``rooms`` or ``k×k tiles``."""
+    seed: int
+    returns: np.ndarray
+    seconds: float
+    """Wall time of the run: building and solving its AMDP plus all its episodes (Fig 3.4)."""
+
+
+def _save(fig, out: Path) -> list[Path]:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
+    for path in paths:
+        fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return paths
+
+
+def _draw_map(ax, layout: Layout, title: str) -> None:
+    ax.imshow(~layout.walls, cmap="gray", vmin=-0.3, vmax=1, interpolation="nearest")
+    for (x, y), text, colour in ([(layout.start, "S", "tab:red"), (layout.goal, "G", "tab:green")]
+                                 + [(f, "F", "gold") for f in layout.flags]):
+        ax.add_patch(plt.Rectangle((x - 0.5, y - 0.5), 1, 1, color=colour))
+        ax.text(x, y, text, ha="center", va="center", fontsize=7, fontweight="bold")
+    ax.set_title(title, fontsize=10)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_maps(layouts: dict[str, Layout], out: Path) -> list[Path]:
+    """Fig 3.1: every map, S red, G green, flags yellow."""
+    fig, axes = plt.subplots(2, -(-len(layouts) // 2), figsize=(15, 7), constrained_layout=True, squeeze=False)
+    for ax, (name, layout) in zip(axes.ravel(), layouts.items()):
+        _draw_map(ax, layout, f"{name} ({layout.width}×{layout.height})")
+    for ax in axes.ravel()[len(layouts):]:
+        ax.axis("off")
+    return _save(fig, out)
+
+
+def plot_partition(layout: Layout, partition: RegionPartition, title: str, out: Path) -> list[Path]:
+    """Fig 3.2: the map with each region of ``partition`` in its own colour."""
+    labels = np.array(partition.labels, dtype=float)
+    labels[labels < 0] = np.nan
+    fig, ax = plt.subplots(figsize=(8, 8 * layout.height / layout.width + 0.6), constrained_layout=True)
+    _draw_map(ax, layout, title)
+    ax.imshow(labels % 10, cmap="tab10", alpha=0.45, interpolation="nearest", vmin=0, vmax=9)
+    return _save(fig, out)
+
+
+def _label_order(label: str) -> tuple:
+    return (0, 0) if label == "Q(λ)" else (1, 0) if label == "rooms" else (2, int(label.split("×")[0]))
+
+
+def plot_episodes(curves: list[EpisodeCurve], out: Path) -> list[Path]:
+    """Fig 3.3: per map, reward per episode smoothed over episodes/10 with a 95 % CI band, and unsmoothed."""
+    envs = sorted({c.env for c in curves})
+    fig, axes = plt.subplots(len(envs), 2, figsize=(15, 4.4 * len(envs)), constrained_layout=True, squeeze=False)
+    for (smoothed_ax, raw_ax), env in zip(axes, envs):
+        runs = [c for c in curves if c.env == env]
+        episodes = min(len(c.returns) for c in runs)
+        window = max(episodes // 10, 1)
+        x = np.arange(1, episodes + 1)
+        for i, label in enumerate(sorted({c.label for c in runs}, key=_label_order)):
+            group = [c for c in runs if c.label == label]
+            seeds = ",".join(str(c.seed) for c in sorted(group, key=lambda c: c.seed))
+            name = f"{label} (n={len(group)}; seeds {seeds})"
+            colour = f"C{i % 10}"
+            mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], window) for c in group]))
+            smoothed_ax.plot(x, mean, color=colour, label=name)
+            smoothed_ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
+            raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour, linewidth=0.5)
+        smoothed_ax.set_title(f"{env}: smoothed (trailing mean of {window} episodes), mean ± 95 % CI")
+        raw_ax.set_title(f"{env}: unsmoothed, mean across seeds")
+        for ax in (smoothed_ax, raw_ax):
+            ax.set_xlabel("episode")
+            ax.set_ylabel("episode return (unshaped)")
+            ax.grid(alpha=0.3)
+        smoothed_ax.legend(loc="lower right", fontsize=7)
+    return _save(fig, out)
+
+
+def plot_timing(curves: list[EpisodeCurve], out: Path) -> list[Path]:
+    """Fig 3.4: wall time of a run per abstraction (AMDP built and solved, then every episode), mean ± 95 % CI."""
+    envs = sorted({c.env for c in curves})
+    fig, axes = plt.subplots(len(envs), 1, figsize=(9, 4 * len(envs)), constrained_layout=True, squeeze=False)
+    for ax, env in zip(axes[:, 0], envs):
+        runs = [c for c in curves if c.env == env]
+        labels = sorted({c.label for c in runs}, key=_label_order)
+        groups = [[c.seconds for c in runs if c.label == label] for label in labels]
+        means, halves = zip(*(mean_ci(np.array(g)[:, None]) for g in groups))
+        ax.bar(labels, [m[0] for m in means], yerr=[0 if np.isnan(h[0]) else h[0] for h in halves], capsize=4,
+               color="tab:blue", alpha=0.8)
+        episodes = min(len(c.returns) for c in runs)
+        ax.set_title(f"{env}: time to solve the AMDP and run {episodes} episodes (n={len(groups[0])} per bar)")
+        ax.set_ylabel("seconds")
+        ax.grid(alpha=0.3, axis="y")
+    return _save(fig, out)

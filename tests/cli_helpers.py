@@ -1,0 +1,30 @@
+"""Helpers shared by the CLI tests (on the path through pytest's ``pythonpath = tests``)."""
+
+import hashlib
+import json
+import sqlite3
+from pathlib import Path
+
+STORE = "abshape-runs"
+SMALL = ["--partitions", "10,10", "--explore-partitions", "3,3"]
+
+
+def store_state(root: Path):
+    """Everything a command could change in a store: its rows and its files (None if there is none)."""
+    if not root.exists():
+        return None
+    rows = {}
+    if (root / "index.db").exists():
+        conn = sqlite3.connect(f"file:{root / 'index.db'}?mode=ro", uri=True)
+        for table in ("stages", "lineage", "artifacts", "metrics"):
+            rows[table] = sorted(map(repr, conn.execute(f"SELECT * FROM {table}").fetchall()))
+        conn.close()
+    files = {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+             for p in root.rglob("*") if p.is_file() and "index.db" not in p.name}
+    return rows, files
+
+
+def run_json(cli, *args):
+    code, out, err = cli(*args, "--json")
+    assert code == 0, err
+    return json.loads(out)
