@@ -189,11 +189,6 @@ class FlagPreset:
         return self.amdp.env
 
 
-FLAG_EPISODES = {"Standard": 3000, "Big": 3000, "Open": 1500, "Strips": 1500, "HighConnectivity": 1500,
-                 "LowConnectivity": 1500}
-"""Episodes per map. The thesis tunes them per map and does not print them (§3.4). Ours: where the
-shaped runs at ω = 20 have settled on our reconstructions, kept small enough for 10 seeds on 2 cores."""
-
 FLAG_ENVS = {env_id(name): name for name in MAPS} | {"abshape/FlagCollection-v0": None}
 FLAG_SOLVE = SolveConfig(gamma=0.99)
 """§3.4: γ = 0.99, the ground learner's (so that F is PBRS)."""
@@ -206,10 +201,9 @@ def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | Non
     if (name is None) == (map_file is None):
         raise AbshapeError("give --map FILE with --env abshape/FlagCollection-v0 (and only with it)")
     layout = load_layout(map_file or name)
-    episodes = FLAG_EPISODES.get(name, 1500)
     kind = abstraction or ("tiling" if tile is not None else "none")
     return FlagPreset(amdp=KnowledgeAMDPConfig(env=env, layout=layout.text, abstraction=kind, tile=tile),
-                      solve=FLAG_SOLVE, qlambda=QLambdaConfig(episodes=episodes))
+                      solve=FLAG_SOLVE, qlambda=QLambdaConfig())
 
 
 def is_flag_env(env: str) -> bool:

@@ -26,7 +26,9 @@ from abshape_cli.errors import check
 @dataclass(frozen=True)
 class QLambdaConfig:
     episodes: int = 1000
-    """Episodes per run; the thesis tunes it per map (§3.4), so each map's preset gives its own."""
+    """Episodes per run. The thesis tunes them per map and does not print them (§3.4; 10 000 on Standard
+    in Fig 3.4). Ours: 1 000 on every map — unshaped and ω = 1 runs have settled by then on our maps, and
+    10 seeds × every abstraction fit in an hour on 2 cores."""
     alpha: float = 0.1
     """Step size α (§3.4)."""
     lam: float = 0.9
