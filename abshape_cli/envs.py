@@ -38,6 +38,7 @@ gym.register(id="abshape/PuddleWorld-v0", entry_point="abshape_cli.puddle_world:
              max_episode_steps=250)  # thesis §4.6.2
 gym.register(id="abshape/Catcher-v0", entry_point="abshape_cli.catcher:CatcherEnv",
              max_episode_steps=500)  # thesis §4.6.3
+gym.register(id="abshape/CarRacingDiscrete-v0", entry_point="abshape_cli.car_racing:car_racing_discrete")  # §5.9
 
 
 def env_spec(env_id: str) -> EnvSpec:

@@ -1,0 +1,46 @@
+"""CarRacing steps/s: gymnasium's CarRacing-v3 against ours (abshape_cli.car_racing.FastCarRacing).
+
+Same seeded tracks and the same random continuous actions for both, frames included (each step draws
+the 96×96 observation); best of 3 runs of 300 steps per track. Run on a quiet machine:
+`python benchmarks/car_racing_speed.py`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from gymnasium.envs.box2d.car_racing import CarRacing
+from machine import describe
+
+from abshape_cli.car_racing import FastCarRacing
+
+
+def rate(make, seed: int, steps: int = 300) -> float:
+    rng = np.random.default_rng(seed)
+    actions = [np.array([rng.uniform(-1, 1), rng.uniform(0.3, 1), 0.0]) for _ in range(steps)]
+    best = 0.0
+    for _ in range(3):
+        env = make()
+        env.reset(seed=seed)
+        t0 = time.perf_counter()
+        for action in actions:
+            env.step(action)
+        best = max(best, steps / (time.perf_counter() - t0))
+        env.close()
+    return best
+
+
+def main() -> None:
+    print(describe())
+    print("\n| track seed | gymnasium CarRacing-v3 (steps/s) | ours, render_scale ½ | ours, ¼ | speed-up (½) |")
+    print("|---|---|---|---|---|")
+    for seed in (0, 1, 2):
+        theirs = rate(CarRacing, seed)
+        half = rate(FastCarRacing, seed)
+        quarter = rate(lambda: FastCarRacing(render_scale=0.25), seed)
+        print(f"| {seed} | {theirs:.0f} | {half:.0f} | {quarter:.0f} | {half / theirs:.1f}× |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
