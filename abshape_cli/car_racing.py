@@ -36,6 +36,17 @@ class FastCarRacing(gym_car_racing.CarRacing):
         self.render_scale = render_scale
         self._road_for = None  # the road_poly list the cached arrays were built from
 
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """``options={"start_tile": i}`` starts the car on track tile i instead of tile 0 (the random
+        start positions of the VAE's data, thesis §5.10)."""
+        obs, info = super().reset(seed=seed, options=options)
+        if options and "start_tile" in options:
+            _, angle, x, y = self.track[options["start_tile"] % len(self.track)]
+            self.car.destroy()
+            self.car = gym_car_racing.Car(self.world, angle, x, y)
+            obs = self.step(None)[0]
+        return obs, info
+
     def _cache_polygons(self) -> None:
         """Every grass square and road polygon as one (n, 4, 2) array, in gymnasium's drawing order."""
         d = gym_car_racing.GRASS_DIM
@@ -163,12 +174,10 @@ def ground_observations(env: gym.Env, stack: int = 4) -> gym.Env:
 def vae_frame(frames: np.ndarray) -> np.ndarray:
     """96×96×3 frames → the VAE's 64×64×3 uint8 input: the top 84 rows (without the indicator bar, as
     World Models does, domains.md §5), box-filtered to 64×64 (ours: exact area averaging in numpy)."""
-    frames = np.asarray(frames)[..., :84, :, :].astype(np.float32)
-    rows = np.linspace(0, 84, 65)
-    cols = np.linspace(0, 96, 65)
-    row_weights = _area_weights(rows, 84)
-    col_weights = _area_weights(cols, 96)
-    out = np.einsum("ir,...rcx,jc->...ijx", row_weights, frames, col_weights)
+    channels_first = np.moveaxis(np.asarray(frames)[..., :84, :, :], -1, -3).astype(np.float32)  # (..., 3, 84, 96)
+    rows = _area_weights(np.linspace(0, 84, 65), 84).astype(np.float32)
+    cols = _area_weights(np.linspace(0, 96, 65), 96).astype(np.float32)
+    out = np.moveaxis(rows @ channels_first @ cols.T, -3, -1)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 

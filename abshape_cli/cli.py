@@ -21,7 +21,10 @@ from typer.core import TyperGroup
 from abshape_cli import stages
 from abshape_cli.errors import AbshapeError
 from abshape_cli.partition import parse_bins
+from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import flag_preset, is_flag_env, preset, replace, solve_preset
+from abshape_cli.rollouts import RolloutConfig
+from abshape_cli.vae import VAEConfig
 from registry import StoreError
 
 
@@ -80,20 +83,27 @@ def user_errors():
 
 @contextmanager
 def progress_bars(quiet: bool):
-    """A rich progress bar per task label (explore seed 0, upsa seed 0, …); nothing when ``quiet``."""
+    """A rich progress bar per task label (explore seed 0, upsa seed 0, …); nothing when ``quiet``.
+    The bars appear with the first report, so a command that fails its checks prints only its error."""
     if quiet:
         yield None
         return
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console, transient=False) as bars:
-        tasks: dict[str, int] = {}
+    bars = Progress(*columns, console=console, transient=False)
+    tasks: dict[str, int] = {}
 
-        def report(label: str, done: int, total: int) -> None:
-            if label not in tasks:
-                tasks[label] = bars.add_task(label, total=total)
-            bars.update(tasks[label], completed=done)
+    def report(label: str, done: int, total: int) -> None:
+        if not tasks:
+            bars.start()
+        if label not in tasks:
+            tasks[label] = bars.add_task(label, total=total)
+        bars.update(tasks[label], completed=done)
 
+    try:
         yield report
+    finally:
+        if tasks:
+            bars.stop()
 
 
 def show(result, as_json: bool, columns: tuple[str, ...] = ("id", "kind", "status", "seed", "duration_s", "reused")) -> None:
@@ -131,6 +141,14 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
         if is_flag_env(env):
             raise AbshapeError("Flag Collection AMDPs come from domain knowledge, not exploration: "
                                f"abshape build-amdp --env {env} --tiling 5")
+        if env == CAR_RACING:
+            if partitions or explore_partitions or epsilon is not None or action_repeat is not None:
+                raise AbshapeError("CarRacing's exploration is random rollouts for the VAE: only --episodes and --seed apply")
+            cfg = replace(RolloutConfig(env), episodes=episodes)
+            with progress_bars(as_json) as report:
+                result = stages.rollout_stage(stages.open_store(store), cfg, seed or 0, force=force, report=report)
+            show(result, as_json)
+            return
         cfg = replace(preset(env).explore, partitions=_bins(partitions), explore_partitions=_bins(explore_partitions),
                       episodes=episodes, epsilon=epsilon, action_repeat=action_repeat)
         with progress_bars(as_json) as report:
@@ -175,6 +193,24 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
         run_store = stages.existing_store(store)
         cfg = replace(solve_preset(stages.env_of(run_store, amdp_id, "amdp")), gamma=gamma, tol=tol, unseen=unseen)
         result = stages.solve_stage(run_store, amdp_id, cfg, force=force)
+    show(result, as_json)
+
+
+@app.command("train-vae")
+def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a finished CarRacing exploration (its frames).")],
+              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000) [5000].")] = None,
+              batch_size: Annotated[int | None, typer.Option(help="Frames per batch (§5.10: 128) [128].")] = None,
+              latent: Annotated[int | None, typer.Option(help="Latent dimensions (§5.10: 128) [128].")] = None,
+              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [50,500,5000].")] = None,
+              device: Annotated[str, typer.Option(help="auto (a GPU when there is one), cpu or cuda.")] = "auto",
+              seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
+    """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
+    with user_errors():
+        run_store = stages.existing_store(store)
+        cfg = replace(VAEConfig(), batches=batches, batch_size=batch_size, latent=latent,
+                      snapshots=_bins(snapshots))
+        with progress_bars(as_json) as report:
+            result = stages.vae_stage(run_store, explore_id, cfg, seed or 0, device, force=force, report=report)
     show(result, as_json)
 
 

@@ -38,7 +38,8 @@ gym.register(id="abshape/PuddleWorld-v0", entry_point="abshape_cli.puddle_world:
              max_episode_steps=250)  # thesis §4.6.2
 gym.register(id="abshape/Catcher-v0", entry_point="abshape_cli.catcher:CatcherEnv",
              max_episode_steps=500)  # thesis §4.6.3
-gym.register(id="abshape/CarRacingDiscrete-v0", entry_point="abshape_cli.car_racing:car_racing_discrete")  # §5.9
+CAR_RACING = "abshape/CarRacingDiscrete-v0"
+gym.register(id=CAR_RACING, entry_point="abshape_cli.car_racing:car_racing_discrete")  # thesis §5.9
 
 
 def env_spec(env_id: str) -> EnvSpec:
@@ -79,10 +80,13 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, total, terminated, truncated, info
 
 
-def make_env(env: str, *, action_repeat: int = 1, layout: str | None = None) -> gym.Env:
-    """``env`` wrapped for training; ``layout`` is a Flag Collection map's text (Chapter 3)."""
-    if layout is None:
+def make_env(env: str, *, action_repeat: int = 1, **kwargs) -> gym.Env:
+    """``env`` wrapped for training; ``kwargs`` go to ``gym.make`` (a Flag Collection map's ``layout``
+    text, CarRacing's ``early_stop``)."""
+    if "layout" in kwargs:
+        kwargs["layout"] = parse_layout(kwargs["layout"])
+    elif env != CAR_RACING:
         env_spec(env)
-    base = gym.make(env) if layout is None else gym.make(env, layout=parse_layout(layout))
+    base = gym.make(env, **kwargs)
     env = gym.wrappers.RecordEpisodeStatistics(base)
     return ActionRepeat(env, action_repeat) if action_repeat > 1 else env

@@ -33,6 +33,9 @@ from abshape_cli.mrl import MRLPotential
 from abshape_cli.partition import UniformPartition
 from abshape_cli.presets import AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig
 from abshape_cli.qlambda import train_qlambda
+from abshape_cli.rollouts import RolloutConfig, collect
+from abshape_cli.vae import VAEConfig, train_vae
+from abshape_cli.vae_plots import loss_figure, reconstruction_figure
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from abshape_cli.value_iteration import VIResult, value_iteration
 from registry import derive_id
@@ -132,6 +135,51 @@ def run_amdp(explore_id: str, exploration: Exploration, partition: UniformPartit
         summary=coverage(amdp), duration_s=time.perf_counter() - t0,
     )
     return out, amdp
+
+
+def run_rollouts(cfg: RolloutConfig, seed: int, report: Report | None = None) -> StageOutput:
+    """Chapter 5's exploration: random rollouts for the VAE's frames (§5.10)."""
+    t0 = time.perf_counter()
+    label = f"rollouts seed {seed}"
+    env = make_env(cfg.env, early_stop=False)
+    result = collect(env, cfg, seed=seed, on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
+    duration = time.perf_counter() - t0
+    return StageOutput(
+        kind="explore", config={**dataclasses.asdict(cfg), "seed": seed}, seed=seed,
+        artifacts={"frames.npz": npz_bytes(frames=result.frames, episode=result.episode)},
+        metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
+                              "time_s": result.episode_time}),
+        summary={"frames": int(len(result.frames)), "env_steps": int(result.episode_length.sum()),
+                 "steps_per_s": float(result.episode_length.sum() / duration)},
+        duration_s=duration,
+    )
+
+
+def run_vae(explore_id: str, frames: np.ndarray, cfg: VAEConfig, seed: int, device: str,
+            report: Report | None = None) -> StageOutput:
+    """``train-vae``: the VAE on an exploration's frames, with Figs 5.5–5.7 as artifacts."""
+    t0 = time.perf_counter()
+    label = f"vae seed {seed}"
+    result = train_vae(frames, cfg, seed=seed, device=device,
+                       on_batch=(lambda done: report(label, done, cfg.batches)) if report else None)
+    weights = io.BytesIO()
+    torch.save(result.weights, weights)
+    artifacts = {"vae.pt": weights.getvalue(),
+                 "reconstructions.npz": npz_bytes(sample=result.sample, batches=np.array(list(result.snapshots)),
+                                                  reconstructions=np.stack(list(result.snapshots.values()))),
+                 "loss.png": loss_figure(result.loss, result.reconstruction_error, result.kl)}
+    for batches, images in result.snapshots.items():
+        artifacts[f"reconstructions-{batches}.png"] = reconstruction_figure(result.sample, images, batches)
+    seconds = float(result.seconds[-1])
+    return StageOutput(
+        kind="vae", config={**dataclasses.asdict(cfg), "seed": seed, "device": device}, parents=(explore_id,),
+        seed=seed, artifacts=artifacts,
+        metrics=long_metrics({"loss": result.loss, "reconstruction_error": result.reconstruction_error,
+                              "kl": result.kl, "time_s": result.seconds}),
+        summary={"batches": cfg.batches, "final_loss_50": float(result.loss[-50:].mean()),
+                 "batches_per_s": cfg.batches / seconds, "frames": int(len(frames))},
+        duration_s=time.perf_counter() - t0,
+    )
 
 
 def run_knowledge_amdp(cfg: KnowledgeAMDPConfig) -> tuple[StageOutput, AMDP, RegionPartition]:

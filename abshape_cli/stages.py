@@ -16,6 +16,7 @@ import queue as queue_module
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from abshape_cli import CODE_VERSION
@@ -30,11 +31,13 @@ from abshape_cli.partition import UniformPartition
 from abshape_cli.plotting import RunCurve, plot_comparison
 from abshape_cli.pipeline import (
     METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
-    run_knowledge_amdp, run_solve, run_train, train_config,
+    run_knowledge_amdp, run_rollouts, run_solve, run_train, run_vae, train_config,
 )
 from abshape_cli.presets import (
     AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig, is_flag_env,
 )
+from abshape_cli.rollouts import RolloutConfig
+from abshape_cli.vae import VAEConfig, pick_device
 from registry import RunStore
 
 STORE_ENV = "ABSHAPE_STORE"
@@ -140,6 +143,31 @@ def build_amdp_stage(store: RunStore, explore_id: str, cfg: AMDPConfig, *, force
     goal_mask(cfg.goal, partition.names, partition.centres())  # a bad goal fails here, before any write
     return _record(store, "amdp", dataclasses.asdict(cfg), (sid,), None, force,
                    lambda: run_amdp(sid, exploration, partition, cfg)[0])
+
+
+def rollout_stage(store: RunStore, cfg: RolloutConfig, seed: int, *, force: bool = False,
+                  report: Report | None = None) -> dict:
+    """Chapter 5: random rollouts on CarRacing, the VAE's frame dataset (§5.10)."""
+    return _record(store, "explore", {**dataclasses.asdict(cfg), "seed": seed}, (), seed, force,
+                   lambda: run_rollouts(cfg, seed, report))
+
+
+def load_frames(store: RunStore, explore_id: str) -> tuple[str, np.ndarray]:
+    stage = done_stage(store, explore_id, "explore")
+    names = {a["name"] for a in store.artifacts(stage["id"])}
+    if "frames.npz" not in names:
+        raise AbshapeError(f"exploration {stage['id']} has no frames: train-vae needs a CarRacing exploration "
+                           "(abshape explore --env abshape/CarRacingDiscrete-v0)")
+    return stage["id"], load_npz(store.read_artifact(stage["id"], "frames.npz"), f"frames {stage['id']}")["frames"]
+
+
+def vae_stage(store: RunStore, explore_id: str, cfg: VAEConfig, seed: int, device: str = "auto", *,
+              force: bool = False, report: Report | None = None) -> dict:
+    """``train-vae``: the VAE on an exploration's frames; loss curve and reconstructions as artifacts."""
+    device = pick_device(device)
+    sid, frames = load_frames(store, explore_id)
+    config = {**dataclasses.asdict(cfg), "seed": seed, "device": device}
+    return _record(store, "vae", config, (sid,), seed, force, lambda: run_vae(sid, frames, cfg, seed, device, report))
 
 
 def knowledge_amdp_stage(store: RunStore, cfg: KnowledgeAMDPConfig, *, force: bool = False) -> dict:
