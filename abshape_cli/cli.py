@@ -22,9 +22,7 @@ from abshape_cli import stages
 from abshape_cli.errors import AbshapeError
 from abshape_cli.partition import parse_bins
 from abshape_cli.envs import CAR_RACING
-from abshape_cli.presets import flag_preset, is_flag_env, preset, replace, solve_preset
-from abshape_cli.rollouts import RolloutConfig
-from abshape_cli.vae import VAEConfig
+from abshape_cli.presets import flag_preset, is_flag_env, lpsa_preset, preset, replace, solve_preset
 from registry import StoreError
 
 
@@ -66,6 +64,7 @@ ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", h
 
 Tiling = Annotated[int | None, typer.Option("--tiling", help="Flag Collection: k×k tiles as the abstraction (thesis §3.2).")]
 Abstraction = Annotated[str | None, typer.Option("--abstraction", help="Flag Collection: tiling or rooms (the map's hand labels).")]
+Profile = Annotated[str, typer.Option("--profile", help="CarRacing: small (a 2-core CPU, < 30 min) or paper (Table 5.2).")]
 MapFile = Annotated[str | None, typer.Option("--map", help="A map file of your own (with --env abshape/FlagCollection-v0).")]
 
 console = Console(stderr=True)
@@ -135,6 +134,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
             episodes: Annotated[int | None, typer.Option(help="Exploration episodes [preset].")] = None,
             epsilon: Annotated[float | None, typer.Option(help="ε of the least-count policy [preset].")] = None,
             action_repeat: Annotated[int | None, typer.Option(help="Ground steps per exploratory action [preset].")] = None,
+            profile: Profile = "small",
             seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Explore without learning and record every abstract transition (thesis §4.2.2)."""
     with user_errors():
@@ -144,7 +144,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
         if env == CAR_RACING:
             if partitions or explore_partitions or epsilon is not None or action_repeat is not None:
                 raise AbshapeError("CarRacing's exploration is random rollouts for the VAE: only --episodes and --seed apply")
-            cfg = replace(RolloutConfig(env), episodes=episodes)
+            cfg = replace(lpsa_preset(profile).rollouts, episodes=episodes)
             with progress_bars(as_json) as report:
                 result = stages.rollout_stage(stages.open_store(store), cfg, seed or 0, force=force, report=report)
             show(result, as_json)
@@ -203,11 +203,11 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
               latent: Annotated[int | None, typer.Option(help="Latent dimensions (§5.10: 128) [128].")] = None,
               snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [50,500,5000].")] = None,
               device: Annotated[str, typer.Option(help="auto (a GPU when there is one), cpu or cuda.")] = "auto",
-              seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
+              profile: Profile = "small", seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
     with user_errors():
         run_store = stages.existing_store(store)
-        cfg = replace(VAEConfig(), batches=batches, batch_size=batch_size, latent=latent,
+        cfg = replace(lpsa_preset(profile).vae, batches=batches, batch_size=batch_size, latent=latent,
                       snapshots=_bins(snapshots))
         with progress_bars(as_json) as report:
             result = stages.vae_stage(run_store, explore_id, cfg, seed or 0, device, force=force, report=report)
@@ -215,7 +215,8 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
 
 
 @app.command()
-def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl, or qlambda (Flag Collection).")] = "upsa", env: Env = "MountainCar-v0",
+def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Flag Collection); abstract or lpsa (CarRacing).")] = "upsa",
+          env: Env = "MountainCar-v0",
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
@@ -229,8 +230,12 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl, or qlambda (
           shape_on: Annotated[str | None, typer.Option(help="every-step or abstract-change [preset].")] = None,
           omega: Annotated[float | None, typer.Option(help="Shaping scale ω [preset].")] = None,
           tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
+          vae: Annotated[str | None, typer.Option("--vae", help="CarRacing abstract / lpsa: id of a finished train-vae.")] = None,
+          abstract_episodes: Annotated[int | None, typer.Option(help="CarRacing lpsa: the abstract agent's episodes [profile].")] = None,
+          profile: Profile = "small",
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train DQN (plain, shaped by UPSA or by MRL), or Q(λ) on Flag Collection (plain, tiling or rooms).
+    """Train DQN (plain, shaped by UPSA or by MRL), Q(λ) on Flag Collection (plain, tiling or rooms), or
+    on CarRacing the abstract agent on latents and the LPSA-shaped CNN DQN.
 
     Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
@@ -241,6 +246,14 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl, or qlambda (
         if method == "qlambda":
             base = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling)
             config = replace(base, qlambda=replace(base.qlambda, episodes=episodes), omega=omega)
+        elif env == CAR_RACING:
+            base = lpsa_preset(profile)
+            if method == "abstract":
+                episodes, abstract_episodes = None, episodes
+            config = replace(base, vae_id=vae, omega=omega, ground=replace(base.ground, episodes=episodes),
+                             abstract=replace(base.abstract, episodes=abstract_episodes))
+            if vae is not None:
+                config = replace(config, vae_id=stages.existing_store(store).get(vae)["id"])
         elif tiling or abstraction or map_file:
             raise AbshapeError("--tiling, --abstraction and --map are for --method qlambda on Flag Collection")
         else:

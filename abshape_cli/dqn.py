@@ -1,6 +1,7 @@
-"""Deep Q-Network (Mnih et al. 2015; thesis §2.4, the ground learner of Chapter 4).
+"""Deep Q-Network (Mnih et al. 2015; thesis §2.4, the ground learner of Chapters 4 and 5).
 
-An MLP Q-network, uniform replay, soft (Polyak) target updates with rate τ, an ε-greedy policy with ε
+An MLP Q-network (or, with ``frames=True``, Chapter 5's convolutional one on frame stacks, replayed from
+a buffer that keeps each frame once), uniform replay, soft (Polyak) target updates with rate τ, an ε-greedy policy with ε
 annealed linearly over the episodes (thesis §4.3), the Huber loss, and bootstrapping masked on
 termination only. Learning rate, γ, τ and the ε schedule come from thesis Table 4.1 through the
 presets; the network width, batch, replay size, warm-up and update frequency are ours (see
@@ -20,6 +21,8 @@ import torch
 from torch import nn
 
 from abshape_cli.errors import check
+from abshape_cli.frame_replay import FrameReplay
+from abshape_cli.ground_network import ground_greedy_action, ground_network, ground_q_values
 from abshape_cli.replay import Batch, ReplayBuffer
 
 
@@ -103,14 +106,21 @@ class QLearner(NamedTuple):
     optimizer: torch.optim.Optimizer
     online_params: list[torch.Tensor]
     target_params: list[torch.Tensor]
+    forward: Callable[[list[torch.Tensor], torch.Tensor], torch.Tensor]
+    """The network's forward pass on a parameter list (:func:`q_values` or ``ground_q_values``)."""
 
 
-def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig) -> QLearner:
-    online, target = q_network(n_inputs, n_actions, cfg.hidden), q_network(n_inputs, n_actions, cfg.hidden)
+def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig, *, frames: bool = False) -> QLearner:
+    """An MLP learner on ``n_inputs`` numbers, or with ``frames`` the convolutional one on frame stacks."""
+    def build():
+        return ground_network(n_actions) if frames else q_network(n_inputs, n_actions, cfg.hidden)
+
+    online, target = build(), build()
     target.load_state_dict(online.state_dict())
     # fused Adam: one kernel for all parameters, half the time of the foreach version on the CPU
     optimizer = torch.optim.Adam(online.parameters(), lr=cfg.learning_rate, fused=True)
-    return QLearner(online, target, optimizer, list(online.parameters()), list(target.parameters()))
+    return QLearner(online, target, optimizer, list(online.parameters()), list(target.parameters()),
+                    ground_q_values if frames else q_values)
 
 
 def greedy_action(weights: list[np.ndarray], obs: np.ndarray) -> int:
@@ -118,10 +128,15 @@ def greedy_action(weights: list[np.ndarray], obs: np.ndarray) -> int:
     parameters' memory (so they follow every optimiser step). For one observation this is ~6x faster
     than a torch call, and it runs on every environment step. ``weights``: W1, b1, W2, b2, … as in
     :func:`q_network` (Linear layers with ReLU between them)."""
+    return int(np.argmax(q_row(weights, obs)))
+
+
+def q_row(weights: list[np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """Q(obs, ·) by the MLP's forward pass in numpy (see :func:`greedy_action`)."""
     h = np.asarray(obs, dtype=np.float32).ravel()
     for i in range(0, len(weights) - 2, 2):
         h = np.maximum(weights[i] @ h + weights[i + 1], 0.0)
-    return int(np.argmax(weights[-2] @ h + weights[-1]))
+    return weights[-2] @ h + weights[-1]
 
 
 def q_values(params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
@@ -138,10 +153,10 @@ def update(batch: Batch, learner: QLearner, cfg: DQNConfig) -> float:
     with torch.no_grad():
         # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a')  (Mnih et al. 2015, eq. 2);
         # a truncated transition is not terminated, so it bootstraps
-        next_q = q_values(learner.target_params, next_obs).max(dim=1).values
+        next_q = learner.forward(learner.target_params, next_obs).max(dim=1).values
         td_target = reward + cfg.gamma * (1.0 - terminated) * next_q
     # Q(s, a) of the actions taken
-    q_taken = q_values(learner.online_params, obs).gather(1, action.unsqueeze(1)).squeeze(1)
+    q_taken = learner.forward(learner.online_params, obs).gather(1, action.unsqueeze(1)).squeeze(1)
     loss = nn.functional.smooth_l1_loss(q_taken, td_target)
     for p in learner.online_params:  # = optimizer.zero_grad(set_to_none=True), without its profiler hooks
         p.grad = None
@@ -161,16 +176,27 @@ def epsilon_at(episode: int, cfg: DQNConfig) -> float:
     return cfg.epsilon_start + fraction * (cfg.epsilon_end - cfg.epsilon_start)
 
 
-def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
-              on_episode: Callable[[int], None] | None = None) -> DQNResult:
-    """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics."""
+def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
+              frames: bool = False) -> DQNResult:
+    """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
+    ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
+    network, and a replay that stores each frame once."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     n_actions = int(env.action_space.n)
     obs_shape = env.observation_space.shape
-    learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg)
-    weights = [p.detach().numpy() for p in learner.online_params]
-    buffer = ReplayBuffer(cfg.buffer_size, obs_shape, rng)
+    learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg, frames=frames)
+    if frames:
+        buffer = FrameReplay(cfg.buffer_size, obs_shape[1:], rng, stack=obs_shape[0])
+
+        def act(obs):
+            return ground_greedy_action(learner.online_params, obs)
+    else:
+        buffer = ReplayBuffer(cfg.buffer_size, obs_shape, rng)
+        weights = [p.detach().numpy() for p in learner.online_params]
+
+        def act(obs):
+            return greedy_action(weights, obs)
 
     metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
     t0, steps = time.perf_counter(), 0
@@ -178,13 +204,14 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int,
     for episode in range(cfg.episodes):
         if episode:
             obs, _ = env.reset()
+        buffer.start_episode(obs)
         epsilon = epsilon_at(episode, cfg)
         learner_return, losses, done, info = 0.0, [], False, {}
         while not done:
             if rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                action = greedy_action(weights, obs)
+                action = act(obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
             buffer.add(obs, action, reward, next_obs, terminated)
             obs, done = next_obs, terminated or truncated

@@ -31,14 +31,14 @@ class FrameReplay:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.frames, self.action, self.reward, self.terminated, self.first))
 
-    def start_episode(self, frame: np.ndarray) -> None:
-        """The reset observation's newest frame."""
+    def start_episode(self, obs: np.ndarray) -> None:
+        """Keep the newest frame of the reset observation (a stack)."""
         self._episode_first = self.total
-        self._put(frame, 0, 0.0, False)
+        self._put(obs[-1], 0, 0.0, False)
 
-    def add(self, frame: np.ndarray, action: int, reward: float, terminated: bool) -> None:
-        """The newest frame of o' after taking ``action`` from the previous frame's stack."""
-        self._put(frame, action, reward, terminated)
+    def add(self, obs, action: int, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        """Keep the newest frame of o' (``obs`` is already stored: its frames are the previous ones)."""
+        self._put(next_obs[-1], action, reward, terminated)
 
     def _put(self, frame, action: int, reward: float, terminated: bool) -> None:
         i = self.total % self.capacity

@@ -1,5 +1,6 @@
 """Chapter 3's figures: the maps (Fig 3.1), a tiling drawn over a map (Fig 3.2), reward per episode for
-each abstraction (Fig 3.3) and the time each abstraction costs (Fig 3.4).
+each abstraction (Fig 3.3) and the time each abstraction costs (Fig 3.4); reward per episode is also
+Chapter 5's Fig 5.10.
 
 Pure plotting, as :mod:`abshape_cli.plotting`: layouts, partitions and per-run arrays in, files out.
 """
@@ -68,17 +69,20 @@ def plot_partition(layout: Layout, partition: RegionPartition, title: str, out: 
 
 
 def _label_order(label: str) -> tuple:
-    return (0, 0) if label == "Q(λ)" else (1, 0) if label == "rooms" else (2, int(label.split("×")[0]))
+    if "×" in label:
+        return (2, int(label.split("×")[0]))
+    return (0, 0) if label in ("Q(λ)", "dqn") else (1, 0) if label in ("rooms", "abstract") else (3, label)
 
 
-def plot_episodes(curves: list[EpisodeCurve], out: Path) -> list[Path]:
-    """Fig 3.3: per map, reward per episode smoothed over episodes/10 with a 95 % CI band, and unsmoothed."""
+def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = None) -> list[Path]:
+    """Figs 3.3 and 5.10: per environment, reward per episode smoothed over ``window`` episodes
+    (default: episodes/10, as Fig 3.3) with a 95 % CI band, and unsmoothed."""
     envs = sorted({c.env for c in curves})
     fig, axes = plt.subplots(len(envs), 2, figsize=(15, 4.4 * len(envs)), constrained_layout=True, squeeze=False)
     for (smoothed_ax, raw_ax), env in zip(axes, envs):
         runs = [c for c in curves if c.env == env]
         episodes = min(len(c.returns) for c in runs)
-        window = max(episodes // 10, 1)
+        window = window or max(episodes // 10, 1)
         x = np.arange(1, episodes + 1)
         for i, label in enumerate(sorted({c.label for c in runs}, key=_label_order)):
             group = [c for c in runs if c.label == label]

@@ -31,7 +31,11 @@ from abshape_cli.goal import goal_mask
 from abshape_cli.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.mrl import MRLPotential
 from abshape_cli.partition import UniformPartition
-from abshape_cli.presets import AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig
+from abshape_cli.car_racing import ground_observations
+from abshape_cli.lpsa import LatentEncoder, LatentObservations, LatentShaping
+from abshape_cli.presets import (
+    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig,
+)
 from abshape_cli.qlambda import train_qlambda
 from abshape_cli.rollouts import RolloutConfig, collect
 from abshape_cli.vae import VAEConfig, train_vae
@@ -40,7 +44,7 @@ from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from abshape_cli.value_iteration import VIResult, value_iteration
 from registry import derive_id
 
-METHODS = ("dqn", "upsa", "mrl", "qlambda")
+METHODS = ("dqn", "upsa", "mrl", "qlambda", "abstract", "lpsa")
 Report = Callable[[str, int, int], None]
 """A progress callback: (task label, done, total)."""
 
@@ -222,7 +226,21 @@ class Abstraction(NamedTuple):
     values: np.ndarray
 
 
-def train_config(method: str, preset: Preset | FlagPreset, seed: int) -> dict:
+class LatentAbstraction(NamedTuple):
+    """What Chapter 5's agents need from upstream: the parent stage's id (the VAE for the abstract
+    agent, the abstract agent for LPSA), the VAE's weights and latent size, the abstract agent's weights."""
+
+    parent_id: str
+    vae_weights: dict
+    latent: int
+    abstract_weights: dict | None = None
+
+
+def train_config(method: str, preset: Preset | FlagPreset | LPSAPreset, seed: int) -> dict:
+    if isinstance(preset, LPSAPreset):
+        agent = preset.abstract if method == "abstract" else preset.ground
+        config = {"method": method, "env": preset.env, "seed": seed, "dqn": dataclasses.asdict(agent)}
+        return config | ({"omega": preset.omega} if method == "lpsa" else {})
     if method == "qlambda":
         config = {"method": method, "env": preset.env, "seed": seed, "layout": preset.amdp.layout,
                   "abstraction": preset.amdp.abstraction, "tile": preset.amdp.tile,
@@ -240,6 +258,8 @@ def run_train(method: str, preset: Preset | FlagPreset, seed: int, abstraction: 
               report: Report | None = None) -> StageOutput:
     if method == "qlambda":
         return run_train_qlambda(preset, seed, abstraction, report)
+    if isinstance(preset, LPSAPreset):
+        return run_train_car_racing(method, preset, seed, abstraction, report)
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     env = make_env(preset.explore.env, action_repeat=preset.shaping.action_repeat)
@@ -302,6 +322,44 @@ def run_train_qlambda(preset: FlagPreset, seed: int, abstraction: Abstraction | 
                               "env_steps": np.cumsum(result.length), "epsilon": result.epsilon}),
         summary={"episodes": episodes, "env_steps": int(result.length.sum()), "train_seconds": float(result.time[-1]),
                  "steps_per_s": float(result.length.sum() / result.time[-1]),
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
+        duration_s=time.perf_counter() - t0,
+    )
+
+
+def run_train_car_racing(method: str, preset: LPSAPreset, seed: int, upstream: LatentAbstraction | None,
+                         report: Report | None = None) -> StageOutput:
+    """Chapter 5's agents on CarRacing: ``abstract`` (DQN on stacked latents, §5.11), ``dqn`` (the CNN
+    ground agent, §5.12.1) and ``lpsa`` (the same, shaped by the abstract agent's values, §5.12)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    env = make_env(preset.env)
+    cfg = preset.abstract if method == "abstract" else preset.ground
+    if method == "abstract":
+        env = LatentObservations(env, LatentEncoder(upstream.vae_weights, upstream.latent))
+    else:
+        if method == "lpsa":
+            weights = [w.numpy() for w in upstream.abstract_weights.values()]
+            env = LatentShaping(env, LatentEncoder(upstream.vae_weights, upstream.latent), weights,
+                                gamma=cfg.gamma, omega=preset.omega)
+        env = ground_observations(env)
+    label = f"{method} seed {seed}"
+    result = train_dqn(env, cfg, seed=seed, frames=method != "abstract",
+                       on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
+    weights = io.BytesIO()
+    torch.save(result.q_network, weights)
+    ep = result.episodes
+    means = trailing_means(ep.episode_return, 100)
+    seconds = float(ep.time[-1])
+    return StageOutput(
+        kind="train", config=train_config(method, preset, seed),
+        parents=(upstream.parent_id,) if upstream else (), seed=seed,
+        artifacts={"q_network.pt": weights.getvalue()},
+        metrics=long_metrics({"return": ep.episode_return, "learner_return": ep.learner_return, "length": ep.length,
+                              "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
+                              "td_loss": ep.td_loss}),
+        summary={"episodes": len(ep.episode_return), "env_steps": int(ep.length.sum()), "train_seconds": seconds,
+                 "steps_per_s": float(ep.length.sum() / seconds),
                  "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
         duration_s=time.perf_counter() - t0,
     )

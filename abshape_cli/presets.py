@@ -10,10 +10,12 @@ from dataclasses import dataclass
 
 from abshape_cli.amdp import REWARD_MODES
 from abshape_cli.dqn import DQNConfig
-from abshape_cli.envs import env_spec
+from abshape_cli.envs import CAR_RACING, env_spec
 from abshape_cli.errors import AbshapeError, check
 from abshape_cli.flag_collection import MAPS, env_id, load_layout
 from abshape_cli.qlambda import QLambdaConfig
+from abshape_cli.rollouts import RolloutConfig
+from abshape_cli.vae import VAEConfig
 from abshape_cli.shaping import SHAPE_ON
 from abshape_cli.value_iteration import UNSEEN_RULES
 
@@ -214,10 +216,13 @@ def solve_preset(env: str) -> SolveConfig:
     return FLAG_SOLVE if is_flag_env(env) else preset(env).solve
 
 
-def preset(env: str) -> Preset | FlagPreset:
-    """The thesis's settings for ``env``: Table 4.1 (UPSA domains) or §3.4 (Flag Collection maps)."""
+def preset(env: str) -> Preset | FlagPreset | LPSAPreset:
+    """The thesis's settings for ``env``: Table 4.1 (UPSA domains), §3.4 (Flag Collection maps) or
+    Table 5.2 (CarRacing: the small profile)."""
     if is_flag_env(env):
         return flag_preset(env)
+    if env == CAR_RACING:
+        return lpsa_preset("small")
     env_spec(env)
     return PRESETS[env]
 
@@ -225,3 +230,55 @@ def preset(env: str) -> Preset | FlagPreset:
 def replace(config, **changes):
     """``dataclasses.replace`` that ignores ``None`` (an option the user did not give)."""
     return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+
+
+# -- Chapter 5: LPSA on CarRacing ---------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LPSAPreset:
+    """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω."""
+
+    rollouts: RolloutConfig
+    vae: VAEConfig
+    abstract: DQNConfig
+    """The abstract agent on stacked latents (Table 5.2, right column)."""
+    ground: DQNConfig
+    """The ground agent on grey frame stacks (Table 5.2, left column), plain (``dqn``) or shaped (``lpsa``)."""
+    omega: float = 2.5e-3
+    """Shaping scale ω (Table 5.2)."""
+    vae_id: str | None = None
+    """The stored VAE the abstract and LPSA agents use (``abshape train --vae ID``)."""
+
+    @property
+    def env(self) -> str:
+        return self.rollouts.env
+
+
+def _table_5_2(**ours) -> DQNConfig:
+    """Table 5.2's DQN settings (both agents): α 4e−4, γ 0.95, τ 1e−2, ε 0.1 → 0.01, batch 128,
+    8 000 episodes, 10 000 warm-up steps; the rest ours."""
+    return replace(DQNConfig(episodes=8000, learning_rate=4e-4, gamma=0.95, tau=1e-2, epsilon_start=0.1,
+                             epsilon_end=0.01, batch_size=128, learning_starts=10_000), **ours)
+
+
+LPSA_PROFILES: dict[str, LPSAPreset] = {
+    # Table 5.2 and §5.10 at full scale: for a GPU machine (days on a CPU).
+    "paper": LPSAPreset(
+        rollouts=RolloutConfig(CAR_RACING), vae=VAEConfig(),
+        # ours: 2×256 for the abstract agent (Fig 5.8 is lost); 100 000 transitions of replay each
+        # (the ground agent's frames take 0.92 GB, see frame_replay.py)
+        abstract=_table_5_2(hidden=(256, 256), buffer_size=100_000),
+        ground=_table_5_2(buffer_size=100_000)),
+    # ours: every stage of the pipeline on a 2-core CPU in under 30 minutes; it shows the stages work
+    # and what the shaping does early on, not the thesis's scores.
+    "small": LPSAPreset(
+        rollouts=RolloutConfig(CAR_RACING, episodes=20), vae=VAEConfig(batches=300, snapshots=(50, 150, 300)),
+        abstract=_table_5_2(episodes=150, hidden=(256, 256), buffer_size=20_000, learning_starts=1_000),
+        ground=_table_5_2(episodes=60, buffer_size=20_000, learning_starts=1_000, train_frequency=2)),
+}
+
+
+def lpsa_preset(profile: str = "small") -> LPSAPreset:
+    if profile not in LPSA_PROFILES:
+        raise AbshapeError(f"unknown profile '{profile}'; choose one of: {', '.join(LPSA_PROFILES)}")
+    return LPSA_PROFILES[profile]

@@ -29,6 +29,9 @@ class ReplayBuffer:
         self.terminated = np.zeros(capacity, dtype=np.float32)
         self.size = self.position = 0
 
+    def start_episode(self, obs) -> None:
+        """Nothing to do: each transition stores both its observations (see ``FrameReplay``)."""
+
     def add(self, obs, action: int, reward: float, next_obs, terminated: bool) -> None:
         i = self.position
         self.obs[i], self.action[i], self.reward[i] = obs, action, reward

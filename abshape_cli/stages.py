@@ -9,6 +9,7 @@ run in worker processes; only this, the coordinating process, writes to the stor
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import multiprocessing
 import os
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.amdp import AMDP
@@ -30,11 +32,12 @@ from abshape_cli.knowledge_amdp import RegionPartition, room_partition, tile_par
 from abshape_cli.partition import UniformPartition
 from abshape_cli.plotting import RunCurve, plot_comparison
 from abshape_cli.pipeline import (
-    METHODS, Abstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
+    METHODS, Abstraction, LatentAbstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
     run_knowledge_amdp, run_rollouts, run_solve, run_train, run_vae, train_config,
 )
+from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import (
-    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, Preset, SolveConfig, is_flag_env,
+    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env,
 )
 from abshape_cli.rollouts import RolloutConfig
 from abshape_cli.vae import VAEConfig, pick_device
@@ -187,9 +190,27 @@ def solve_stage(store: RunStore, amdp_id: str, cfg: SolveConfig, *, force: bool 
 def check_method(method: str, env: str | None = None) -> None:
     if method not in METHODS:
         raise AbshapeError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
-    if env is not None and (method == "qlambda") != is_flag_env(env):
-        raise AbshapeError("Flag Collection maps are learned by --method qlambda, and qlambda learns only on them "
-                           f"(got --method {method} --env {env})")
+    if env is None:
+        return
+    kind = "flag" if is_flag_env(env) else "car" if env == CAR_RACING else "control"
+    allowed = {"flag": ("qlambda",), "car": ("dqn", "abstract", "lpsa"), "control": ("dqn", "upsa", "mrl")}[kind]
+    if method not in allowed:
+        raise AbshapeError(f"--method {method} does not train on {env}; there choose one of: {', '.join(allowed)}")
+
+
+def load_vae(store: RunStore, vae_id: str | None) -> tuple[str, dict, int]:
+    """A finished VAE's id, weights and latent size."""
+    if vae_id is None:
+        raise AbshapeError("--method abstract and lpsa need --vae ID (a finished `abshape train-vae`)")
+    stage = done_stage(store, vae_id, "vae")
+    return stage["id"], _torch_artifact(store, stage["id"], "vae.pt"), stage["config"]["latent"]
+
+
+def _torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
+    try:
+        return torch.load(io.BytesIO(store.read_artifact(stage_id, name)))
+    except (RuntimeError, EOFError, ValueError) as error:
+        raise AbshapeError(f"artifact {name} of {stage_id} is unreadable ({error}); rerun that stage with --force") from None
 
 
 def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None,
@@ -208,6 +229,8 @@ def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None
         def report(label: str, done: int, total: int) -> None:
             progress.put_nowait((label, done, total))
     outputs: list[StageOutput] = []
+    if isinstance(preset, LPSAPreset):
+        return _lpsa_job(method, preset, seed, loaded, report)
     abstraction = loaded.get("abstraction")
     if abstraction is None and _shaped_by_amdp(method, preset):
         if "amdp" in loaded:
@@ -234,8 +257,25 @@ def seed_job(method: str, preset: Preset, seed: int, loaded: dict, progress=None
     return outputs
 
 
-def _shaped_by_amdp(method: str, preset: Preset | FlagPreset) -> bool:
+def _shaped_by_amdp(method: str, preset: Preset | FlagPreset | LPSAPreset) -> bool:
     return method == "upsa" or (method == "qlambda" and preset.amdp.abstraction != "none")
+
+
+def _lpsa_job(method: str, preset: LPSAPreset, seed: int, loaded: dict, report) -> list[StageOutput]:
+    """Chapter 5: the abstract agent (for ``abstract``, or first for ``lpsa`` when none is stored), then LPSA."""
+    if method == "dqn":
+        return [run_train(method, preset, seed, None, report)]
+    vae_id, vae_weights, latent = loaded["vae"]
+    outputs = []
+    abstract = loaded.get("abstract")
+    if abstract is None:
+        outputs.append(run_train("abstract", preset, seed, LatentAbstraction(vae_id, vae_weights, latent), report))
+        if method == "abstract":
+            return outputs
+        abstract = (outputs[0].id, torch.load(io.BytesIO(outputs[0].artifacts["q_network.pt"])))
+    outputs.append(run_train(method, preset, seed, LatentAbstraction(abstract[0], vae_weights, latent, abstract[1]),
+                             report))
+    return outputs
 
 
 def _chain(store: RunStore, method: str, preset: Preset, seed: int) -> list[tuple]:
@@ -243,6 +283,13 @@ def _chain(store: RunStore, method: str, preset: Preset, seed: int) -> list[tupl
     chain: list[tuple] = []
     parents: tuple[str, ...] = ()
     upstream_stages = []
+    if isinstance(preset, LPSAPreset):
+        if method == "dqn":
+            return [("train", train_config(method, preset, seed), ())]
+        abstract = ("train", train_config("abstract", preset, seed), (store.get(preset.vae_id)["id"],))
+        if method == "abstract":
+            return [abstract]
+        return [abstract, ("train", train_config(method, preset, seed), (store.stage_id(*abstract),))]
     if method == "upsa":
         upstream_stages = [("explore", explore_config(preset.explore, seed)), ("amdp", dataclasses.asdict(preset.amdp)),
                            ("solve", dataclasses.asdict(preset.solve))]
@@ -264,7 +311,9 @@ def _plan(store: RunStore, chain: list[tuple], force: bool) -> tuple[list[tuple]
     if last_done >= 0:
         sid = store.stage_id(*chain[last_done])
         kind = chain[last_done][0]
-        if kind == "solve":
+        if kind == "train":  # LPSA's abstract agent
+            loaded["abstract"] = (sid, _torch_artifact(store, sid, "q_network.pt"))
+        elif kind == "solve":
             loaded["abstraction"] = load_abstraction(store, sid)
         elif kind == "amdp":
             loaded["amdp"] = (sid, *load_amdp(store, sid))
@@ -273,12 +322,16 @@ def _plan(store: RunStore, chain: list[tuple], force: bool) -> tuple[list[tuple]
     return chain[last_done + 1:], loaded
 
 
-def train_stage(store: RunStore, method: str, preset: Preset | FlagPreset, seeds: list[int], *, jobs: int = 1,
-                force: bool = False, report: Report | None = None) -> list[dict]:
+def train_stage(store: RunStore, method: str, preset: Preset | FlagPreset | LPSAPreset, seeds: list[int], *,
+                jobs: int = 1, force: bool = False, report: Report | None = None) -> list[dict]:
     """Train ``method`` for each seed, running (or reusing) the upstream stages it needs."""
-    check_method(method, preset.env if isinstance(preset, FlagPreset) else preset.explore.env)
+    check_method(method, preset.explore.env if isinstance(preset, Preset) else preset.env)
+    vae = load_vae(store, preset.vae_id) if method in ("abstract", "lpsa") else None  # may raise, writes nothing
     chains = {seed: _chain(store, method, preset, seed) for seed in seeds}
     plans = {seed: _plan(store, chains[seed], force) for seed in seeds}  # loads: may raise, writes nothing
+    if vae is not None:
+        for _, loaded in plans.values():
+            loaded["vae"] = vae
     to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
     started = {seed: [store.start(kind, config, parents, seed=seed) for kind, config, parents in chain]
                for seed, (chain, _) in to_run.items()}
@@ -436,7 +489,27 @@ def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out:
         return plot_timing([episode_curve(store, run) for run in runs], out)
     if all(tabular):
         return plot_episodes([episode_curve(store, run) for run in runs], out)
+    car = [run["config"]["env"] == CAR_RACING for run in runs]
+    if any(car) and not all(car):
+        raise AbshapeError("CarRacing runs are plotted against episodes, the others against time; plot them apart with --env")
+    if all(car):
+        return plot_episodes([episode_curve(store, run) for run in runs], out, window) + [steps_table(runs, out)]
     return plot_comparison([run_curve(store, run) for run in runs], out, window=window)
+
+
+def steps_table(runs: list[dict], out: Path) -> Path:
+    """Table 5.3: agent steps per second of each method (mean ± 95 % CI over its runs), as markdown."""
+    from abshape_cli.plotting import mean_ci
+
+    lines = ["| agent | runs | agent steps per second |", "|---|---|---|"]
+    for label in sorted({run_label(r["config"]) for r in runs}):
+        rates = np.array([[r["summary"]["steps_per_s"]] for r in runs if run_label(r["config"]) == label])
+        mean, half = mean_ci(rates)
+        spread = "" if np.isnan(half[0]) else f" ± {half[0]:.2f}"
+        lines.append(f"| {label} | {len(rates)} | {mean[0]:.2f}{spread} |")
+    path = out.with_name(out.name + "-steps-per-second.md")
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def plot_maps_stage(out: Path) -> list[Path]:

@@ -207,8 +207,8 @@ def test_build_amdp_solve_and_train_from_the_cli(cli, tmp_path):
 
 
 FLAG_BAD_INPUTS = [
-    (["train", "--method", "upsa", "--env", STANDARD], "--method qlambda"),
-    (["train", "--method", "qlambda", "--env", "MountainCar-v0"], "--method qlambda"),
+    (["train", "--method", "upsa", "--env", STANDARD], "choose one of: qlambda"),
+    (["train", "--method", "qlambda", "--env", "MountainCar-v0"], "does not train on MountainCar-v0"),
     (["train", "--method", "dqn", "--tiling", "5"], "for --method qlambda"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--abstraction", "boxes"], "abstraction in"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--tiling", "0"], "tile size"),

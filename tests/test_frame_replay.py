@@ -31,12 +31,12 @@ def test_rebuilt_stacks_equal_gymnasiums_frame_stack_and_each_frame_is_stored_on
     stored = {}
     for _ in range(6):
         obs, _ = env.reset()
-        replay.start_episode(obs[-1])
+        replay.start_episode(obs)
         done = False
         while not done:
             action = int(obs[-1, 0, 0]) % 3
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            replay.add(next_obs[-1], action, reward, terminated)
+            replay.add(obs, action, reward, next_obs, terminated)
             stored[int(next_obs[-1, 0, 0])] = (obs.copy(), action, reward, next_obs.copy(), terminated)
             obs, done = next_obs, terminated or truncated
     assert replay.total == 6 * 6  # 6 frames per episode: the reset frame and 5 steps
@@ -49,9 +49,9 @@ def test_rebuilt_stacks_equal_gymnasiums_frame_stack_and_each_frame_is_stored_on
 
 def test_ring_overwrites_oldest_and_never_samples_a_broken_stack():
     replay = FrameReplay(capacity=10, frame_shape=(1,), rng=np.random.default_rng(1))
-    replay.start_episode(np.array([0]))
+    replay.start_episode(np.array([[0]]))
     for k in range(1, 40):
-        replay.add(np.array([k]), 0, 0.0, False)
+        replay.add(None, 0, 0.0, np.array([[k]]), False)
     batch = replay.sample(500)
     newest = batch.next_obs[:, -1, 0]
     assert newest.min() >= 40 - 10 + 4 and newest.max() == 39

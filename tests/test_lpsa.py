@@ -2,6 +2,7 @@
 
 import io
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -74,6 +75,93 @@ def test_explore_and_train_vae_from_the_cli(cli, tmp_path):
     (["explore", "--env", CAR, "--partitions", "5,5"], "only --episodes"),
 ])
 def test_vae_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
+    upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")
+    args = [upsa["id"] if a == "UPSA" else a for a in args]
+    before = store_state(tmp_path / STORE)
+    code, out, err = cli(*args)
+    assert code == 2 and err.startswith("error:") and message in err and len(err.strip().splitlines()) == 1, err
+    assert store_state(tmp_path / STORE) == before
+
+
+# -- the agents ------------------------------------------------------------------------------------
+
+def test_ground_network_learns_from_frame_replay():
+    from abshape_cli.dqn import DQNConfig, q_learner, update
+    from abshape_cli.frame_replay import FrameReplay
+    from abshape_cli.ground_network import ground_greedy_action
+
+    learner = q_learner(0, 20, DQNConfig(batch_size=8), frames=True)
+    replay = FrameReplay(64, (96, 96), np.random.default_rng(0))
+    obs = np.zeros((4, 96, 96), np.uint8)
+    replay.start_episode(obs)
+    for k in range(20):
+        next_obs = np.concatenate([obs[1:], np.full((1, 96, 96), k, np.uint8)])
+        replay.add(obs, k % 20, 1.0, next_obs, k == 19)
+        obs = next_obs
+    before = [p.detach().clone() for p in learner.online_params]
+    loss = update(replay.sample(8), learner, DQNConfig(batch_size=8))
+    assert np.isfinite(loss) and any(not torch.equal(a, b) for a, b in zip(before, learner.online_params))
+    assert 0 <= ground_greedy_action(learner.online_params, obs) < 20
+
+
+def test_latent_shaping_adds_the_discounted_difference_of_abstract_values():
+    from abshape_cli.lpsa import LatentShaping
+
+    class Frames(gym.Env):
+        observation_space = gym.spaces.Box(0, 255, (96, 96, 3), np.uint8)
+        action_space = gym.spaces.Discrete(2)
+
+        def reset(self, *, seed=None, options=None):
+            self.t = 0
+            return np.zeros((96, 96, 3), np.uint8), {}
+
+        def step(self, action):
+            self.t += 1
+            return np.full((96, 96, 3), 60 * self.t, np.uint8), -0.1, self.t == 3, False, {}
+
+    class Encoder:  # latent = the frame's mean brightness, twice
+        latent = 2
+
+        def __call__(self, frame):
+            return np.full(2, frame.mean() / 255, np.float32)
+
+    weights = [np.ones((3, 8), np.float32), np.zeros(3, np.float32)]  # Q = sum of the stacked latents
+    env = LatentShaping(Frames(), Encoder(), weights, gamma=0.9, omega=2.0)
+    env.reset()
+    phis = [0.0]
+    for t in (1, 2):
+        _, reward, _, _, info = env.step(0)
+        latents = [0, 0, 0, 60 / 255] if t == 1 else [0, 0, 60 / 255, 120 / 255]
+        phis.append(2 * sum(latents))
+        assert info["raw_reward"] == -0.1
+        assert info["shaping"] == pytest.approx(2.0 * (0.9 * phis[-1] - phis[-2]), rel=1e-5)
+    _, _, terminated, _, info = env.step(0)
+    assert terminated and info["shaping"] == pytest.approx(2.0 * (0.0 - phis[-1]), rel=1e-5)  # Φ(terminal) = 0
+
+
+def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
+    explored = run_json(cli, "explore", "--env", CAR, "--episodes", "1")
+    vae = run_json(cli, "train-vae", "--explore", explored["id"], "--batches", "2", "--batch-size", "8",
+                   "--snapshots", "1", "--device", "cpu")
+    [lpsa] = run_json(cli, "train", "--method", "lpsa", "--env", CAR, "--vae", vae["id"][:8], "--episodes", "2",
+                      "--abstract-episodes", "3")
+    [abstract] = run_json(cli, "train", "--method", "abstract", "--env", CAR, "--vae", vae["id"], "--episodes", "3")
+    assert abstract["reused"] and lpsa["parents"] == [abstract["id"]] and abstract["parents"] == [vae["id"]]
+    assert lpsa["config"]["omega"] == 2.5e-3 and lpsa["summary"]["episodes"] == 2
+    [dqn] = run_json(cli, "train", "--method", "dqn", "--env", CAR, "--episodes", "2")
+    assert dqn["parents"] == [] and dqn["config"]["dqn"]["learning_rate"] == 4e-4
+    code, out, err = cli("plot", "--env", CAR, "--window", "2", "--out", "fig510")
+    assert code == 0 and "steps-per-second" in out, err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--method", "lpsa", "--env", CAR], "need --vae"),
+    (["train", "--method", "abstract", "--env", CAR, "--vae", "UPSA"], "not a vae stage"),
+    (["train", "--method", "upsa", "--env", CAR], "does not train on"),
+    (["train", "--method", "lpsa", "--env", "MountainCar-v0"], "does not train on"),
+    (["train", "--method", "lpsa", "--env", CAR, "--profile", "huge"], "unknown profile"),
+])
+def test_lpsa_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")
     args = [upsa["id"] if a == "UPSA" else a for a in args]
     before = store_state(tmp_path / STORE)
