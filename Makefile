@@ -9,7 +9,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar results-ch4 results-ch3 upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar results-ch4 results-ch3 results-ch5 upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -41,7 +41,7 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/dqn_speed.py
 
-reproduce: results-mountaincar upsa-readings results-ch3  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -55,6 +55,9 @@ results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five ma
 		--maps Standard,Open,Strips,HighConnectivity,LowConnectivity
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
 		--json docs/results/chapter3-big.json --figures docs/figures/big
+
+results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA on CarRacing, 3 seeds (< 30 min)
+	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2
 
 upsa-readings: $(STAMP)  ## the open readings of SPEC §2 on MountainCar-v0, 5 seeds (~25 min)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4

@@ -1,0 +1,89 @@
+"""Chapter 5's pipeline end to end — rollouts, VAE, abstract agent, DQN and LPSA on CarRacing — with
+Figs 5.5–5.7 (VAE), Fig 5.10 and Table 5.3, and the speed numbers.
+
+Profiles (abshape_cli/presets.py): ``small`` runs everything on a 2-core CPU in under 30 minutes; it
+shows that each stage works and what the shaping does early on, not the thesis's scores. ``paper`` is
+Table 5.2 (8 000 episodes per agent) for a GPU machine. Reports, per agent: episodes, agent steps,
+best and final 10-episode mean return, agent steps per second (Table 5.3); and the VAE's loss and
+batches per second. Run: `make results-ch5` (small), or
+`python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from chapter4_results import ci
+from machine import describe
+
+from abshape_cli.analysis import trailing_means
+from abshape_cli.envs import CAR_RACING
+from abshape_cli.presets import lpsa_preset, replace
+from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, rollout_stage, train_stage, vae_stage
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--profile", default="small")
+    parser.add_argument("--seeds", default="0-2")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--device", default="auto", help="for the VAE")
+    parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200)")
+    parser.add_argument("--figures", default="docs/figures/chapter5")
+    parser.add_argument("--json", default="docs/results/chapter5-small.json")
+    args = parser.parse_args()
+    store = open_store(args.store)
+    seeds = parse_seeds(None, args.seeds)
+    preset = lpsa_preset(args.profile)
+    figures = Path(args.figures)
+    figures.mkdir(parents=True, exist_ok=True)
+    report = {"machine": describe(), "profile": args.profile, "seeds": seeds, "stages": {}}
+    wall = {}
+
+    t0 = time.perf_counter()
+    explored = rollout_stage(store, preset.rollouts, 0)
+    wall["rollouts"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    vae = vae_stage(store, explored["id"], preset.vae, 0, args.device)
+    wall["vae"] = time.perf_counter() - t0
+    for name in [a["name"] for a in store.artifacts(vae["id"])]:
+        if name.endswith(".png"):
+            (figures / f"vae-{name}").write_bytes(store.read_artifact(vae["id"], name))
+    report["stages"] = {"rollouts": explored["summary"], "vae": vae["summary"]}
+    print(f"rollouts: {explored['summary']} ({wall['rollouts']:.0f} s)\nvae: {vae['summary']} ({wall['vae']:.0f} s)")
+
+    preset = replace(preset, vae_id=vae["id"])
+    ids, agents = [], {}
+    for method in ("abstract", "dqn", "lpsa"):  # lpsa reuses the abstract agents trained just before
+        t0 = time.perf_counter()
+        runs = train_stage(store, method, preset, seeds, jobs=args.jobs)
+        wall[method] = time.perf_counter() - t0
+        ids += [r["id"] for r in runs]
+        rows = []
+        for run in runs:
+            returns = metrics_frame(store, run["id"])["return"].to_numpy()
+            means = trailing_means(returns, 10)
+            rows.append({"id": run["id"], "episodes": len(returns), "env_steps": run["summary"]["env_steps"],
+                         "best_mean_10": float(means.max()), "final_mean_10": float(means[-1]),
+                         "mean_return": float(returns.mean()), "steps_per_s": run["summary"]["steps_per_s"]})
+        agents[method] = rows
+    report["agents"], report["wall_s"] = agents, wall
+    print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
+          "| agent steps/s (Table 5.3) |\n|---|---|---|---|---|---|---|")
+    for method, rows in agents.items():
+        print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | {ci([r['mean_return'] for r in rows])} | "
+              f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
+              f"{ci([r['steps_per_s'] for r in rows])} |")
+    paths = plot_stage(store, ids, CAR_RACING, figures / "figure-5-10", args.window)
+    print("\nwall times (s):", {k: round(v) for k, v in wall.items()}, "\nfigures:", *paths)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
