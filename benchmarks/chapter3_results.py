@@ -31,9 +31,9 @@ from abshape_cli.stages import episode_curve, open_store, parse_seeds, train_sta
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as
-small, Standard's 3 and 7 made 3× larger; on the other maps 3, 5, 7 and 10 (ours, to fit 10 seeds on
-2 cores)."""
-DEFAULT_TILINGS = (3, 5, 7, 10)
+small, Standard's 3 and 7 made 3× larger; on the other maps 3, 5 and 10 (ours, to fit 10 seeds on 2
+cores)."""
+DEFAULT_TILINGS = (3, 5, 10)
 
 
 def optimal_return(layout: Layout) -> float:
