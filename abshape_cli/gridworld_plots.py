@@ -14,7 +14,7 @@ import numpy as np
 
 from abshape_cli.flag_collection import Layout
 from abshape_cli.knowledge_amdp import RegionPartition
-from abshape_cli.plotting import mean_ci, plt, smooth
+from abshape_cli.plotting import mean_ci, plt, save_figure, smooth
 
 
 @dataclass(frozen=True)
@@ -26,15 +26,6 @@ class EpisodeCurve:
     returns: np.ndarray
     seconds: float
     """Wall time of the run: building and solving its AMDP plus all its episodes (Fig 3.4)."""
-
-
-def _save(fig, out: Path) -> list[Path]:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
-    for path in paths:
-        fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return paths
 
 
 def _draw_map(ax, layout: Layout, title: str) -> None:
@@ -55,7 +46,7 @@ def plot_maps(layouts: dict[str, Layout], out: Path) -> list[Path]:
         _draw_map(ax, layout, f"{name} ({layout.width}×{layout.height})")
     for ax in axes.ravel()[len(layouts):]:
         ax.axis("off")
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_partition(layout: Layout, partition: RegionPartition, title: str, out: Path) -> list[Path]:
@@ -65,7 +56,7 @@ def plot_partition(layout: Layout, partition: RegionPartition, title: str, out: 
     fig, ax = plt.subplots(figsize=(8, 8 * layout.height / layout.width + 0.6), constrained_layout=True)
     _draw_map(ax, layout, title)
     ax.imshow(labels % 10, cmap="tab10", alpha=0.45, interpolation="nearest", vmin=0, vmax=9)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def _label_order(label: str) -> tuple:
@@ -100,7 +91,7 @@ def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = No
             ax.set_ylabel("episode return (unshaped)")
             ax.grid(alpha=0.3)
         smoothed_ax.legend(loc="lower right", fontsize=7)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_timing(curves: list[EpisodeCurve], out: Path) -> list[Path]:
@@ -118,4 +109,4 @@ def plot_timing(curves: list[EpisodeCurve], out: Path) -> list[Path]:
         ax.set_title(f"{env}: time to solve the AMDP and run {episodes} episodes (n={len(groups[0])} per bar)")
         ax.set_ylabel("seconds")
         ax.grid(alpha=0.3, axis="y")
-    return _save(fig, out)
+    return save_figure(fig, out)

@@ -125,6 +125,11 @@ def plot_comparison(curves: list[RunCurve], out: Path, *, window: int = 25, poin
         _draw_row(row, [c for c in curves if c.env == env], window, points)
     fig.suptitle("mean ± 95 % CI (Student t) across seeds; dotted line: end of UPSA's exploration (AMDP built "
                  "and solved); time axes cut at the fastest method's finish", fontsize=10)
+    return save_figure(fig, out)
+
+
+def save_figure(fig, out: Path) -> list[Path]:
+    """Write ``out.png`` and ``out.pdf`` and close the figure."""
     out.parent.mkdir(parents=True, exist_ok=True)
     paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
     for path in paths:

@@ -28,3 +28,13 @@ def run_json(cli, *args):
     code, out, err = cli(*args, "--json")
     assert code == 0, err
     return json.loads(out)
+
+
+def assert_user_error(cli, root: Path, args, message: str) -> None:
+    """A user's mistake: exit 2, one line ``error: …`` containing ``message``, the store at ``root`` unchanged."""
+    before = store_state(root)
+    code, out, err = cli(*args)
+    assert code == 2, (out, err)
+    assert err.startswith("error:") and message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert store_state(root) == before

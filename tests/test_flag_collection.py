@@ -12,7 +12,7 @@ from abshape_cli.flag_collection import MAPS, FlagCollectionEnv, env_id, load_la
 from abshape_cli.knowledge_amdp import FLAG_REWARD, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.qlambda import QLambdaConfig, train_qlambda
 from abshape_cli.value_iteration import value_iteration
-from cli_helpers import STORE, run_json, store_state
+from cli_helpers import STORE, assert_user_error, run_json
 
 TINY = """; a 5x3 corridor: S . F . G
 #######
@@ -227,12 +227,7 @@ FLAG_BAD_INPUTS = [
 @pytest.mark.parametrize("args, message", FLAG_BAD_INPUTS)
 def test_flag_collection_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     run_json(cli, "build-amdp", "--env", STANDARD, "--tiling", "7")
-    before = store_state(tmp_path / STORE)
-    code, out, err = cli(*args)
-    assert code == 2, (out, err)
-    assert err.startswith("error:") and message in err and "Traceback" not in err, err
-    assert len(err.strip().splitlines()) == 1
-    assert store_state(tmp_path / STORE) == before
+    assert_user_error(cli, tmp_path / STORE, args, message)
 
 
 def test_malformed_map_file_is_a_user_error(cli, tmp_path):

@@ -12,7 +12,7 @@ from abshape_cli.car_racing import ACTIONS
 from abshape_cli.envs import make_env
 from abshape_cli.rollouts import CHOICES, PUSH, RolloutConfig, collect
 from abshape_cli.vae import ConvVAE, VAEConfig, train_vae, vae_loss
-from cli_helpers import SMALL, STORE, run_json, store_state
+from cli_helpers import SMALL, STORE, assert_user_error, run_json
 from registry import RunStore
 
 CAR = "abshape/CarRacingDiscrete-v0"
@@ -65,22 +65,6 @@ def test_explore_and_train_vae_from_the_cli(cli, tmp_path):
         assert name in out
     state = torch.load(io.BytesIO(RunStore(tmp_path / STORE, code_version=CODE_VERSION).read_artifact(vae["id"], "vae.pt")))
     assert state["mu.weight"].shape == (8, 1024)
-
-
-@pytest.mark.parametrize("args, message", [
-    (["train-vae", "--explore", "deadbeef"], "does not exist"),
-    (["train-vae", "--explore", "UPSA", "--batches", "0"], "VAE batches"),
-    (["train-vae", "--explore", "UPSA"], "has no frames"),
-    (["train-vae", "--explore", "UPSA", "--device", "tpu"], "device"),
-    (["explore", "--env", CAR, "--partitions", "5,5"], "only --episodes"),
-])
-def test_vae_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
-    upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")
-    args = [upsa["id"] if a == "UPSA" else a for a in args]
-    before = store_state(tmp_path / STORE)
-    code, out, err = cli(*args)
-    assert code == 2 and err.startswith("error:") and message in err and len(err.strip().splitlines()) == 1, err
-    assert store_state(tmp_path / STORE) == before
 
 
 # -- the agents ------------------------------------------------------------------------------------
@@ -155,16 +139,17 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
 
 
 @pytest.mark.parametrize("args, message", [
+    (["train-vae", "--explore", "deadbeef"], "does not exist"),
+    (["train-vae", "--explore", "UPSA", "--batches", "0"], "VAE batches"),
+    (["train-vae", "--explore", "UPSA"], "has no frames"),
+    (["train-vae", "--explore", "UPSA", "--device", "tpu"], "device"),
+    (["explore", "--env", CAR, "--partitions", "5,5"], "only --episodes"),
     (["train", "--method", "lpsa", "--env", CAR], "need --vae"),
     (["train", "--method", "abstract", "--env", CAR, "--vae", "UPSA"], "not a vae stage"),
     (["train", "--method", "upsa", "--env", CAR], "does not train on"),
     (["train", "--method", "lpsa", "--env", "MountainCar-v0"], "does not train on"),
     (["train", "--method", "lpsa", "--env", CAR, "--profile", "huge"], "unknown profile"),
 ])
-def test_lpsa_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
+def test_chapter5_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")
-    args = [upsa["id"] if a == "UPSA" else a for a in args]
-    before = store_state(tmp_path / STORE)
-    code, out, err = cli(*args)
-    assert code == 2 and err.startswith("error:") and message in err and len(err.strip().splitlines()) == 1, err
-    assert store_state(tmp_path / STORE) == before
+    assert_user_error(cli, tmp_path / STORE, [upsa["id"] if a == "UPSA" else a for a in args], message)
