@@ -1,0 +1,79 @@
+"""Chapter 5's speed and memory numbers: VAE batches/s, ground (CNN) and abstract DQN updates/s, the
+encoder's time per frame, and the frame replay's memory per 100 000 transitions.
+
+Each rate is the best of 3 timings of a few dozen calls on random data, one torch thread per process
+unless ``--threads``; the memory is exact (arrays allocated, not estimated).
+Run on a quiet machine: `python benchmarks/lpsa_speed.py` (add `--device cuda` on a GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from machine import describe
+
+from abshape_cli.dqn import DQNConfig, q_learner, update
+from abshape_cli.frame_replay import FrameReplay
+from abshape_cli.lpsa import LatentEncoder
+from abshape_cli.replay import Batch
+from abshape_cli.vae import ConvVAE, to_tensor, vae_loss
+
+
+def best_rate(step, calls: int) -> float:
+    best = 0.0
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            step()
+        best = max(best, calls / (time.perf_counter() - t0))
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="for the VAE")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(describe(), f"torch threads {args.threads}, VAE on {args.device}")
+    rng = np.random.default_rng(0)
+
+    model = ConvVAE(128).to(args.device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
+    frames = rng.integers(0, 256, (1024, 64, 64, 3), dtype=np.uint8)
+
+    def vae_step():
+        x = to_tensor(frames[rng.integers(1024, size=128)], args.device)
+        recon, mu, logvar = model(x)
+        loss = vae_loss(recon, x, mu, logvar)[0]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+
+    print(f"| VAE batches of 128 per second | {best_rate(vae_step, 5 if args.device == 'cpu' else 50):.2f} |")
+
+    cfg = DQNConfig(batch_size=128, learning_rate=4e-4, gamma=0.95)
+    ground = q_learner(0, 20, cfg, frames=True)
+    stacks = rng.integers(0, 256, (128, 4, 96, 96), dtype=np.uint8)
+    batch = Batch(stacks, rng.integers(20, size=128), rng.random(128, dtype=np.float32), stacks,
+                  np.zeros(128, np.float32))
+    print(f"| ground (CNN) DQN updates of 128 per second | {best_rate(lambda: update(batch, ground, cfg), 10):.1f} |")
+    abstract = q_learner(512, 20, DQNConfig(batch_size=128, hidden=(256, 256)))
+    latents = rng.standard_normal((128, 512)).astype(np.float32)
+    lbatch = Batch(latents, batch.action, batch.reward, latents, batch.terminated)
+    print(f"| abstract DQN updates of 128 per second | {best_rate(lambda: update(lbatch, abstract, cfg), 100):.0f} |")
+    encoder = LatentEncoder({k: v.cpu() for k, v in model.state_dict().items()}, 128)
+    frame = rng.integers(0, 256, (96, 96, 3), dtype=np.uint8)
+    print(f"| encoder Z_S, frames per second (one at a time, CPU) | {best_rate(lambda: encoder(frame), 100):.0f} |")
+
+    replay = FrameReplay(100_000, (96, 96), rng)
+    naive = 100_000 * 2 * 4 * 96 * 96 * 4
+    print(f"| frame replay, 100 000 transitions | {replay.nbytes / 1e9:.3f} GB (stacks of float32 for o and o': "
+          f"{naive / 1e9:.1f} GB) |")
+
+
+if __name__ == "__main__":
+    main()
