@@ -40,6 +40,9 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/exploration_speed.py
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/dqn_speed.py
+	$(BIN)/python benchmarks/qlambda_speed.py --long
+	$(BIN)/python benchmarks/car_racing_speed.py
+	$(BIN)/python benchmarks/lpsa_speed.py
 
 reproduce: results-mountaincar upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
