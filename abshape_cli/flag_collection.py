@@ -78,7 +78,10 @@ def parse_layout(text: str, where: str = "map") -> Layout:
             block = []
     if len(blocks) != 2:
         raise AbshapeError(f"{where}: expected two grids (the layout, a blank line, the rooms), found {len(blocks)}")
-    layout, rooms = (np.array([list(row) for row in b]) if len({len(r) for r in b}) == 1 else None for b in blocks)
+    def grid(block: list[str]) -> np.ndarray | None:
+        return np.array([list(row) for row in block]) if len({len(row) for row in block}) == 1 else None
+
+    layout, rooms = grid(blocks[0]), grid(blocks[1])
     if layout is None or rooms is None or layout.shape != rooms.shape:
         raise AbshapeError(f"{where}: the layout and rooms grids must be rectangles of the same size")
     unknown = set(layout.ravel()) - set("#.SGF")
