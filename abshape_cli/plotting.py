@@ -7,6 +7,7 @@ episodes, a dotted line at its mean end) and every curve is cut at the fastest m
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ class RunCurve:
     """Seconds at which the learner began (UPSA: exploration + AMDP + solve), or None."""
 
 
+@functools.lru_cache(maxsize=None)
 def t_quantile(p: float, df: int) -> float:
     """Student's t quantile by integrating its density (no scipy needed): t(0.975, 9) = 2.262."""
     x = np.linspace(0.0, 60.0, 600_001)
