@@ -53,11 +53,12 @@ results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1
 results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (hours on 2 cores; SEEDS=0-2 ...)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS)
 
-results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1 h)
+results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--maps Standard,Open,Strips,HighConnectivity,LowConnectivity
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
 		--json docs/results/chapter3-big.json --figures docs/figures/big
+	$(BIN)/python benchmarks/figure_3_4.py --store $(STORE)
 
 results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA on CarRacing, 3 seeds (< 30 min)
 	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2

@@ -1,0 +1,51 @@
+"""Fig 3.4: the time to solve each abstraction and simulate 10 000 episodes, per tiling size, on Standard.
+
+One run (seed 0) per abstraction — unshaped, the rooms, tiles 3…10 — at each ω, as the thesis's figure
+shows one run's total time: building and solving the AMDP, then every episode. Run on a quiet machine:
+`python benchmarks/figure_3_4.py` (about 12 minutes on 2 cores, most of it the ω = 20 runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from chapter3_results import variants
+from machine import describe
+
+from abshape_cli.gridworld_plots import plot_timing
+from abshape_cli.presets import replace
+from abshape_cli.stages import episode_curve, open_store, train_stage
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--episodes", type=int, default=10_000)
+    parser.add_argument("--omegas", default="1,20")
+    parser.add_argument("--figures", default="docs/figures")
+    parser.add_argument("--json", default="docs/results/figure-3-4.json")
+    args = parser.parse_args()
+    store = open_store(args.store)
+    omegas = [float(w) for w in args.omegas.split(",")]
+    report = {"machine": describe(), "episodes": args.episodes, "seconds": {}}
+    curves = {omega: [] for omega in omegas}
+    print(f"| ω | abstraction | seconds (AMDP + solve + {args.episodes} episodes) | env steps |\n|---|---|---|---|")
+    for label, omega, config in variants("Standard", omegas):
+        config = replace(config, qlambda=replace(config.qlambda, episodes=args.episodes))
+        [run] = train_stage(store, "qlambda", config, [0])
+        curve = episode_curve(store, run)
+        for w in ([omega] if omega is not None else omegas):
+            curves[w].append(curve)
+        key = f"{label} ω={omega:g}" if omega is not None else label
+        report["seconds"][key] = curve.seconds
+        print(f"| {'—' if omega is None else f'{omega:g}'} | {label} | {curve.seconds:.1f} | "
+              f"{run['summary']['env_steps']:,} |", flush=True)
+    for omega, group in curves.items():
+        print(*plot_timing(group, Path(args.figures) / f"figure-3-4-omega-{omega:g}"))
+    Path(args.json).write_text(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
