@@ -16,7 +16,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 from chapter4_results import ci
 from machine import describe
 
