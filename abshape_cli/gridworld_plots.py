@@ -103,8 +103,9 @@ def plot_timing(curves: list[EpisodeCurve], out: Path) -> list[Path]:
         labels = sorted({c.label for c in runs}, key=_label_order)
         groups = [[c.seconds for c in runs if c.label == label] for label in labels]
         means, halves = zip(*(mean_ci(np.array(g)[:, None]) for g in groups))
-        ax.bar(labels, [m[0] for m in means], yerr=[0 if np.isnan(h[0]) else h[0] for h in halves], capsize=4,
-               color="tab:blue", alpha=0.8)
+        spread = [h[0] for h in halves]
+        ax.bar(labels, [m[0] for m in means], yerr=None if np.isnan(spread).all() else np.nan_to_num(spread),
+               capsize=4, color="tab:blue", alpha=0.8)
         episodes = min(len(c.returns) for c in runs)
         ax.set_title(f"{env}: time to solve the AMDP and run {episodes} episodes (n={len(groups[0])} per bar)")
         ax.set_ylabel("seconds")
