@@ -198,10 +198,10 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
 
 @app.command("train-vae")
 def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a finished CarRacing exploration (its frames).")],
-              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000) [5000].")] = None,
+              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000) [profile: small 300, paper 5000].")] = None,
               batch_size: Annotated[int | None, typer.Option(help="Frames per batch (§5.10: 128) [128].")] = None,
               latent: Annotated[int | None, typer.Option(help="Latent dimensions (§5.10: 128) [128].")] = None,
-              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [50,500,5000].")] = None,
+              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [profile: 50,150,300 / 50,500,5000].")] = None,
               device: Annotated[str, typer.Option(help="auto (a GPU when there is one), cpu or cuda.")] = "auto",
               profile: Profile = "small", seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
@@ -234,8 +234,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           abstract_episodes: Annotated[int | None, typer.Option(help="CarRacing lpsa: the abstract agent's episodes [profile].")] = None,
           profile: Profile = "small",
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train DQN (plain, shaped by UPSA or by MRL), Q(λ) on Flag Collection (plain, tiling or rooms), or
-    on CarRacing the abstract agent on latents and the LPSA-shaped CNN DQN.
+    """Train DQN (plain, UPSA, MRL), Q(λ) on Flag Collection (plain, tiles, rooms), or on CarRacing the
+    abstract agent, the CNN DQN and LPSA.
 
     Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
@@ -280,7 +280,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
-    """Reward against wall-clock time and episodes (mean ± 95 % CI), or Chapter 3's figures."""
+    """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4."""
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
