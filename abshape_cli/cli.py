@@ -252,7 +252,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                 episodes, abstract_episodes = None, episodes
             config = replace(base, vae_id=vae, omega=omega, ground=replace(base.ground, episodes=episodes),
                              abstract=replace(base.abstract, episodes=abstract_episodes))
-            if vae is not None:
+            if vae is not None:  # resolve a prefix in an existing store, before any store is created
                 config = replace(config, vae_id=stages.existing_store(store).get(vae)["id"])
         elif tiling or abstraction or map_file:
             raise AbshapeError("--tiling, --abstraction and --map are for --method qlambda on Flag Collection")

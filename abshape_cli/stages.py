@@ -30,7 +30,7 @@ from abshape_cli.goal import goal_mask
 from abshape_cli.gridworld_plots import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
 from abshape_cli.knowledge_amdp import RegionPartition, room_partition, tile_partition
 from abshape_cli.partition import UniformPartition
-from abshape_cli.plotting import RunCurve, plot_comparison
+from abshape_cli.plotting import RunCurve, mean_ci, plot_comparison
 from abshape_cli.pipeline import (
     METHODS, Abstraction, LatentAbstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
     run_knowledge_amdp, run_rollouts, run_solve, run_train, run_vae, train_config,
@@ -499,8 +499,6 @@ def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out:
 
 def steps_table(runs: list[dict], out: Path) -> Path:
     """Table 5.3: agent steps per second of each method (mean ± 95 % CI over its runs), as markdown."""
-    from abshape_cli.plotting import mean_ci
-
     lines = ["| agent | runs | agent steps per second |", "|---|---|---|"]
     for label in sorted({run_label(r["config"]) for r in runs}):
         rates = np.array([[r["summary"]["steps_per_s"]] for r in runs if run_label(r["config"]) == label])

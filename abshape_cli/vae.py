@@ -11,6 +11,7 @@ ours, so the latent keeps what the reconstruction needs).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -96,8 +97,6 @@ class VAEResult(NamedTuple):
 def train_vae(frames: np.ndarray, cfg: VAEConfig, *, seed: int, device: str = "cpu", samples: int = 8,
               on_batch: Callable[[int], None] | None = None) -> VAEResult:
     """Train on batches drawn uniformly from ``frames`` (§5.10); keep the loss curve and snapshots."""
-    import time
-
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = ConvVAE(cfg.latent).to(device)
