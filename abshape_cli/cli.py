@@ -202,7 +202,7 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
               batch_size: Annotated[int | None, typer.Option(help="Frames per batch (§5.10: 128) [128].")] = None,
               latent: Annotated[int | None, typer.Option(help="Latent dimensions (§5.10: 128) [128].")] = None,
               snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [profile: 50,150,300 / 50,500,5000].")] = None,
-              device: Annotated[str, typer.Option(help="auto (a GPU when there is one), cpu or cuda.")] = "auto",
+              device: Annotated[str | None, typer.Option(help="auto (a GPU when there is one), cpu or cuda [auto].")] = None,
               profile: Profile = "small", seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
     with user_errors():
@@ -210,7 +210,7 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
         cfg = replace(lpsa_preset(profile).vae, batches=batches, batch_size=batch_size, latent=latent,
                       snapshots=_bins(snapshots))
         with progress_bars(as_json) as report:
-            result = stages.vae_stage(run_store, explore_id, cfg, seed or 0, device, force=force, report=report)
+            result = stages.vae_stage(run_store, explore_id, cfg, seed or 0, device or "auto", force=force, report=report)
     show(result, as_json)
 
 
@@ -232,6 +232,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
           vae: Annotated[str | None, typer.Option("--vae", help="CarRacing abstract / lpsa: id of a finished train-vae.")] = None,
           abstract_episodes: Annotated[int | None, typer.Option(help="CarRacing lpsa: the abstract agent's episodes [profile].")] = None,
+          device: Annotated[str | None, typer.Option(help="CarRacing dqn / lpsa: where the CNN ground agent learns: auto (a GPU when there is one), cpu or cuda [auto].")] = None,
           profile: Profile = "small",
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train DQN (plain, UPSA, MRL), Q(λ) on Flag Collection (plain, tiles, rooms), or on CarRacing the
@@ -250,12 +251,14 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
             base = lpsa_preset(profile)
             if method == "abstract":
                 episodes, abstract_episodes = None, episodes
-            config = replace(base, vae_id=vae, omega=omega, ground=replace(base.ground, episodes=episodes),
+            config = replace(base, vae_id=vae, omega=omega, device=device, ground=replace(base.ground, episodes=episodes),
                              abstract=replace(base.abstract, episodes=abstract_episodes))
             if vae is not None:  # resolve a prefix in an existing store, before any store is created
                 config = replace(config, vae_id=stages.existing_store(store).get(vae)["id"])
         elif tiling or abstraction or map_file:
             raise AbshapeError("--tiling, --abstraction and --map are for --method qlambda on Flag Collection")
+        elif device:
+            raise AbshapeError(f"--device is for CarRacing's CNN agents ({CAR_RACING}); the MLP agents learn on the CPU")
         else:
             base = preset(env)
             config = replace(base, dqn=replace(base.dqn, episodes=episodes),

@@ -110,10 +110,12 @@ class QLearner(NamedTuple):
     """The network's forward pass on a parameter list (:func:`q_values` or ``ground_q_values``)."""
 
 
-def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig, *, frames: bool = False) -> QLearner:
-    """An MLP learner on ``n_inputs`` numbers, or with ``frames`` the convolutional one on frame stacks."""
+def q_learner(n_inputs: int, n_actions: int, cfg: DQNConfig, *, frames: bool = False,
+              device: str = "cpu") -> QLearner:
+    """An MLP learner on ``n_inputs`` numbers, or with ``frames`` the convolutional one on frame stacks,
+    its networks on ``device``."""
     def build():
-        return ground_network(n_actions) if frames else q_network(n_inputs, n_actions, cfg.hidden)
+        return (ground_network(n_actions) if frames else q_network(n_inputs, n_actions, cfg.hidden)).to(device)
 
     online, target = build(), build()
     target.load_state_dict(online.state_dict())
@@ -149,7 +151,8 @@ def q_values(params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
 
 def update(batch: Batch, learner: QLearner, cfg: DQNConfig) -> float:
     """One gradient step on the Huber TD error; returns the loss."""
-    obs, action, reward, next_obs, terminated = (torch.from_numpy(x) for x in batch)
+    device = learner.online_params[0].device
+    obs, action, reward, next_obs, terminated = (torch.from_numpy(x).to(device) for x in batch)
     with torch.no_grad():
         # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a')  (Mnih et al. 2015, eq. 2);
         # a truncated transition is not terminated, so it bootstraps
@@ -177,15 +180,18 @@ def epsilon_at(episode: int, cfg: DQNConfig) -> float:
 
 
 def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
-              frames: bool = False) -> DQNResult:
+              frames: bool = False, device: str = "cpu") -> DQNResult:
     """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
     ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
-    network, and a replay that stores each frame once."""
+    network, and a replay that stores each frame once. ``device``: where that network learns (the replay
+    stays in host memory; each batch goes over as uint8). The MLP agents stay on the CPU: they act on
+    one observation per step, and a GPU round trip costs more than their whole forward pass."""
+    check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     n_actions = int(env.action_space.n)
     obs_shape = env.observation_space.shape
-    learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg, frames=frames)
+    learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg, frames=frames, device=device)
     if frames:
         buffer = FrameReplay(cfg.buffer_size, obs_shape[1:], rng, stack=obs_shape[0])
 
@@ -226,4 +232,5 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             metrics[key][episode] = value
         if on_episode:
             on_episode(episode + 1)
-    return DQNResult(q_network=learner.online.state_dict(), episodes=Episodes(**metrics))
+    state = {key: value.cpu() for key, value in learner.online.state_dict().items()}
+    return DQNResult(q_network=state, episodes=Episodes(**metrics))

@@ -32,4 +32,4 @@ def ground_q_values(params: list[torch.Tensor], obs: torch.Tensor) -> torch.Tens
 
 @torch.no_grad()
 def ground_greedy_action(params: list[torch.Tensor], obs: np.ndarray) -> int:
-    return int(ground_q_values(params, torch.from_numpy(np.asarray(obs))[None]).argmax())
+    return int(ground_q_values(params, torch.from_numpy(np.asarray(obs))[None].to(params[0].device)).argmax())

@@ -240,7 +240,8 @@ def train_config(method: str, preset: Preset | FlagPreset | LPSAPreset, seed: in
     if isinstance(preset, LPSAPreset):
         agent = preset.abstract if method == "abstract" else preset.ground
         config = {"method": method, "env": preset.env, "seed": seed, "dqn": dataclasses.asdict(agent)}
-        return config | ({"omega": preset.omega} if method == "lpsa" else {})
+        return config | ({"device": preset.device} if method != "abstract" else {}) | (
+            {"omega": preset.omega} if method == "lpsa" else {})
     if method == "qlambda":
         config = {"method": method, "env": preset.env, "seed": seed, "layout": preset.amdp.layout,
                   "abstraction": preset.amdp.abstraction, "tile": preset.amdp.tile,
@@ -345,6 +346,7 @@ def run_train_car_racing(method: str, preset: LPSAPreset, seed: int, upstream: L
         env = ground_observations(env)
     label = f"{method} seed {seed}"
     result = train_dqn(env, cfg, seed=seed, frames=method != "abstract",
+                       device="cpu" if method == "abstract" else preset.device,
                        on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
     weights = io.BytesIO()
     torch.save(result.q_network, weights)

@@ -248,6 +248,9 @@ class LPSAPreset:
     """Shaping scale ω (Table 5.2)."""
     vae_id: str | None = None
     """The stored VAE the abstract and LPSA agents use (``abshape train --vae ID``)."""
+    device: str = "auto"
+    """Where the CNN ground agent (``dqn``, ``lpsa``) learns: ``auto`` (a GPU when there is one), ``cpu``
+    or ``cuda``; resolved before a run is recorded. The abstract agent's MLP stays on the CPU."""
 
     @property
     def env(self) -> str:

@@ -37,7 +37,7 @@ from abshape_cli.pipeline import (
 )
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import (
-    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env,
+    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env, replace,
 )
 from abshape_cli.rollouts import RolloutConfig
 from abshape_cli.vae import VAEConfig, pick_device
@@ -326,6 +326,8 @@ def train_stage(store: RunStore, method: str, preset: Preset | FlagPreset | LPSA
                 jobs: int = 1, force: bool = False, report: Report | None = None) -> list[dict]:
     """Train ``method`` for each seed, running (or reusing) the upstream stages it needs."""
     check_method(method, preset.explore.env if isinstance(preset, Preset) else preset.env)
+    if isinstance(preset, LPSAPreset):
+        preset = replace(preset, device=pick_device(preset.device))
     vae = load_vae(store, preset.vae_id) if method in ("abstract", "lpsa") else None  # may raise, writes nothing
     chains = {seed: _chain(store, method, preset, seed) for seed in seeds}
     plans = {seed: _plan(store, chains[seed], force) for seed in seeds}  # loads: may raise, writes nothing

@@ -31,7 +31,7 @@ def main() -> None:
     parser.add_argument("--profile", default="small")
     parser.add_argument("--seeds", default="0-2")
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--device", default="auto", help="for the VAE")
+    parser.add_argument("--device", default="auto", help="for the VAE and the CNN ground agents")
     parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200)")
     parser.add_argument("--figures", default="docs/figures/chapter5")
     parser.add_argument("--json", default="docs/results/chapter5-small.json")
@@ -56,7 +56,7 @@ def main() -> None:
     report["stages"] = {"rollouts": explored["summary"], "vae": vae["summary"]}
     print(f"rollouts: {explored['summary']} ({wall['rollouts']:.0f} s)\nvae: {vae['summary']} ({wall['vae']:.0f} s)")
 
-    preset = replace(preset, vae_id=vae["id"])
+    preset = replace(preset, vae_id=vae["id"], device=args.device)
     ids, agents = [], {}
     for method in ("abstract", "dqn", "lpsa"):  # lpsa reuses the abstract agents trained just before
         t0 = time.perf_counter()

@@ -35,11 +35,12 @@ def best_rate(step, calls: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--device", default="cpu", help="for the VAE")
+    parser.add_argument("--device", default="cpu", help="for the VAE and the ground (CNN) DQN")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    print(describe(), f"torch threads {args.threads}, VAE on {args.device}")
+    print(describe(), f"torch threads {args.threads}, VAE and ground DQN on {args.device}")
     rng = np.random.default_rng(0)
+    calls = 1 if args.device == "cpu" else 10  # a GPU's calls are ~10x faster: time ten times as many
 
     model = ConvVAE(128).to(args.device)
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
@@ -53,14 +54,14 @@ def main() -> None:
         loss.backward()
         optimiser.step()
 
-    print(f"| VAE batches of 128 per second | {best_rate(vae_step, 5 if args.device == 'cpu' else 50):.2f} |")
+    print(f"| VAE batches of 128 per second | {best_rate(vae_step, 5 * calls):.2f} |")
 
     cfg = DQNConfig(batch_size=128, learning_rate=4e-4, gamma=0.95)
-    ground = q_learner(0, 20, cfg, frames=True)
+    ground = q_learner(0, 20, cfg, frames=True, device=args.device)
     stacks = rng.integers(0, 256, (128, 4, 96, 96), dtype=np.uint8)
     batch = Batch(stacks, rng.integers(20, size=128), rng.random(128, dtype=np.float32), stacks,
                   np.zeros(128, np.float32))
-    print(f"| ground (CNN) DQN updates of 128 per second | {best_rate(lambda: update(batch, ground, cfg), 10):.1f} |")
+    print(f"| ground (CNN) DQN updates of 128 per second | {best_rate(lambda: update(batch, ground, cfg), 10 * calls):.1f} |")
     abstract = q_learner(512, 20, DQNConfig(batch_size=128, hidden=(256, 256)))
     latents = rng.standard_normal((128, 512)).astype(np.float32)
     lbatch = Batch(latents, batch.action, batch.reward, latents, batch.terminated)

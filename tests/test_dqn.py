@@ -65,6 +65,11 @@ def test_training_is_seeded_and_learns_a_corridor(corridor):
     assert np.isnan(a.episodes.td_loss[0]) and np.isfinite(a.episodes.td_loss[-1])
 
 
+def test_mlp_agents_learn_on_the_cpu_only(corridor):
+    with pytest.raises(ConfigError, match="device 'cpu'"):
+        train_dqn(corridor(6), DQNConfig(episodes=1), seed=0, device="cuda")
+
+
 def test_functional_and_numpy_forward_passes_match_the_module():
     from abshape_cli.dqn import greedy_action, q_values
 

@@ -69,12 +69,16 @@ def test_explore_and_train_vae_from_the_cli(cli, tmp_path):
 
 # -- the agents ------------------------------------------------------------------------------------
 
-def test_ground_network_learns_from_frame_replay():
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_ground_network_learns_from_frame_replay(device):
     from abshape_cli.dqn import DQNConfig, q_learner, update
     from abshape_cli.frame_replay import FrameReplay
     from abshape_cli.ground_network import ground_greedy_action
 
-    learner = q_learner(0, 20, DQNConfig(batch_size=8), frames=True)
+    learner = q_learner(0, 20, DQNConfig(batch_size=8), frames=True, device=device)
     replay = FrameReplay(64, (96, 96), np.random.default_rng(0))
     obs = np.zeros((4, 96, 96), np.uint8)
     replay.start_episode(obs)
@@ -132,8 +136,10 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     [abstract] = run_json(cli, "train", "--method", "abstract", "--env", CAR, "--vae", vae["id"], "--episodes", "3")
     assert abstract["reused"] and lpsa["parents"] == [abstract["id"]] and abstract["parents"] == [vae["id"]]
     assert lpsa["config"]["omega"] == 2.5e-3 and lpsa["summary"]["episodes"] == 2
-    [dqn] = run_json(cli, "train", "--method", "dqn", "--env", CAR, "--episodes", "2")
+    [dqn] = run_json(cli, "train", "--method", "dqn", "--env", CAR, "--episodes", "2", "--device", "cpu")
     assert dqn["parents"] == [] and dqn["config"]["dqn"]["learning_rate"] == 4e-4
+    # --device auto (the default) is resolved before the run is recorded; the abstract agent has none
+    assert dqn["config"]["device"] == lpsa["config"]["device"] == "cpu" and "device" not in abstract["config"]
     code, out, err = cli("plot", "--env", CAR, "--window", "2", "--out", "fig510")
     assert code == 0 and "steps-per-second" in out, err
 
@@ -149,6 +155,8 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     (["train", "--method", "upsa", "--env", CAR], "does not train on"),
     (["train", "--method", "lpsa", "--env", "MountainCar-v0"], "does not train on"),
     (["train", "--method", "lpsa", "--env", CAR, "--profile", "huge"], "unknown profile"),
+    (["train", "--method", "dqn", "--env", CAR, "--device", "tpu"], "device"),
+    (["train", "--method", "dqn", "--env", "MountainCar-v0", "--device", "cuda"], "CNN agents"),
 ])
 def test_chapter5_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")
