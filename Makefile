@@ -44,14 +44,15 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/car_racing_speed.py
 	$(BIN)/python benchmarks/lpsa_speed.py
 
-reproduce: results-mountaincar upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
 results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (hours on 2 cores; SEEDS=0-2 ...)
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS)
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+		--extra abshape/Catcher-v0:omega-0.1
 
 results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \

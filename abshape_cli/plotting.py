@@ -20,12 +20,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
+VARIANT_COLOURS = ("tab:orange", "tab:red", "tab:purple", "tab:brown")
+"""For labels that are not a method (a variant such as ``upsa (ω = 0.1)``), in order."""
 
 
 @dataclass(frozen=True)
 class RunCurve:
     env: str
-    method: str
+    label: str
+    """The method, or a variant of it (``upsa (ω = 0.1)``): one curve per label."""
     seed: int
     returns: np.ndarray
     """Unshaped return of each training episode."""
@@ -83,14 +86,16 @@ def time_series(curve: RunCurve, window: int | None) -> tuple[np.ndarray, np.nda
 
 def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
     """One environment's three panels; returns the time at which its axis was cut."""
-    methods = sorted({c.method for c in curves}, key=lambda m: list(COLOURS).index(m) if m in COLOURS else 99)
-    by_method = {m: [c for c in curves if c.method == m] for m in methods}
-    t_end = min(min(c.times[-1] for c in runs) for runs in by_method.values())  # the fastest method's finish
+    labels = sorted({c.label for c in curves}, key=lambda m: (list(COLOURS).index(m) if m in COLOURS else 99, m))
+    by_label = {m: [c for c in curves if c.label == m] for m in labels}
+    t_end = min(min(c.times[-1] for c in runs) for runs in by_label.values())  # the fastest method's finish
     grid = np.linspace(0.0, t_end, points)
-    for method, runs in by_method.items():
-        colour = COLOURS.get(method, None)
+    variant_colours = iter(VARIANT_COLOURS)
+    for name, runs in by_label.items():
+        colour = COLOURS[name] if name in COLOURS else next(variant_colours, None)
         seeds = ",".join(str(c.seed) for c in sorted(runs, key=lambda c: c.seed))
-        label = f"{method.upper()} (n={len(runs)}; seeds {seeds})"
+        method, _, variant = name.partition(" ")
+        label = f"{method.upper()} {variant} (n={len(runs)}; seeds {seeds})".replace("  ", " ")
         for ax, w in ((axes[0], None), (axes[1], window)):
             mean, half = mean_ci(np.stack([step_at(*time_series(c, w), grid) for c in runs]))
             ax.plot(grid, mean, color=colour, label=label)

@@ -39,6 +39,7 @@ from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import (
     AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env, replace,
 )
+from abshape_cli.presets import preset as domain_preset  # `preset` names a Preset argument here
 from abshape_cli.rollouts import RolloutConfig
 from abshape_cli.vae import VAEConfig, pick_device
 from registry import RunStore
@@ -433,14 +434,15 @@ def run_curve(store: RunStore, train: dict) -> RunCurve:
     stages = upstream(store, train)
     offset = sum(s["duration_s"] for s in stages)
     explore = metrics_frame(store, stages[0]["id"]) if stages else pd.DataFrame({"return": [], "time_s": []})
-    return RunCurve(env=train["config"]["env"], method=train["config"]["method"], seed=train["seed"], returns=m["return"].to_numpy(),
-                    times=offset + m["time_s"].to_numpy(), explore_returns=explore["return"].to_numpy(),
-                    explore_times=explore["time_s"].to_numpy(), explore_end=offset if stages else None)
+    return RunCurve(env=train["config"]["env"], label=run_label(train["config"]), seed=train["seed"],
+                    returns=m["return"].to_numpy(), times=offset + m["time_s"].to_numpy(),
+                    explore_returns=explore["return"].to_numpy(), explore_times=explore["time_s"].to_numpy(),
+                    explore_end=offset if stages else None)
 
 
 def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> list[dict]:
-    """The given training runs, or for each environment and method the newest group of seeds (same
-    configuration but the seed)."""
+    """The given training runs, or for each environment and label (:func:`run_label`) the newest group
+    of seeds (same configuration but the seed)."""
     if run_ids:
         runs = [done_stage(store, rid, "train") for rid in run_ids]
     else:
@@ -461,9 +463,14 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> 
 
 
 def run_label(config: dict) -> str:
-    """What a training run is, for legends: its method, or for Q(λ) its abstraction."""
-    if config["method"] != "qlambda":
-        return config["method"]
+    """What a training run is, for legends: its method, with its ω where that is not the preset's (a
+    variant is a curve of its own), or for Q(λ) its abstraction."""
+    method = config["method"]
+    if method != "qlambda":
+        omega = config.get("shaping", {}).get("omega")
+        if omega is not None and omega != domain_preset(config["env"]).shaping.omega:
+            return f"{method} (ω = {omega:g})"
+        return method
     return {"none": "Q(λ)", "rooms": "rooms"}.get(config["abstraction"], f"{config['tile']}×{config['tile']} tiles")
 
 

@@ -85,42 +85,51 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset]")
     parser.add_argument("--upsa", default="preset", help="UPSA variant of SPEC §2 (see variants()) [preset]")
+    parser.add_argument("--extra", action="append", default=[], metavar="ENV:VARIANT",
+                        help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable)")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
     args = parser.parse_args()
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
-    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "envs": {}}
+    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "extra": args.extra,
+              "envs": {}}
+    extras = [tuple(e.rsplit(":", 1)) for e in args.extra]
+    known = variants(preset("MountainCar-v0"))
+    for extra in extras:
+        if len(extra) != 2 or extra[1] not in known:
+            parser.error(f"--extra wants ENV:VARIANT with a variant among {', '.join(known)}; got {':'.join(extra)}")
     ids = []
     for env in args.envs.split(","):
         config = preset(env)
         config = replace(config, dqn=replace(config.dqn, episodes=args.episodes))
         domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "methods": {}}
+        entries = [(m, m, variants(config)[args.upsa][1] if m == "upsa" else config) for m in METHODS]
+        entries += [(f"upsa {v}", "upsa", variants(config)[v][1]) for e, v in extras if e == env]
         curves = {}
-        for method in METHODS:
+        for key, method, method_config in entries:
             t0 = time.perf_counter()
-            method_config = variants(config)[args.upsa][1] if method == "upsa" else config
             runs = train_stage(store, method, method_config, seeds, jobs=args.jobs)
             ids += [r["id"] for r in runs]
-            curves[method] = [curve(store, r) for r in runs]
-            domain["methods"][method] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}
+            curves[key] = [curve(store, r) for r in runs]
+            domain["methods"][key] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}
         t_end = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())
         domain["cut_s"] = t_end
-        for method, cs in curves.items():
+        for key, cs in curves.items():
             rows = []
             for c in cs:
                 r = reaching(c["returns"], c["seconds"], c["env_steps"], THRESHOLDS[env])
                 rows.append({**r._asdict(), "mean_return_until_cut": mean_return_until(c, t_end),
                              "finish_s": float(c["seconds"][-1]), "explore_s": c["explore_s"],
                              "coverage": c["coverage"]})
-            domain["methods"][method]["runs"] = rows
+            domain["methods"][key]["runs"] = rows
         print(f"\n### {env} (threshold {THRESHOLDS[env]:g}, time axis cut at {t_end:.0f} s)\n")
         print("| method | seeds reaching | time to reach (s) | env steps to reach | best 100-episode mean | "
               "mean return until the cut (AUC / time) | time for all episodes (s) |")
         print("|---|---|---|---|---|---|---|")
-        for method, data in domain["methods"].items():
+        for key, data in domain["methods"].items():
             rows = data["runs"]
-            print(f"| {method.upper()} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
+            print(f"| {key.upper()} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
                   f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
                   f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
                   f"{ci([r['finish_s'] for r in rows])} |", flush=True)

@@ -5,8 +5,12 @@ import pandas as pd
 import pytest
 import typer
 
+from abshape_cli import CODE_VERSION
 from abshape_cli.cli import app
+from abshape_cli.stages import run_label, select_runs
 from cli_helpers import SMALL, STORE, run_json, store_state
+from registry import RunStore
+
 
 @pytest.fixture
 def pipeline(cli):
@@ -159,6 +163,15 @@ def test_store_option_and_environment_variable(cli, tmp_path, monkeypatch):
     monkeypatch.setenv("ABSHAPE_STORE", str(tmp_path / "from-env"))
     run_json(cli, "explore", *SMALL, "--episodes", "2")
     assert (tmp_path / "from-env" / "index.db").exists()
+
+
+def test_an_omega_other_than_the_presets_is_a_curve_of_its_own(cli, tmp_path):
+    common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2", *SMALL]
+    run_json(cli, "train", *common)
+    run_json(cli, "train", *common, "--omega", "0.1")
+    runs = select_runs(RunStore(tmp_path / STORE, code_version=CODE_VERSION), None, None)
+    assert sorted(run_label(run["config"]) for run in runs) == ["upsa", "upsa (ω = 0.1)"]
+    assert len(run_json(cli, "plot", "--out", "variants", "--window", "1")) == 2
 
 
 def test_plot_draws_one_row_per_environment(cli, tmp_path):
