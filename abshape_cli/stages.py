@@ -39,7 +39,7 @@ from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import (
     AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env, replace,
 )
-from abshape_cli.presets import preset as domain_preset  # `preset` names a Preset argument here
+from abshape_cli.presets import preset as domain_preset  # here `preset` names the Preset arguments
 from abshape_cli.rollouts import RolloutConfig
 from abshape_cli.vae import VAEConfig, pick_device
 from registry import RunStore
