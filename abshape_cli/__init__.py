@@ -1,6 +1,7 @@
 """abshape: automatic abstractions of a task turned into potential-based reward shaping."""
 
 import hashlib
+import os
 from pathlib import Path
 
 __version__ = "0.1.0"
@@ -14,4 +15,7 @@ def _code_version() -> str:
     return f"{__version__}+{digest.hexdigest()[:10]}"
 
 
-CODE_VERSION = _code_version()
+CODE_VERSION = os.environ.get("ABSHAPE_CODE_VERSION") or _code_version()
+"""Recorded with every stage and part of its id. ``ABSHAPE_CODE_VERSION`` pins it to an earlier version
+(as ``abshape runs show`` lists it), to reuse that version's runs after an edit that cannot change them:
+a report, a plot, a docstring. The new stages then record that version too; use it knowingly."""

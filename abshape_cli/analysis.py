@@ -1,4 +1,6 @@
-"""Summaries of learning curves for results tables: time and steps to a threshold, best running mean.
+"""Summaries of learning curves for results tables: time and steps to a threshold, best running mean,
+and the statistics that compare methods across seeds (Student t quantiles, Welch's interval for a
+difference of means).
 
 A run "reaches" the threshold at the first episode whose trailing ``window``-episode mean return is at
 least the threshold; the time and environment steps there count everything the method spent, so for
@@ -7,6 +9,8 @@ UPSA they include exploration (the curve's offset).
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -37,3 +41,45 @@ def reaching(returns: np.ndarray, seconds: np.ndarray, env_steps: np.ndarray, th
         return Reaching(False, None, None, None, best)
     i = int(hits[0]) + min(window, len(returns)) - 1  # the episode that completes the first good window
     return Reaching(True, i + 1, float(seconds[i]), int(env_steps[i]), best)
+
+
+@functools.lru_cache(maxsize=None)
+def t_quantile(p: float, df: float) -> float:
+    """Student's t quantile by integrating its density (no scipy needed): t(0.975, 9) = 2.262."""
+    x = np.linspace(0.0, 60.0, 600_001)
+    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
+    pdf = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df))
+    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))])
+    return float(np.interp(p, cdf, x))
+
+
+class Difference(NamedTuple):
+    """mean(a) − mean(b) with the half-width of its Welch 95 % interval."""
+
+    difference: float
+    half_width: float
+
+    def verdict(self) -> str:
+        """'higher' or 'lower' where the interval excludes 0, else 'no clear difference' ('—' without an
+        interval)."""
+        if not np.isfinite(self.half_width):
+            return "—"
+        if abs(self.difference) <= self.half_width:
+            return "no clear difference"
+        return "higher" if self.difference > 0 else "lower"
+
+
+def difference(a, b, level: float = 0.95) -> Difference:
+    """Welch's interval for the difference of two means (unequal variances, Welch–Satterthwaite
+    degrees of freedom): how two methods' per-seed numbers compare. Missing (nan) values are left out;
+    nan where either side has fewer than two."""
+    a, b = (np.asarray(x, dtype=float) for x in (a, b))
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if min(len(a), len(b)) < 2:
+        return Difference(float("nan"), float("nan"))
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = np.sqrt(va + vb)
+    if se == 0:
+        return Difference(float(a.mean() - b.mean()), 0.0)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    return Difference(float(a.mean() - b.mean()), float(t_quantile(0.5 + level / 2, df) * se))

@@ -7,8 +7,6 @@ episodes, a dotted line at its mean end) and every curve is cut at the fastest m
 
 from __future__ import annotations
 
-import functools
-import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +16,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from abshape_cli.analysis import t_quantile  # noqa: E402
 
 COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
 VARIANT_COLOURS = ("tab:orange", "tab:red", "tab:purple", "tab:brown")
@@ -40,16 +40,6 @@ class RunCurve:
     """The exploration episodes (empty for methods without one)."""
     explore_end: float | None = None
     """Seconds at which the learner began (UPSA: exploration + AMDP + solve), or None."""
-
-
-@functools.lru_cache(maxsize=None)
-def t_quantile(p: float, df: int) -> float:
-    """Student's t quantile by integrating its density (no scipy needed): t(0.975, 9) = 2.262."""
-    x = np.linspace(0.0, 60.0, 600_001)
-    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-    pdf = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df))
-    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))])
-    return float(np.interp(p, cdf, x))
 
 
 def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:

@@ -5,7 +5,8 @@ Table 4.1), then reports per domain and method: how many seeds bring the trailin
 return to the domain's threshold, the wall-clock time and environment steps until then (UPSA's include
 exploration, AMDP building and solving), the best 100-episode mean, and the area under the
 reward-against-time curve up to the fastest method's finish (mean return over that time), each as
-mean ± 95 % CI (Student t) over the seeds. Thresholds are ours: Mountain Car's −110 is the usual
+mean ± 95 % CI (Student t) over the seeds; then §4.6's claims as differences of those per-seed numbers
+between methods, with Welch 95 % intervals. Thresholds are ours: Mountain Car's −110 is the usual
 "solved" mark; Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
 
 Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
@@ -22,13 +23,16 @@ from pathlib import Path
 import numpy as np
 from machine import describe
 
-from abshape_cli.analysis import reaching
+from abshape_cli.analysis import difference, reaching
 from abshape_cli.plotting import mean_ci, step_at
 from abshape_cli.presets import Preset, preset, replace
 from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, train_stage, upstream
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
+COMPARISONS = (("upsa", "dqn"), ("upsa", "mrl"), ("mrl", "dqn"))
+"""The pairs of §4.6's claims: UPSA beats DQN, UPSA beats MRL, MRL against DQN."""
+COMPARED = {"mean_return_until_cut": "mean return until the cut", "best_mean": "best 100-episode mean"}
 
 
 def variants(base: Preset) -> dict[str, tuple[str, Preset]]:
@@ -75,6 +79,25 @@ def ci(values) -> str:
         return f"{values[0]:.1f} (n=1)"
     mean, half = mean_ci(values[:, None])
     return f"{mean[0]:.1f} ± {half[0]:.1f} (n={len(values)})"
+
+
+def print_comparisons(envs: dict) -> None:
+    """The claims of §4.6 as differences of per-seed means with Welch 95 % intervals (kept in ``envs``)."""
+    print("\n### The claims: differences of per-seed means (Welch 95 % CI)\n")
+    print("| domain | comparison | " + " | ".join(f"Δ {label}" for label in COMPARED.values()) + " |")
+    print("|---|---|" + "---|" * len(COMPARED))
+    for env, domain in envs.items():
+        methods = domain["methods"]
+        domain["comparisons"] = {}
+        for a, b in COMPARISONS:
+            cells, result = [], {}
+            for metric in COMPARED:
+                d = difference([r[metric] for r in methods[a]["runs"]], [r[metric] for r in methods[b]["runs"]])
+                result[metric] = d._asdict()
+                cells.append(f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})" if np.isfinite(d.half_width)
+                             else "—")
+            domain["comparisons"][f"{a} - {b}"] = result
+            print(f"| {env} | {a.upper()} − {b.upper()} | " + " | ".join(cells) + " |")
 
 
 def main() -> None:
@@ -133,6 +156,7 @@ def main() -> None:
                   f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
                   f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
                   f"{ci([r['finish_s'] for r in rows])} |", flush=True)
+    print_comparisons(report["envs"])
     paths = plot_stage(store, ids, None, Path(args.figure), 25)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2, default=float))

@@ -1,3 +1,6 @@
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -183,3 +186,13 @@ def test_plot_draws_one_row_per_environment(cli, tmp_path):
     both = run_json(cli, "plot", "--out", "both", "--window", "1")
     height = {name: matplotlib.image.imread(tmp_path / f"{name}.png").shape[0] for name in ("one", "both")}
     assert len(one) == len(both) == 2 and height["both"] > 1.8 * height["one"]
+
+
+@pytest.mark.parametrize("pinned", [None, "0.1.0+0123456789"])
+def test_the_code_version_is_the_source_hash_unless_pinned(pinned):
+    env = {k: v for k, v in os.environ.items() if k != "ABSHAPE_CODE_VERSION"}
+    if pinned:
+        env["ABSHAPE_CODE_VERSION"] = pinned
+    out = subprocess.run([sys.executable, "-c", "import abshape_cli; print(abshape_cli.CODE_VERSION)"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == (pinned or CODE_VERSION) and (pinned or out).startswith("0.1.0+")

@@ -1,0 +1,62 @@
+"""Where each stored run's final greedy policy goes: a diagnostic for runs that stop improving.
+
+For every finished DQN / MRL / UPSA run of an environment (the newest seed group of each label, as
+`abshape plot` picks them), plays a few episodes with the final Q-network acting greedily (ε = 0) on the
+unshaped environment and prints the mean return, the mean length and the mean last observation. A
+Puddle World run stuck at −250 that ends every episode in the same corner has settled on "stay away
+from the puddles" rather than found the goal.
+
+Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+
+import numpy as np
+import torch
+
+from abshape_cli.dqn import greedy_action, q_network
+from abshape_cli.envs import make_env
+from abshape_cli.stages import existing_store, run_label, select_runs
+
+
+def greedy_episodes(env_id: str, state: dict, hidden: tuple[int, ...], episodes: int, seed: int) -> np.ndarray:
+    """Rows of (return, length, *last observation), one per greedy episode."""
+    env = make_env(env_id)
+    net = q_network(int(np.prod(env.observation_space.shape)), int(env.action_space.n), hidden)
+    net.load_state_dict(state)
+    weights = [p.detach().numpy() for p in net.parameters()]
+    rows = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        total, length, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(greedy_action(weights, obs))
+            total, length, done = total + reward, length + 1, terminated or truncated
+        rows.append((total, length, *np.ravel(obs)))
+    return np.array(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--episodes", type=int, default=5)
+    args = parser.parse_args()
+    store = existing_store(args.store)
+    runs = sorted(select_runs(store, None, args.env), key=lambda r: (run_label(r["config"]), r["config"]["seed"]))
+    print("| run | label | seed | greedy return | length | last observation (mean) |")
+    print("|---|---|---|---|---|---|")
+    for run in runs:
+        config = run["config"]
+        state = torch.load(io.BytesIO(store.read_artifact(run["id"], "q_network.pt")))
+        rows = greedy_episodes(args.env, state, tuple(config["dqn"]["hidden"]), args.episodes, seed=10_000)
+        last = ", ".join(f"{v:.2f}" for v in rows[:, 2:].mean(axis=0))
+        print(f"| {run['id'][:8]} | {run_label(config)} | {config['seed']} | {rows[:, 0].mean():.1f} | "
+              f"{rows[:, 1].mean():.0f} | ({last}) |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
