@@ -100,16 +100,16 @@ def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
             for ax in axes[:2]:
                 ax.axvline(float(np.mean(ends)), color="black", linestyle=":", linewidth=1.2)
     env = curves[0].env
-    axes[0].set_title(f"{env}: raw (per episode)")
-    axes[1].set_title(f"{env}: smoothed (window {window} episodes)")
-    axes[2].set_title(f"{env}: against training episodes (window {window})")
+    axes[0].set_title(f"{env}: raw, against time")
+    axes[1].set_title(f"{env}: smoothed, against time")
+    axes[2].set_title(f"{env}: smoothed, against episodes")
     for ax in axes[:2]:
         ax.set_xlabel(f"wall-clock time (s), exploration included; cut at {t_end:.0f} s")
     axes[2].set_xlabel("training episode")
     for ax in axes:
         ax.set_ylabel("episode return (unshaped)")
         ax.grid(alpha=0.3)
-    axes[2].legend(loc="lower right", fontsize=8)
+    axes[2].legend(loc="best", fontsize=8)
     return t_end
 
 
@@ -120,8 +120,9 @@ def plot_comparison(curves: list[RunCurve], out: Path, *, window: int = 25, poin
     fig, axes = plt.subplots(len(envs), 3, figsize=(16, 4.6 * len(envs)), constrained_layout=True, squeeze=False)
     for row, env in zip(axes, envs):
         _draw_row(row, [c for c in curves if c.env == env], window, points)
-    fig.suptitle("mean ± 95 % CI (Student t) across seeds; dotted line: end of UPSA's exploration (AMDP built "
-                 "and solved); time axes cut at the fastest method's finish", fontsize=10)
+    fig.suptitle(f"mean ± 95 % CI (Student t) across seeds; smoothed: trailing mean of {window} episodes; dotted "
+                 "line: end of UPSA's exploration (AMDP built and solved); time axes cut at the fastest method's "
+                 "finish", fontsize=10)
     return save_figure(fig, out)
 
 

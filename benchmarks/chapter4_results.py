@@ -32,7 +32,8 @@ THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshap
 METHODS = ("dqn", "mrl", "upsa")
 COMPARISONS = (("upsa", "dqn"), ("upsa", "mrl"), ("mrl", "dqn"))
 """The pairs of §4.6's claims: UPSA beats DQN, UPSA beats MRL, MRL against DQN."""
-COMPARED = {"mean_return_until_cut": "mean return until the cut", "best_mean": "best 100-episode mean"}
+COMPARED = {"mean_return_until_cut": "mean return until the cut", "best_mean": "best 100-episode mean",
+            "seconds": "time to reach (s; seeds that reach)"}
 
 
 def variants(base: Preset) -> dict[str, tuple[str, Preset]]:
