@@ -2,9 +2,11 @@
 
 For every finished DQN / MRL / UPSA run of an environment (the newest seed group of each label, as
 `abshape plot` picks them), plays a few episodes with the final Q-network acting greedily (ε = 0) on the
-unshaped environment and prints the mean return, the mean length and the mean last observation. A
-Puddle World run stuck at −250 that ends every episode in the same corner has settled on "stay away
-from the puddles" rather than found the goal.
+unshaped environment and prints the mean return, the mean length and the mean last observation; and,
+from the stored metrics, how many training episodes ended before the time limit (on Puddle World and
+Mountain Car: reached the goal) and the first of them. A Puddle World run stuck at −250 that ends every
+episode at a wall and never ended an episode early has settled on "stay away from the puddles" without
+ever finding the goal.
 
 Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0`.
 """
@@ -14,12 +16,13 @@ from __future__ import annotations
 import argparse
 import io
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 from abshape_cli.dqn import greedy_action, q_network
 from abshape_cli.envs import make_env
-from abshape_cli.stages import existing_store, run_label, select_runs
+from abshape_cli.stages import existing_store, metrics_frame, run_label, select_runs
 
 
 def greedy_episodes(env_id: str, state: dict, hidden: tuple[int, ...], episodes: int, seed: int) -> np.ndarray:
@@ -47,15 +50,19 @@ def main() -> None:
     args = parser.parse_args()
     store = existing_store(args.store)
     runs = sorted(select_runs(store, None, args.env), key=lambda r: (run_label(r["config"]), r["config"]["seed"]))
-    print("| run | label | seed | greedy return | length | last observation (mean) |")
-    print("|---|---|---|---|---|---|")
+    limit = gym.spec(args.env).max_episode_steps
+    print(f"| run | label | seed | greedy return | length | last observation (mean) | training episodes "
+          f"shorter than {limit} steps | the first |")
+    print("|---|---|---|---|---|---|---|---|")
     for run in runs:
         config = run["config"]
         state = torch.load(io.BytesIO(store.read_artifact(run["id"], "q_network.pt")))
         rows = greedy_episodes(args.env, state, tuple(config["dqn"]["hidden"]), args.episodes, seed=10_000)
         last = ", ".join(f"{v:.2f}" for v in rows[:, 2:].mean(axis=0))
+        early = np.flatnonzero(metrics_frame(store, run["id"])["length"].to_numpy() < limit)
+        first = early[0] + 1 if len(early) else "—"
         print(f"| {run['id'][:8]} | {run_label(config)} | {config['seed']} | {rows[:, 0].mean():.1f} | "
-              f"{rows[:, 1].mean():.0f} | ({last}) |", flush=True)
+              f"{rows[:, 1].mean():.0f} | ({last}) | {len(early)} | {first} |", flush=True)
 
 
 if __name__ == "__main__":
