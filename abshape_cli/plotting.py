@@ -75,12 +75,15 @@ def time_series(curve: RunCurve, window: int | None) -> tuple[np.ndarray, np.nda
 
 
 def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
-    """One environment's three panels; returns the time at which its axis was cut."""
+    """One environment's three panels; returns the time at which its axis was cut. The y axes span the
+    mean curves, their lowest 2 % of points left out, so that a few costly episodes (a Puddle World run
+    wading through a puddle scores −3 000) do not flatten everything else."""
     labels = sorted({c.label for c in curves}, key=lambda m: (list(COLOURS).index(m) if m in COLOURS else 99, m))
     by_label = {m: [c for c in curves if c.label == m] for m in labels}
     t_end = min(min(c.times[-1] for c in runs) for runs in by_label.values())  # the fastest method's finish
     grid = np.linspace(0.0, t_end, points)
     variant_colours = iter(VARIANT_COLOURS)
+    means = []
     for name, runs in by_label.items():
         colour = COLOURS[name] if name in COLOURS else next(variant_colours, None)
         seeds = ",".join(str(c.seed) for c in sorted(runs, key=lambda c: c.seed))
@@ -89,20 +92,26 @@ def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
         for ax, w in ((axes[0], None), (axes[1], window)):
             mean, half = mean_ci(np.stack([step_at(*time_series(c, w), grid) for c in runs]))
             ax.plot(grid, mean, color=colour, label=label)
+            means.append(mean)
             ax.fill_between(grid, mean - half, mean + half, color=colour, alpha=0.25, linewidth=0)
         episodes = min(len(c.returns) for c in runs)
         mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], window) for c in runs]))
         x = np.arange(1, episodes + 1)
         axes[2].plot(x, mean, color=colour, label=label)
+        means.append(mean)
         axes[2].fill_between(x, mean - half, mean + half, color=colour, alpha=0.25, linewidth=0)
         ends = [c.explore_end for c in runs if c.explore_end is not None]
         if ends:
             for ax in axes[:2]:
                 ax.axvline(float(np.mean(ends)), color="black", linestyle=":", linewidth=1.2)
-    env = curves[0].env
-    axes[0].set_title(f"{env}: raw, against time")
-    axes[1].set_title(f"{env}: smoothed, against time")
-    axes[2].set_title(f"{env}: smoothed, against episodes")
+    values = np.concatenate(means)
+    low, high = np.nanpercentile(values, 2), np.nanmax(values)
+    pad = 0.1 * (high - low) or 1.0
+    for ax in axes:
+        ax.set_ylim(low - pad, high + pad)
+    axes[0].set_title(f"{curves[0].env}: raw, against time")
+    axes[1].set_title("smoothed, against time")
+    axes[2].set_title("smoothed, against training episodes")
     for ax in axes[:2]:
         ax.set_xlabel(f"wall-clock time (s), exploration included; cut at {t_end:.0f} s")
     axes[2].set_xlabel("training episode")
