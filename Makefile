@@ -12,7 +12,7 @@ SEEDS ?= 0-9
 .PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar results-ch4 results-ch3 results-ch5 upsa-readings clean
 
 help:  ## list the targets
-	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
 
 $(STAMP): pyproject.toml Makefile
 	$(PYTHON) -m venv $(VENV)
@@ -50,7 +50,7 @@ results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
-results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (hours on 2 cores; SEEDS=0-2 ...)
+results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (about 2½ h for 10 seeds on 2 cores; SEEDS=0-2 for a look)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1
 
