@@ -50,7 +50,7 @@ results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
-results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (about 2½ h for 10 seeds on 2 cores; SEEDS=0-2 for a look)
+results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1
 
