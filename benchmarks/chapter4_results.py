@@ -153,7 +153,8 @@ def main() -> None:
         print("|---|---|---|---|---|---|---|")
         for key, data in domain["methods"].items():
             rows = data["runs"]
-            print(f"| {key.upper()} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
+            method, _, variant = key.partition(" ")
+            print(f"| {method.upper()} {variant} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
                   f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
                   f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
                   f"{ci([r['finish_s'] for r in rows])} |", flush=True)
