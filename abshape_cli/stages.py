@@ -204,10 +204,11 @@ def load_vae(store: RunStore, vae_id: str | None) -> tuple[str, dict, int]:
     if vae_id is None:
         raise AbshapeError("--method abstract and lpsa need --vae ID (a finished `abshape train-vae`)")
     stage = done_stage(store, vae_id, "vae")
-    return stage["id"], _torch_artifact(store, stage["id"], "vae.pt"), stage["config"]["latent"]
+    return stage["id"], torch_artifact(store, stage["id"], "vae.pt"), stage["config"]["latent"]
 
 
-def _torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
+def torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
+    """A stored torch artifact (a state_dict), or a one-line error to rerun its stage if it is corrupt."""
     try:
         return torch.load(io.BytesIO(store.read_artifact(stage_id, name)))
     except (RuntimeError, EOFError, ValueError) as error:
@@ -313,7 +314,7 @@ def _plan(store: RunStore, chain: list[tuple], force: bool) -> tuple[list[tuple]
         sid = store.stage_id(*chain[last_done])
         kind = chain[last_done][0]
         if kind == "train":  # LPSA's abstract agent
-            loaded["abstract"] = (sid, _torch_artifact(store, sid, "q_network.pt"))
+            loaded["abstract"] = (sid, torch_artifact(store, sid, "q_network.pt"))
         elif kind == "solve":
             loaded["abstraction"] = load_abstraction(store, sid)
         elif kind == "amdp":

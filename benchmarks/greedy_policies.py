@@ -14,23 +14,20 @@ Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/Pu
 from __future__ import annotations
 
 import argparse
-import io
 
 import gymnasium as gym
 import numpy as np
-import torch
 
-from abshape_cli.dqn import greedy_action, q_network
+from abshape_cli.dqn import greedy_action
 from abshape_cli.envs import make_env
-from abshape_cli.stages import existing_store, metrics_frame, run_label, select_runs
+from abshape_cli.stages import existing_store, metrics_frame, run_label, select_runs, torch_artifact
 
 
-def greedy_episodes(env_id: str, state: dict, hidden: tuple[int, ...], episodes: int, seed: int) -> np.ndarray:
-    """Rows of (return, length, *last observation), one per greedy episode."""
+def greedy_episodes(env_id: str, state: dict, episodes: int, seed: int) -> np.ndarray:
+    """Rows of (return, length, *last observation), one per greedy episode. ``state``: the MLP's
+    state_dict, whose values are W1, b1, W2, b2, … in the order :func:`greedy_action` wants."""
     env = make_env(env_id)
-    net = q_network(int(np.prod(env.observation_space.shape)), int(env.action_space.n), hidden)
-    net.load_state_dict(state)
-    weights = [p.detach().numpy() for p in net.parameters()]
+    weights = [value.numpy() for value in state.values()]
     rows = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
@@ -56,8 +53,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for run in runs:
         config = run["config"]
-        state = torch.load(io.BytesIO(store.read_artifact(run["id"], "q_network.pt")))
-        rows = greedy_episodes(args.env, state, tuple(config["dqn"]["hidden"]), args.episodes, seed=10_000)
+        state = torch_artifact(store, run["id"], "q_network.pt")
+        rows = greedy_episodes(args.env, state, args.episodes, seed=10_000)
         last = ", ".join(f"{v:.2f}" for v in rows[:, 2:].mean(axis=0))
         early = np.flatnonzero(metrics_frame(store, run["id"])["length"].to_numpy() < limit)
         first = early[0] + 1 if len(early) else "—"
