@@ -8,10 +8,12 @@ __version__ = "0.1.0"
 
 
 def _code_version() -> str:
-    """The package version plus a hash of its source: a stage computed by other code is never reused."""
+    """The package version plus a hash of its whole source, sub-packages and shipped maps included: a
+    stage computed by other code is never reused."""
+    root = Path(__file__).parent
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        digest.update(path.name.encode() + path.read_bytes())
+    for path in sorted([*root.rglob("*.py"), *root.rglob("*.txt")]):
+        digest.update(path.relative_to(root).as_posix().encode() + path.read_bytes())
     return f"{__version__}+{digest.hexdigest()[:10]}"
 
 

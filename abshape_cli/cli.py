@@ -20,7 +20,7 @@ from typer.core import TyperGroup
 
 from abshape_cli import stages
 from abshape_cli.errors import AbshapeError
-from abshape_cli.partition import parse_bins
+from abshape_cli.abstraction.partition import parse_bins
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import flag_preset, is_flag_env, lpsa_preset, preset, replace, solve_preset
 from registry import StoreError

@@ -20,28 +20,28 @@ import numpy as np
 import torch
 
 from abshape_cli import CODE_VERSION
-from abshape_cli.amdp import AMDP, build_amdp, coverage
-from abshape_cli.analysis import trailing_means
-from abshape_cli.dqn import train_dqn
+from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage
+from abshape_cli.report.statistics import trailing_means
+from abshape_cli.agents.dqn import train_dqn
 from abshape_cli.envs import env_spec, make_env
 from abshape_cli.errors import AbshapeError
-from abshape_cli.exploration import Exploration, explore
-from abshape_cli.flag_collection import parse_layout
-from abshape_cli.goal import goal_mask
-from abshape_cli.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
-from abshape_cli.mrl import MRLPotential
-from abshape_cli.partition import UniformPartition
-from abshape_cli.car_racing import ground_observations
-from abshape_cli.lpsa import LatentEncoder, LatentObservations, LatentShaping
+from abshape_cli.abstraction.exploration import Exploration, explore
+from abshape_cli.envs.flag_collection import parse_layout
+from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.abstraction.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
+from abshape_cli.shaping.mrl import MRLPotential
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.envs.car_racing import ground_observations
+from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
 from abshape_cli.presets import (
     AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig,
 )
-from abshape_cli.qlambda import train_qlambda
-from abshape_cli.rollouts import RolloutConfig, collect
-from abshape_cli.vae import VAEConfig, train_vae
-from abshape_cli.vae_plots import loss_figure, reconstruction_figure
-from abshape_cli.shaping import AMDPPotential, PotentialShaping
-from abshape_cli.value_iteration import VIResult, value_iteration
+from abshape_cli.agents.qlambda import train_qlambda
+from abshape_cli.abstraction.rollouts import RolloutConfig, collect
+from abshape_cli.abstraction.vae import VAEConfig, train_vae
+from abshape_cli.report.vae import loss_figure, reconstruction_figure
+from abshape_cli.shaping.wrapper import AMDPPotential, PotentialShaping
+from abshape_cli.abstraction.value_iteration import VIResult, value_iteration
 from registry import derive_id
 
 METHODS = ("dqn", "upsa", "mrl", "qlambda", "abstract", "lpsa")

@@ -8,16 +8,16 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from abshape_cli.amdp import REWARD_MODES
-from abshape_cli.dqn import DQNConfig
+from abshape_cli.abstraction.amdp import REWARD_MODES
+from abshape_cli.agents.dqn import DQNConfig
 from abshape_cli.envs import CAR_RACING, env_spec
 from abshape_cli.errors import AbshapeError, check
-from abshape_cli.flag_collection import MAPS, env_id, load_layout
-from abshape_cli.qlambda import QLambdaConfig
-from abshape_cli.rollouts import RolloutConfig
-from abshape_cli.vae import VAEConfig
-from abshape_cli.shaping import SHAPE_ON
-from abshape_cli.value_iteration import UNSEEN_RULES
+from abshape_cli.envs.flag_collection import MAPS, env_id, load_layout
+from abshape_cli.agents.qlambda import QLambdaConfig
+from abshape_cli.abstraction.rollouts import RolloutConfig
+from abshape_cli.abstraction.vae import VAEConfig
+from abshape_cli.shaping.wrapper import SHAPE_ON
+from abshape_cli.abstraction.value_iteration import UNSEEN_RULES
 
 
 @dataclass(frozen=True)

@@ -22,15 +22,15 @@ import pandas as pd
 import torch
 
 from abshape_cli import CODE_VERSION
-from abshape_cli.amdp import AMDP
+from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.errors import AbshapeError
-from abshape_cli.exploration import Exploration
-from abshape_cli.flag_collection import MAPS, load_layout, parse_layout
-from abshape_cli.goal import goal_mask
-from abshape_cli.gridworld_plots import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.knowledge_amdp import RegionPartition, room_partition, tile_partition
-from abshape_cli.partition import UniformPartition
-from abshape_cli.plotting import RunCurve, mean_ci, plot_comparison
+from abshape_cli.abstraction.exploration import Exploration
+from abshape_cli.envs.flag_collection import MAPS, load_layout, parse_layout
+from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.abstraction.knowledge_amdp import RegionPartition, room_partition, tile_partition
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.pipeline import (
     METHODS, Abstraction, LatentAbstraction, Report, StageOutput, explore_config, load_npz, partitions, run_amdp, run_explore,
     run_knowledge_amdp, run_rollouts, run_solve, run_train, run_vae, train_config,
@@ -40,8 +40,8 @@ from abshape_cli.presets import (
     AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig, is_flag_env, replace,
 )
 from abshape_cli.presets import preset as domain_preset  # here `preset` names the Preset arguments
-from abshape_cli.rollouts import RolloutConfig
-from abshape_cli.vae import VAEConfig, pick_device
+from abshape_cli.abstraction.rollouts import RolloutConfig
+from abshape_cli.abstraction.vae import VAEConfig, pick_device
 from registry import RunStore
 
 STORE_ENV = "ABSHAPE_STORE"

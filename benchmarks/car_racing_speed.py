@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium.envs.box2d.car_racing import CarRacing
 from machine import describe
 
-from abshape_cli.car_racing import FastCarRacing
+from abshape_cli.envs.car_racing import FastCarRacing
 
 
 def rate(make, seed: int, steps: int = 300) -> float:

@@ -22,10 +22,10 @@ import numpy as np
 from chapter4_results import ci
 from machine import describe
 
-from abshape_cli.analysis import trailing_means
-from abshape_cli.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
-from abshape_cli.gridworld_plots import plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.knowledge_amdp import tile_partition
+from abshape_cli.report.statistics import trailing_means
+from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
+from abshape_cli.report.gridworld import plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.abstraction.knowledge_amdp import tile_partition
 from abshape_cli.presets import flag_preset, replace
 from abshape_cli.stages import episode_curve, open_store, parse_seeds, train_stage
 

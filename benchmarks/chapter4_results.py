@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from machine import describe
 
-from abshape_cli.analysis import difference, reaching
-from abshape_cli.plotting import mean_ci, step_at
+from abshape_cli.report.statistics import difference, reaching
+from abshape_cli.report.curves import mean_ci, step_at
 from abshape_cli.presets import Preset, preset, replace
 from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, train_stage, upstream
 

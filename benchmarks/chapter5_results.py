@@ -19,7 +19,7 @@ from pathlib import Path
 from chapter4_results import ci
 from machine import describe
 
-from abshape_cli.analysis import trailing_means
+from abshape_cli.report.statistics import trailing_means
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.presets import lpsa_preset, replace
 from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, rollout_stage, train_stage, vae_stage

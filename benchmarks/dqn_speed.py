@@ -17,7 +17,7 @@ import torch
 
 from machine import describe
 
-from abshape_cli.dqn import DQNConfig, train_dqn
+from abshape_cli.agents.dqn import DQNConfig, train_dqn
 
 
 def ours(steps: int, cfg: DQNConfig, seed: int) -> float:

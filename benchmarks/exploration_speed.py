@@ -16,7 +16,7 @@ from env_speed import rate
 from machine import describe
 
 from abshape_cli.envs import make_env
-from abshape_cli.exploration import explore
+from abshape_cli.abstraction.exploration import explore
 from abshape_cli.pipeline import partitions
 from abshape_cli.presets import preset
 

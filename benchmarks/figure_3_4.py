@@ -14,7 +14,7 @@ from pathlib import Path
 from chapter3_results import variants
 from machine import describe
 
-from abshape_cli.gridworld_plots import plot_timing
+from abshape_cli.report.gridworld import plot_timing
 from abshape_cli.presets import replace
 from abshape_cli.stages import episode_curve, open_store, train_stage
 

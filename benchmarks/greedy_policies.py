@@ -18,7 +18,7 @@ import argparse
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.dqn import greedy_action
+from abshape_cli.agents.dqn import greedy_action
 from abshape_cli.envs import make_env
 from abshape_cli.stages import existing_store, metrics_frame, run_label, select_runs, torch_artifact
 

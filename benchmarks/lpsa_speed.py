@@ -15,11 +15,11 @@ import numpy as np
 import torch
 from machine import describe
 
-from abshape_cli.dqn import DQNConfig, q_learner, update
-from abshape_cli.frame_replay import FrameReplay
-from abshape_cli.lpsa import LatentEncoder
-from abshape_cli.replay import Batch
-from abshape_cli.vae import ConvVAE, to_tensor, vae_loss
+from abshape_cli.agents.dqn import DQNConfig, q_learner, update
+from abshape_cli.agents.frame_replay import FrameReplay
+from abshape_cli.shaping.latent import LatentEncoder
+from abshape_cli.agents.replay import Batch
+from abshape_cli.abstraction.vae import ConvVAE, to_tensor, vae_loss
 
 
 def best_rate(step, calls: int) -> float:

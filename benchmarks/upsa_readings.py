@@ -16,7 +16,7 @@ from pathlib import Path
 
 from chapter4_results import THRESHOLDS, ci, curve, variants
 
-from abshape_cli.analysis import reaching
+from abshape_cli.report.statistics import reaching
 from abshape_cli.presets import preset
 from abshape_cli.stages import open_store, parse_seeds, train_stage
 

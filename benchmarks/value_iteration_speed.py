@@ -18,12 +18,12 @@ import numpy as np
 
 from machine import describe
 
-from abshape_cli.amdp import AMDP, build_amdp
+from abshape_cli.abstraction.amdp import AMDP, build_amdp
 from abshape_cli.envs import make_env
-from abshape_cli.exploration import explore
-from abshape_cli.goal import goal_mask
-from abshape_cli.partition import UniformPartition
-from abshape_cli.value_iteration import value_iteration
+from abshape_cli.abstraction.exploration import explore
+from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.abstraction.value_iteration import value_iteration
 
 GAMMA = 0.995
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from abshape_cli.analysis import difference, reaching, t_quantile
+from abshape_cli.report.statistics import difference, reaching, t_quantile
 
 
 def test_reaching_reports_the_episode_that_completes_the_first_good_window():

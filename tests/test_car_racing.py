@@ -6,7 +6,7 @@ import pytest
 from gymnasium.envs.box2d.car_racing import CarRacing
 from gymnasium.utils.env_checker import check_env
 
-from abshape_cli.car_racing import ACTIONS, FastCarRacing, NoProgressStop, ground_observations, vae_frame
+from abshape_cli.envs.car_racing import ACTIONS, FastCarRacing, NoProgressStop, ground_observations, vae_frame
 
 
 def frames(env, seed: int, steps: int) -> np.ndarray:

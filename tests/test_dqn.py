@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from abshape_cli.dqn import DQNConfig, epsilon_at, q_learner, train_dqn, update
+from abshape_cli.agents.dqn import DQNConfig, epsilon_at, q_learner, train_dqn, update
 from abshape_cli.errors import ConfigError
-from abshape_cli.replay import Batch, ReplayBuffer
+from abshape_cli.agents.replay import Batch, ReplayBuffer
 
 
 def test_td_target_bootstraps_on_truncation_but_not_on_termination():
@@ -71,7 +71,7 @@ def test_mlp_agents_learn_on_the_cpu_only(corridor):
 
 
 def test_functional_and_numpy_forward_passes_match_the_module():
-    from abshape_cli.dqn import greedy_action, q_values
+    from abshape_cli.agents.dqn import greedy_action, q_values
 
     learner = q_learner(3, 4, DQNConfig(hidden=(16, 8)))
     obs = torch.randn(50, 3)

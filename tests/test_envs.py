@@ -4,8 +4,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import abshape_cli.envs  # noqa: F401  (registers the abshape/ environments)
-from abshape_cli import catcher
-from abshape_cli.puddle_world import puddle_reward
+from abshape_cli.envs import catcher
+from abshape_cli.envs.puddle_world import puddle_reward
 
 
 @pytest.mark.filterwarnings("ignore:.*different from the unwrapped version")  # we check it wrapped on purpose

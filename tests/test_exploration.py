@@ -1,8 +1,8 @@
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.exploration import explore
-from abshape_cli.partition import UniformPartition
+from abshape_cli.abstraction.exploration import explore
+from abshape_cli.abstraction.partition import UniformPartition
 
 
 def mountain_car_partitions():

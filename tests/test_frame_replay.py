@@ -1,7 +1,7 @@
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.frame_replay import FrameReplay
+from abshape_cli.agents.frame_replay import FrameReplay
 
 
 class Counter(gym.Env):

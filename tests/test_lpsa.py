@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from abshape_cli import CODE_VERSION
-from abshape_cli.car_racing import ACTIONS
+from abshape_cli.envs.car_racing import ACTIONS
 from abshape_cli.envs import make_env
-from abshape_cli.rollouts import CHOICES, PUSH, RolloutConfig, collect
-from abshape_cli.vae import ConvVAE, VAEConfig, train_vae, vae_loss
+from abshape_cli.abstraction.rollouts import CHOICES, PUSH, RolloutConfig, collect
+from abshape_cli.abstraction.vae import ConvVAE, VAEConfig, train_vae, vae_loss
 from cli_helpers import SMALL, STORE, assert_user_error, run_json
 from registry import RunStore
 
@@ -74,9 +74,9 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.i
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_ground_network_learns_from_frame_replay(device):
-    from abshape_cli.dqn import DQNConfig, q_learner, update
-    from abshape_cli.frame_replay import FrameReplay
-    from abshape_cli.ground_network import ground_greedy_action
+    from abshape_cli.agents.dqn import DQNConfig, q_learner, update
+    from abshape_cli.agents.frame_replay import FrameReplay
+    from abshape_cli.agents.ground_network import ground_greedy_action
 
     learner = q_learner(0, 20, DQNConfig(batch_size=8), frames=True, device=device)
     replay = FrameReplay(64, (96, 96), np.random.default_rng(0))
@@ -93,7 +93,7 @@ def test_ground_network_learns_from_frame_replay(device):
 
 
 def test_latent_shaping_adds_the_discounted_difference_of_abstract_values():
-    from abshape_cli.lpsa import LatentShaping
+    from abshape_cli.shaping.latent import LatentShaping
 
     class Frames(gym.Env):
         observation_space = gym.spaces.Box(0, 255, (96, 96, 3), np.uint8)

@@ -2,9 +2,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from abshape_cli.amdp import AMDP
-from abshape_cli.partition import UniformPartition
-from abshape_cli.shaping import AMDPPotential, PotentialShaping
+from abshape_cli.abstraction.amdp import AMDP
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.shaping.wrapper import AMDPPotential, PotentialShaping
 
 
 class TablePotential:
@@ -118,7 +118,7 @@ def test_amdp_potential_revises_with_new_transitions_after_the_episode():
 
 
 def test_mrl_learns_tile_values_by_smdp_td_and_zero_at_termination():
-    from abshape_cli.mrl import MRLPotential
+    from abshape_cli.shaping.mrl import MRLPotential
 
     partition = UniformPartition((0.0,), (4.0,), (4,), ("x",))
     mrl = MRLPotential(partition, gamma=0.9, alpha=0.5)
@@ -131,7 +131,7 @@ def test_mrl_learns_tile_values_by_smdp_td_and_zero_at_termination():
 
 
 def test_mrl_shapes_from_the_first_step_with_a_potential_that_changes(corridor):
-    from abshape_cli.mrl import MRLPotential
+    from abshape_cli.shaping.mrl import MRLPotential
 
     partition = UniformPartition((0.0,), (6.0,), (3,), ("x",))  # tiles of two corridor cells
     mrl = MRLPotential(partition, gamma=0.9, alpha=0.5)

@@ -3,8 +3,8 @@ import itertools
 import numpy as np
 import pytest
 
-from abshape_cli.amdp import AMDP, build_amdp, extend
-from abshape_cli.value_iteration import value_iteration
+from abshape_cli.abstraction.amdp import AMDP, build_amdp, extend
+from abshape_cli.abstraction.value_iteration import value_iteration
 
 
 def random_amdp(rng, n=6, max_degree=3, reward_range=(-3.0, 0.0)):

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from abshape_cli.amdp import AMDP
+from abshape_cli.abstraction.amdp import AMDP
 
 UNSEEN_RULES = ("worst", "zero")
 

@@ -17,9 +17,9 @@ from typing import Protocol
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.amdp import AMDP, extend
-from abshape_cli.partition import UniformPartition
-from abshape_cli.value_iteration import value_iteration
+from abshape_cli.abstraction.amdp import AMDP, extend
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.abstraction.value_iteration import value_iteration
 
 SHAPE_ON = ("every-step", "abstract-change")
 

@@ -7,7 +7,7 @@ import io
 
 import numpy as np
 
-from abshape_cli.plotting import plt, smooth
+from abshape_cli.report.curves import plt, smooth
 
 
 def _png(fig) -> bytes:

@@ -5,7 +5,7 @@ reading order). Four moves (0 up, 1 right, 2 down, 3 left); walls and the map's 
 wrap-around). Every step costs −1; stepping onto a flag picks it up; reaching G ends the episode with
 a reward of 1000 × flags held (instead of the −1). Episodes end only at the goal.
 
-A map is plain text (see ``abshape_cli/maps/``): optional ``;`` comment lines, the layout (``#`` wall,
+A map is plain text (see ``abshape_cli/envs/maps/``): optional ``;`` comment lines, the layout (``#`` wall,
 ``.`` open, ``S`` start, ``G`` goal, ``F`` flag), a blank line, then the same grid with the room of
 every open cell (any character but ``#``): the hand-labelled abstraction of §3.4.
 """
@@ -103,7 +103,7 @@ def parse_layout(text: str, where: str = "map") -> Layout:
 def load_layout(name_or_path: str) -> Layout:
     """A shipped map by name (``Standard``, …) or a map file of the user's own."""
     if name_or_path in MAPS:
-        text = resources.files("abshape_cli").joinpath(f"maps/{name_or_path.lower()}.txt").read_text()
+        text = resources.files("abshape_cli.envs").joinpath(f"maps/{name_or_path.lower()}.txt").read_text()
         return parse_layout(text, name_or_path)
     path = Path(name_or_path)
     if not path.is_file():
@@ -174,7 +174,7 @@ def env_id(name: str) -> str:
 
 
 for _name in MAPS:
-    gym.register(id=env_id(_name), entry_point="abshape_cli.flag_collection:FlagCollectionEnv",
+    gym.register(id=env_id(_name), entry_point="abshape_cli.envs.flag_collection:FlagCollectionEnv",
                  kwargs={"layout": _name})
 # a map of the user's own: gym.make("abshape/FlagCollection-v0", layout="path/to/map.txt")
-gym.register(id="abshape/FlagCollection-v0", entry_point="abshape_cli.flag_collection:FlagCollectionEnv")
+gym.register(id="abshape/FlagCollection-v0", entry_point="abshape_cli.envs.flag_collection:FlagCollectionEnv")

@@ -14,7 +14,7 @@ Choices the sources leave open (ours): α_v = 0.1; γ the ground learner's; V st
 
 from __future__ import annotations
 
-from abshape_cli.partition import UniformPartition
+from abshape_cli.abstraction.partition import UniformPartition
 
 
 class MRLPotential:

@@ -2,7 +2,7 @@
 each abstraction (Fig 3.3) and the time each abstraction costs (Fig 3.4); reward per episode is also
 Chapter 5's Fig 5.10.
 
-Pure plotting, as :mod:`abshape_cli.plotting`: layouts, partitions and per-run arrays in, files out.
+Pure plotting, as :mod:`abshape_cli.report.curves`: layouts, partitions and per-run arrays in, files out.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from abshape_cli.flag_collection import Layout
-from abshape_cli.knowledge_amdp import RegionPartition
-from abshape_cli.plotting import mean_ci, plt, save_figure, smooth
+from abshape_cli.envs.flag_collection import Layout
+from abshape_cli.abstraction.knowledge_amdp import RegionPartition
+from abshape_cli.report.curves import mean_ci, plt, save_figure, smooth
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.partition import UniformPartition
+from abshape_cli.abstraction.partition import UniformPartition
 
 
 class Exploration(NamedTuple):

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from abshape_cli.replay import Batch
+from abshape_cli.agents.replay import Batch
 
 
 class FrameReplay:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 
 from abshape_cli.errors import AbshapeError
-from abshape_cli.flag_collection import MAPS, parse_layout
+from abshape_cli.envs.flag_collection import MAPS, parse_layout
 
 
 @dataclass(frozen=True)
@@ -34,12 +34,12 @@ ENVS: dict[str, EnvSpec] = {
 }
 
 # Gymnasium's convention: registering is what importing an environment package does.
-gym.register(id="abshape/PuddleWorld-v0", entry_point="abshape_cli.puddle_world:PuddleWorldEnv",
+gym.register(id="abshape/PuddleWorld-v0", entry_point="abshape_cli.envs.puddle_world:PuddleWorldEnv",
              max_episode_steps=250)  # thesis §4.6.2
-gym.register(id="abshape/Catcher-v0", entry_point="abshape_cli.catcher:CatcherEnv",
+gym.register(id="abshape/Catcher-v0", entry_point="abshape_cli.envs.catcher:CatcherEnv",
              max_episode_steps=500)  # thesis §4.6.3
 CAR_RACING = "abshape/CarRacingDiscrete-v0"
-gym.register(id=CAR_RACING, entry_point="abshape_cli.car_racing:car_racing_discrete")  # thesis §5.9
+gym.register(id=CAR_RACING, entry_point="abshape_cli.envs.car_racing:car_racing_discrete")  # thesis §5.9
 
 
 def env_spec(env_id: str) -> EnvSpec:

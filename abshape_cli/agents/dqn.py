@@ -21,9 +21,9 @@ import torch
 from torch import nn
 
 from abshape_cli.errors import check
-from abshape_cli.frame_replay import FrameReplay
-from abshape_cli.ground_network import ground_greedy_action, ground_network, ground_q_values
-from abshape_cli.replay import Batch, ReplayBuffer
+from abshape_cli.agents.frame_replay import FrameReplay
+from abshape_cli.agents.ground_network import ground_greedy_action, ground_network, ground_q_values
+from abshape_cli.agents.replay import Batch, ReplayBuffer
 
 
 @dataclass(frozen=True)

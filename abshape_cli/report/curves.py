@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from abshape_cli.analysis import t_quantile  # noqa: E402
+from abshape_cli.report.statistics import t_quantile  # noqa: E402
 
 COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
 VARIANT_COLOURS = ("tab:orange", "tab:red", "tab:purple", "tab:brown")

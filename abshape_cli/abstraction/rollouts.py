@@ -18,7 +18,7 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.car_racing import PEDALS, STEER, vae_frame
+from abshape_cli.envs.car_racing import PEDALS, STEER, vae_frame
 from abshape_cli.errors import check
 
 

@@ -17,9 +17,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from abshape_cli.car_racing import vae_frame
-from abshape_cli.dqn import q_row
-from abshape_cli.vae import ConvVAE, to_tensor
+from abshape_cli.envs.car_racing import vae_frame
+from abshape_cli.agents.dqn import q_row
+from abshape_cli.abstraction.vae import ConvVAE, to_tensor
 
 
 class LatentEncoder:
