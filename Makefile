@@ -9,7 +9,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks reproduce results-mountaincar results-ch4 results-ch3 results-ch5 upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-ch3 results-ch5 upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -44,6 +44,15 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/car_racing_speed.py
 	$(BIN)/python benchmarks/lpsa_speed.py
 
+benchmarks-smoke: $(STAMP)  ## every benchmark script in its quick mode (CI runs it)
+	$(BIN)/python benchmarks/value_iteration_speed.py --quick
+	$(BIN)/python benchmarks/exploration_speed.py --quick
+	$(BIN)/python benchmarks/env_speed.py --quick
+	$(BIN)/python benchmarks/dqn_speed.py --quick
+	$(BIN)/python benchmarks/qlambda_speed.py --quick
+	$(BIN)/python benchmarks/car_racing_speed.py --quick
+	$(BIN)/python benchmarks/lpsa_speed.py --quick
+
 reproduce: results-mountaincar results-ch4 upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
@@ -64,7 +73,7 @@ results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five ma
 results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA on CarRacing, 3 seeds (< 30 min)
 	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2
 
-upsa-readings: $(STAMP)  ## the open readings of SPEC §2 on MountainCar-v0, 5 seeds (~25 min)
+upsa-readings: $(STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (~25 min)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4
 
 clean:  ## remove the virtual environment (the run store is kept)

@@ -1,7 +1,9 @@
-"""The ``abshape`` command line: a thin shell over :mod:`abshape_cli.stages`.
+"""The ``abshape`` command line: a thin shell over :mod:`abshape_cli.stages` and :mod:`abshape_cli.results`.
 
-Each command parses its options, makes one stages call and prints the result (a rich table, or JSON
-with ``--json``). A user's mistake prints one line, ``error: …``, and exits with code 2.
+Each command parses its options, makes one call and prints the result (a rich table, or JSON with
+``--json``). A user's mistake prints one line, ``error: …``, and exits with code 2. The modules that
+need torch or matplotlib are imported inside the commands that use them, so ``abshape --help`` and
+every error about the options stay fast.
 """
 
 from __future__ import annotations
@@ -10,20 +12,14 @@ import json
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from typer.core import TyperGroup
 
-from abshape_cli import stages
 from abshape_cli.errors import AbshapeError
-from abshape_cli.abstraction.partition import parse_bins
-from abshape_cli.envs import CAR_RACING
-from abshape_cli.presets import flag_preset, is_flag_env, lpsa_preset, preset, replace, solve_preset
-from registry import StoreError
 
 
 class OneLineErrors(TyperGroup):
@@ -54,13 +50,17 @@ app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
 runs_app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, help="List, show and export stages in the run store.")
 app.add_typer(runs_app, name="runs")
 
-Store = Annotated[Path | None, typer.Option("--store", help="Run store folder [env: ABSHAPE_STORE; default: ./abshape-runs]")]
+Store = Annotated[Path | None, typer.Option("--store", help="Run store folder (env: ABSHAPE_STORE; default: ./abshape-runs).")]
 Json = Annotated[bool, typer.Option("--json", help="Print a machine-readable JSON answer.")]
 Force = Annotated[bool, typer.Option("--force", help="Rerun the stage even if a finished one exists.")]
-Env = Annotated[str, typer.Option("--env", help="Environment id, e.g. MountainCar-v0.")]
+Env = Annotated[str, typer.Option("--env", help="Environment id: a thesis domain, a Flag Collection map, CarRacing, "
+                                                "or any Gymnasium task with a Box observation and discrete actions.")]
 Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default 0).")]
-Partitions = Annotated[str | None, typer.Option("--partitions", help="Abstract-state bins per dimension, e.g. 50,50 [preset].")]
-ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help="Exploration-state bins, e.g. 5,5 [preset].")]
+Partitions = Annotated[str | None, typer.Option("--partitions", help="Abstract-state bins per dimension, e.g. 50,50 (default: the preset's, Table 4.1).")]
+ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help="Exploration-state bins, e.g. 5,5 (default: the preset's).")]
+Names = Annotated[str | None, typer.Option("--names", help="Names of the state's dimensions for goal expressions, e.g. x,v (default: the preset's, or x0,x1,…).")]
+Settings = Annotated[list[str] | None, typer.Option("--set", help="Change any configuration value, e.g. --set dqn.learning_rate=3e-4 --set dqn.hidden=128,128 (repeatable; a bad key lists the valid ones).")]
+ConfigFile = Annotated[Path | None, typer.Option("--config", help="A TOML file of settings, e.g. [dqn] learning_rate = 3e-4 (applied before --set).")]
 
 Tiling = Annotated[int | None, typer.Option("--tiling", help="Flag Collection: k×k tiles as the abstraction (thesis §3.2).")]
 Abstraction = Annotated[str | None, typer.Option("--abstraction", help="Flag Collection: tiling or rooms (the map's hand labels).")]
@@ -75,9 +75,19 @@ def user_errors():
     """A user's mistake → ``error: <message>`` on one line and exit code 2; nothing written."""
     try:
         yield
-    except (AbshapeError, StoreError) as error:
-        typer.echo(f"error: {error}", err=True)
-        raise typer.Exit(code=2) from None
+    except AbshapeError as error:
+        _fail(error)
+    except Exception as error:
+        from registry import StoreError  # the store's own user errors: an unknown id, a corrupt artifact
+
+        if not isinstance(error, StoreError):
+            raise
+        _fail(error)
+
+
+def _fail(error: Exception):
+    typer.echo(f"error: {' '.join(str(error).split())}", err=True)
+    raise typer.Exit(code=2) from None
 
 
 @contextmanager
@@ -87,9 +97,11 @@ def progress_bars(quiet: bool):
     if quiet:
         yield None
         return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     bars = Progress(*columns, console=console, transient=False)
-    tasks: dict[str, int] = {}
+    tasks: dict[str, Any] = {}
 
     def report(label: str, done: int, total: int) -> None:
         if not tasks:
@@ -126,56 +138,129 @@ def _cell(value) -> str:
 
 
 def _bins(text: str | None) -> tuple[int, ...] | None:
+    from abshape_cli.abstraction.partition import parse_bins
+
     return parse_bins(text) if text is not None else None
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    names = tuple(part.strip() for part in text.split(","))
+    if not all(name.isidentifier() for name in names):
+        raise AbshapeError(f"--names '{text}' must be comma-separated identifiers, e.g. --names x,velocity")
+    return names
+
+
+def configure(base, env: str, options: dict[str, Any], keys: dict[str, str | None], config_file: Path | None,
+              settings: list[str] | None):
+    """``base`` with the options the user gave (each mapped to its setting by ``keys``: ``None`` for an
+    option the caller uses itself), then the TOML file, then ``--set``. An option that has no meaning on
+    ``env`` is refused, not ignored."""
+    from abshape_cli.config import apply_settings, flatten, parse_settings
+    from abshape_cli.envs import FAMILIES, env_family
+
+    given = {name: value for name, value in options.items() if value is not None}
+    for name in given:
+        if name not in keys:
+            raise AbshapeError(f"{_option(name)} does not apply to {env} ({FAMILIES[env_family(env)]}); there "
+                               f"the options are: {', '.join(map(_option, keys))}")
+    changes: dict[str, Any] = {}
+    if config_file is not None:
+        import tomllib
+
+        try:
+            changes |= flatten(tomllib.loads(config_file.read_text()))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+            raise AbshapeError(f"--config {config_file} is not a readable TOML file ({error})") from None
+    changes |= {key: given[name] for name, key in keys.items() if key is not None and name in given}
+    changes |= parse_settings(settings or [])
+    return apply_settings(base, changes)
+
+
+def _option(name: str) -> str:
+    return "--map" if name == "map_file" else "--" + name.replace("_", "-")
+
+
+# Which option sets which setting, per environment family ("{agent}": the method's learner section;
+# None: an option the command uses itself, e.g. to choose the map).
+TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
+    "control": {"episodes": "{agent}.episodes", "explore_episodes": "explore.episodes",
+                "partitions": "explore.partitions", "explore_partitions": "explore.explore_partitions",
+                "names": None, "explore_action_repeat": "explore.action_repeat",
+                "action_repeat": "shaping.action_repeat", "unseen": "solve.unseen", "revise": "shaping.revise",
+                "shape_on": "shaping.shape_on", "omega": "shaping.omega", "goal": "amdp.goal",
+                "reward": "amdp.reward_mode"},
+    "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
+    "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
+            "device": "device", "vae": None},
+}
+
+
+EXPLORE_OPTIONS: dict[str, tuple[str, dict[str, str | None]]] = {
+    "control": ("explore", {"partitions": "explore.partitions", "explore_partitions": "explore.explore_partitions",
+                            "episodes": "explore.episodes", "epsilon": "explore.epsilon",
+                            "action_repeat": "explore.action_repeat", "names": None}),
+    "car": ("rollouts", {"episodes": "rollouts.episodes"}),
+}
+"""The exploration stage of each family that has one, and which option sets which of its settings."""
 
 
 @app.command()
 def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_partitions: ExplorePartitions = None,
-            episodes: Annotated[int | None, typer.Option(help="Exploration episodes [preset].")] = None,
-            epsilon: Annotated[float | None, typer.Option(help="ε of the least-count policy [preset].")] = None,
-            action_repeat: Annotated[int | None, typer.Option(help="Ground steps per exploratory action [preset].")] = None,
-            profile: Profile = "small",
+            episodes: Annotated[int | None, typer.Option(help="Exploration episodes (default: the preset's).")] = None,
+            epsilon: Annotated[float | None, typer.Option(help="ε of the least-count policy (default: 0.1, ours).")] = None,
+            action_repeat: Annotated[int | None, typer.Option(help="Ground steps per exploratory action (default: the preset's, Table 4.1 \"Action Rep.\").")] = None,
+            names: Names = None, profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
             seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Explore without learning and record every abstract transition (thesis §4.2.2)."""
+    """Explore without learning and record every abstract transition (thesis §4.2.2); on CarRacing,
+    random rollouts for the VAE (§5.10)."""
     with user_errors():
-        if is_flag_env(env):
+        from abshape_cli import stages
+        from abshape_cli.envs import env_family
+        from abshape_cli.presets import preset
+
+        if env_family(env) not in EXPLORE_OPTIONS:
             raise AbshapeError("Flag Collection AMDPs come from domain knowledge, not exploration: "
                                f"abshape build-amdp --env {env} --tiling 5")
-        if env == CAR_RACING:
-            if partitions or explore_partitions or epsilon is not None or action_repeat is not None:
-                raise AbshapeError("CarRacing's exploration is random rollouts for the VAE: only --episodes and --seed apply")
-            cfg = replace(lpsa_preset(profile).rollouts, episodes=episodes)
-            with progress_bars(as_json) as report:
-                result = stages.rollout_stage(stages.open_store(store), cfg, seed or 0, force=force, report=report)
-            show(result, as_json)
-            return
-        cfg = replace(preset(env).explore, partitions=_bins(partitions), explore_partitions=_bins(explore_partitions),
-                      episodes=episodes, epsilon=epsilon, action_repeat=action_repeat)
+        stage, keys = EXPLORE_OPTIONS[env_family(env)]
+        options = {"partitions": _bins(partitions), "explore_partitions": _bins(explore_partitions),
+                   "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names}
+        base = preset(env, names=_names(names), profile=profile)
+        cfg = configure(base, env, options, keys, config_file, settings)
         with progress_bars(as_json) as report:
-            result = stages.explore_stage(stages.open_store(store), cfg, seed or 0, force=force, report=report)
+            result = stages.run_stage(stages.open_store(store), stage, cfg, seed or 0, force=force, report=report)
     show(result, as_json)
 
 
 @app.command("build-amdp")
 def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help="Id of a finished explore stage (UPSA).")] = None,
-               reward: Annotated[str | None, typer.Option(help="step-penalty or mean-return [preset].")] = None,
-               goal: Annotated[str | None, typer.Option(help="Goal expression on state centres, e.g. \"position > 0.5\" [preset].")] = None,
+               reward: Annotated[str | None, typer.Option(help="step-penalty or mean-return (default: the preset's).")] = None,
+               goal: Annotated[str | None, typer.Option(help="Goal expression on state centres, e.g. \"position > 0.5\" (default: the preset's).")] = None,
                env: Annotated[str | None, typer.Option("--env", help="Flag Collection map to build a domain-knowledge AMDP for.")] = None,
                tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
+               settings: Settings = None, config_file: ConfigFile = None,
                force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Build the AMDP: from an exploration (thesis §4.2.3–4.2.5) or, on Flag Collection, from domain knowledge (§3.2)."""
     with user_errors():
+        from abshape_cli import stages
+        from abshape_cli.envs import env_family
+        from abshape_cli.presets import preset
+
         if explore_id is not None:
             if env or tiling or abstraction or map_file:
                 raise AbshapeError("--explore builds a UPSA AMDP; --env/--tiling/--abstraction/--map are for Flag Collection")
             run_store = stages.existing_store(store)
-            cfg = replace(preset(stages.env_of(run_store, explore_id, "explore")).amdp, reward_mode=reward, goal=goal)
-            result = stages.build_amdp_stage(run_store, explore_id, cfg, force=force)
-        elif env is not None and is_flag_env(env):
+            base = stages.stored_preset(run_store, explore_id, "explore")
+            cfg = configure(base, base.env, {"reward": reward, "goal": goal},
+                            {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
+            result = stages.run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
+        elif env is not None and env_family(env) == "flag":
             if reward or goal:
                 raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
-            cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
-            result = stages.knowledge_amdp_stage(stages.open_store(store), cfg, force=force)
+            cfg = configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
+                            config_file, settings)
+            result = stages.run_stage(stages.open_store(store), "knowledge-amdp", cfg, force=force)
         else:
             raise AbshapeError("give --explore ID (UPSA) or --env abshape/FlagCollection-<map>-v0 with --tiling K or "
                                "--abstraction rooms" + (f"; '{env}' is not a Flag Collection map" if env else ""))
@@ -184,33 +269,44 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
 
 @app.command()
 def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished build-amdp stage.")],
-          gamma: Annotated[float | None, typer.Option(help="Discount γ [preset].")] = None,
-          tol: Annotated[float | None, typer.Option(help="Stop when no value changes by more than this [preset].")] = None,
-          unseen: Annotated[str | None, typer.Option(help="Value of unexplored states: worst or zero (thesis) [preset].")] = None,
+          gamma: Annotated[float | None, typer.Option(help="Discount γ (default: the preset's, the learner's γ).")] = None,
+          tol: Annotated[float | None, typer.Option(help="Stop when no value changes by more than this (default: 1e-6).")] = None,
+          unseen: Annotated[str | None, typer.Option(help="Value of unexplored states: worst (default) or zero (thesis §4.3).")] = None,
+          settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Solve the AMDP by value iteration: V over abstract states (thesis §4.3)."""
     with user_errors():
+        from abshape_cli import stages
+
         run_store = stages.existing_store(store)
-        cfg = replace(solve_preset(stages.env_of(run_store, amdp_id, "amdp")), gamma=gamma, tol=tol, unseen=unseen)
-        result = stages.solve_stage(run_store, amdp_id, cfg, force=force)
+        base = stages.stored_preset(run_store, amdp_id, "amdp")
+        cfg = configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
+                        {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"}, config_file, settings)
+        result = stages.run_stage(run_store, "solve", cfg, parent=amdp_id, force=force)
     show(result, as_json)
 
 
 @app.command("train-vae")
 def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a finished CarRacing exploration (its frames).")],
-              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000) [profile: small 300, paper 5000].")] = None,
-              batch_size: Annotated[int | None, typer.Option(help="Frames per batch (§5.10: 128) [128].")] = None,
-              latent: Annotated[int | None, typer.Option(help="Latent dimensions (§5.10: 128) [128].")] = None,
-              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions [profile: 50,150,300 / 50,500,5000].")] = None,
-              device: Annotated[str | None, typer.Option(help="auto (a GPU when there is one), cpu or cuda [auto].")] = None,
-              profile: Profile = "small", seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
+              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000; profile small: 300).")] = None,
+              batch_size: Annotated[int | None, typer.Option(help="Frames per batch (default 128, §5.10).")] = None,
+              latent: Annotated[int | None, typer.Option(help="Latent dimensions (default 128, §5.10).")] = None,
+              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions (profile small: 50,150,300; paper: 50,500,5000).")] = None,
+              device: Annotated[str | None, typer.Option(help="auto (a GPU when there is one; the default), cpu or cuda.")] = None,
+              profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
+              seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
     with user_errors():
+        from abshape_cli import stages
+        from abshape_cli.presets import lpsa_preset
+
         run_store = stages.existing_store(store)
-        cfg = replace(lpsa_preset(profile).vae, batches=batches, batch_size=batch_size, latent=latent,
-                      snapshots=_bins(snapshots))
+        options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _bins(snapshots),
+                   "device": device}
+        keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
+        cfg = configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file, settings)
         with progress_bars(as_json) as report:
-            result = stages.vae_stage(run_store, explore_id, cfg, seed or 0, device or "auto", force=force, report=report)
+            result = stages.run_stage(run_store, "vae", cfg, seed or 0, parent=explore_id, force=force, report=report)
     show(result, as_json)
 
 
@@ -220,62 +316,57 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
-          episodes: Annotated[int | None, typer.Option(help="Training episodes [preset].")] = None,
-          explore_episodes: Annotated[int | None, typer.Option(help="Exploration episodes (upsa) [preset].")] = None,
-          partitions: Partitions = None, explore_partitions: ExplorePartitions = None,
-          explore_action_repeat: Annotated[int | None, typer.Option(help="Ground steps per exploratory action [preset].")] = None,
-          action_repeat: Annotated[int | None, typer.Option(help="Ground steps per learner action [preset].")] = None,
-          unseen: Annotated[str | None, typer.Option(help="Value of unexplored states: worst or zero [preset].")] = None,
-          revise: Annotated[bool | None, typer.Option("--revise/--no-revise", help="Extend and re-solve the AMDP with the learner's transitions [preset].")] = None,
-          shape_on: Annotated[str | None, typer.Option(help="every-step or abstract-change [preset].")] = None,
-          omega: Annotated[float | None, typer.Option(help="Shaping scale ω [preset].")] = None,
+          episodes: Annotated[int | None, typer.Option(help="Training episodes (default: the preset's).")] = None,
+          explore_episodes: Annotated[int | None, typer.Option(rich_help_panel="UPSA", help="Exploration episodes (default: the preset's).")] = None,
+          partitions: Partitions = None, explore_partitions: ExplorePartitions = None, names: Names = None,
+          goal: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="Goal expression on abstract-state centres (default: the preset's; required on a task without one).")] = None,
+          reward: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="AMDP reward: step-penalty or mean-return (default: the preset's).")] = None,
+          explore_action_repeat: Annotated[int | None, typer.Option(rich_help_panel="UPSA", help="Ground steps per exploratory action (default: the preset's).")] = None,
+          action_repeat: Annotated[int | None, typer.Option(rich_help_panel="UPSA and MRL", help="Ground steps per learner action (default 1).")] = None,
+          unseen: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="Value of unexplored states: worst (default) or zero.")] = None,
+          revise: Annotated[bool | None, typer.Option("--revise/--no-revise", rich_help_panel="UPSA", help="Extend and re-solve the AMDP with the learner's transitions (default: revise).")] = None,
+          shape_on: Annotated[str | None, typer.Option(rich_help_panel="UPSA and MRL", help="every-step (default) or abstract-change.")] = None,
+          omega: Annotated[float | None, typer.Option(help="Shaping scale ω (default: the preset's).")] = None,
           tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
-          vae: Annotated[str | None, typer.Option("--vae", help="CarRacing abstract / lpsa: id of a finished train-vae.")] = None,
-          abstract_episodes: Annotated[int | None, typer.Option(help="CarRacing lpsa: the abstract agent's episodes [profile].")] = None,
-          device: Annotated[str | None, typer.Option(help="CarRacing dqn / lpsa: where the CNN ground agent learns: auto (a GPU when there is one), cpu or cuda [auto].")] = None,
-          profile: Profile = "small",
+          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel="CarRacing", help="abstract / lpsa: id of a finished train-vae.")] = None,
+          abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel="CarRacing", help="lpsa: the abstract agent's episodes (default: the profile's).")] = None,
+          device: Annotated[str | None, typer.Option(rich_help_panel="CarRacing", help="dqn / lpsa: where the CNN ground agent learns: auto (a GPU when there is one; the default), cpu or cuda.")] = None,
+          profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train DQN (plain, UPSA, MRL), Q(λ) on Flag Collection (plain, tiles, rooms), or on CarRacing the
-    abstract agent, the CNN DQN and LPSA.
+    """Train DQN (plain, UPSA, MRL) on a control task, Q(λ) on Flag Collection (plain, tiles, rooms), or on
+    CarRacing the abstract agent, the CNN DQN and LPSA.
 
     Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
-        stages.check_method(method, env)
+        from abshape_cli import stages
+        from abshape_cli.envs import env_family
+        from abshape_cli.methods import method as find_method
+        from abshape_cli.presets import preset
+
+        recipe = find_method(method).recipe(env)
         chosen = stages.parse_seeds(seed, seeds)
         if jobs < 1:
             raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
-        if method == "qlambda":
-            base = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling)
-            config = replace(base, qlambda=replace(base.qlambda, episodes=episodes), omega=omega)
-        elif env == CAR_RACING:
-            base = lpsa_preset(profile)
-            if method == "abstract":
-                episodes, abstract_episodes = None, episodes
-            config = replace(base, vae_id=vae, omega=omega, device=device, ground=replace(base.ground, episodes=episodes),
-                             abstract=replace(base.abstract, episodes=abstract_episodes))
-            if vae is not None:  # resolve a prefix in an existing store, before any store is created
-                config = replace(config, vae_id=stages.existing_store(store).get(vae)["id"])
-        elif tiling or abstraction or map_file:
-            raise AbshapeError("--tiling, --abstraction and --map are for --method qlambda on Flag Collection")
-        elif device:
-            raise AbshapeError(f"--device is for CarRacing's CNN agents ({CAR_RACING}); the MLP agents learn on the CPU")
-        else:
-            base = preset(env)
-            config = replace(base, dqn=replace(base.dqn, episodes=episodes),
-                             explore=replace(base.explore, episodes=explore_episodes, partitions=_bins(partitions),
-                                             explore_partitions=_bins(explore_partitions),
-                                             action_repeat=explore_action_repeat),
-                             solve=replace(base.solve, unseen=unseen),
-                             shaping=replace(base.shaping, revise=revise, shape_on=shape_on, omega=omega,
-                                             action_repeat=action_repeat))
+        options = {"episodes": episodes, "explore_episodes": explore_episodes, "partitions": _bins(partitions),
+                   "explore_partitions": _bins(explore_partitions), "names": names, "goal": goal, "reward": reward,
+                   "explore_action_repeat": explore_action_repeat, "action_repeat": action_repeat, "unseen": unseen,
+                   "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
+                   "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
+                   "device": device}
+        keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
+        base = preset(env, names=_names(names), map_file=map_file, abstraction=abstraction, tile=tiling,
+                      profile=profile)
+        config = configure(base, env, options, keys, config_file, settings)
+        # an input's id prefix is resolved in an existing store, before any store is created
+        run_store = stages.existing_store(store) if vae is not None else stages.open_store(store)
         with progress_bars(as_json) as report:
-            result = stages.train_stage(stages.open_store(store), method, config, chosen, jobs=jobs, force=force,
-                                        report=report)
+            result = stages.train_stage(run_store, method, config, chosen, inputs={"vae": vae}, jobs=jobs,
+                                        force=force, report=report)
     show(result, as_json)
 
 
 @app.command()
-def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot [default: newest of each method].")] = None,
+def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot (default: the newest group of each method).")] = None,
          env: Annotated[str | None, typer.Option(help="Only runs on this environment.")] = None,
          out: Annotated[Path, typer.Option(help="Output path without suffix: writes .png and .pdf.")] = Path("figures/comparison"),
          window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
@@ -287,14 +378,19 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
+        from abshape_cli import results, stages
+        from abshape_cli.envs import env_family
+        from abshape_cli.presets import flag_preset
+
         if figure == "maps":
-            paths = stages.plot_maps_stage(out)
+            paths = results.plot_maps_stage(out)
         elif figure == "partition":
-            if env is None or not is_flag_env(env):
+            if env is None or env_family(env) != "flag":
                 raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
-            paths = stages.plot_partition_stage(flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp, out)
+            cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
+            paths = results.plot_partition_stage(cfg, out)
         else:
-            paths = stages.plot_stage(stages.existing_store(store), run_ids, env, out, window, figure)
+            paths = results.plot_stage(stages.existing_store(store), run_ids, env, out, window, figure)
     if as_json:
         typer.echo(json.dumps([str(p) for p in paths]))
     else:
@@ -302,11 +398,13 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
 
 
 @runs_app.command("list")
-def runs_list(kind: Annotated[str | None, typer.Option(help="Only stages of this kind (explore, amdp, solve, train).")] = None,
+def runs_list(kind: Annotated[str | None, typer.Option(help="Only stages of this kind (explore, amdp, solve, vae, train).")] = None,
               status: Annotated[str | None, typer.Option(help="Only stages with this status (running, done, failed, stale).")] = None,
               store: Store = None, as_json: Json = False) -> None:
     """List the stages, newest first."""
     with user_errors():
+        from abshape_cli import stages
+
         records = stages.existing_store(store).stages(kind=kind, status=status)
     for record in records:
         record["method"] = record["config"].get("method", "")
@@ -326,6 +424,8 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
               store: Store = None, as_json: Json = False) -> None:
     """Show one stage: configuration, lineage, status, timings, summary and artifacts."""
     with user_errors():
+        from abshape_cli import stages
+
         run_store = stages.existing_store(store)
         record = run_store.get(run_id)
         record["artifacts"] = run_store.artifacts(record["id"])
@@ -345,13 +445,15 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
 
 @runs_app.command("export")
 def runs_export(run_id: Annotated[str, typer.Argument(help="Stage id (a unique prefix is enough).")],
-                out: Annotated[Path | None, typer.Option(help="Folder to write into [default: ./export-<id>].")] = None,
+                out: Annotated[Path | None, typer.Option(help="Folder to write into (default: ./export-<id>).")] = None,
                 store: Store = None, as_json: Json = False) -> None:
     """Export a stage as files a notebook reads: metrics.csv (pandas), *.npz (numpy), stage.json."""
     with user_errors():
+        from abshape_cli import results, stages
+
         run_store = stages.existing_store(store)
         record = run_store.get(run_id)
-        paths = stages.export_stage(run_store, record["id"], out or Path(f"export-{record['id']}"))
+        paths = results.export_stage(run_store, record["id"], out or Path(f"export-{record['id']}"))
     if as_json:
         typer.echo(json.dumps([str(p) for p in paths]))
     else:

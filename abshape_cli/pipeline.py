@@ -1,9 +1,10 @@
-"""UPSA's stages as pure functions: configuration in, :class:`StageOutput` (artifacts as bytes, metrics,
-summary) out. No run store here — :mod:`abshape_cli.stages` decides what to run and writes the outputs;
-these functions also run in worker processes, which never touch the store.
+"""The stages as pure computations: a configuration and the upstream results in, a :class:`StageResult`
+(artifacts as bytes, metrics, summary) out. No run store here: :mod:`abshape_cli.stages` decides what to
+run, owns each stage's identity (:class:`StageKey`) and writes the results; these functions also run in
+worker processes, which never touch the store.
 
-explore → amdp → solve → train (thesis §4.1: partition, explore, build the AMDP, value iteration, shape).
-Chapter 3's Flag Collection runs skip exploration: amdp (from domain knowledge, §3.2) → solve → train.
+UPSA (thesis §4.1): explore → amdp → solve → train. Chapter 3: knowledge-amdp (§3.2) → solve → train.
+Chapter 5: rollouts → vae, then abstract-agent → train (LPSA).
 """
 
 from __future__ import annotations
@@ -14,60 +15,136 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage
-from abshape_cli.report.statistics import trailing_means
-from abshape_cli.agents.dqn import train_dqn
-from abshape_cli.envs import env_spec, make_env
-from abshape_cli.errors import AbshapeError
-from abshape_cli.abstraction.exploration import Exploration, explore
-from abshape_cli.envs.flag_collection import parse_layout
+from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
 from abshape_cli.abstraction.goal import goal_mask
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
-from abshape_cli.shaping.mrl import MRLPotential
 from abshape_cli.abstraction.partition import UniformPartition
-from abshape_cli.envs.car_racing import ground_observations
-from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
-from abshape_cli.presets import (
-    AMDPConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset, Preset, SolveConfig,
-)
+from abshape_cli.abstraction.rollouts import collect
+from abshape_cli.abstraction.vae import train_vae
+from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.agents.dqn import DQNResult, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda
-from abshape_cli.abstraction.rollouts import RolloutConfig, collect
-from abshape_cli.abstraction.vae import VAEConfig, train_vae
+from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, ExploreConfig, FlagPreset, LPSAPreset, SolveConfig
+from abshape_cli.envs import make_env
+from abshape_cli.envs.car_racing import ground_observations
+from abshape_cli.envs.flag_collection import parse_layout
+from abshape_cli.errors import AbshapeError
+from abshape_cli.methods import method, section_value, train_config
+from abshape_cli.report.statistics import trailing_means
 from abshape_cli.report.vae import loss_figure, reconstruction_figure
-from abshape_cli.shaping.wrapper import AMDPPotential, PotentialShaping
-from abshape_cli.abstraction.value_iteration import VIResult, value_iteration
+from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
+from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
 from registry import derive_id
 
-METHODS = ("dqn", "upsa", "mrl", "qlambda", "abstract", "lpsa")
 Report = Callable[[str, int, int], None]
 """A progress callback: (task label, done, total)."""
 
 
-@dataclass
-class StageOutput:
+@dataclass(frozen=True)
+class StageKey:
+    """A stage's identity, built once by its caller: what it is (``name`` in :data:`STAGES`, or
+    ``train``), its stored kind, its whole configuration and its parents."""
+
+    name: str
     kind: str
     config: dict
     parents: tuple[str, ...] = ()
     seed: int | None = None
-    artifacts: dict[str, bytes] = field(default_factory=dict)
-    metrics: list[dict] = field(default_factory=list)
-    summary: dict = field(default_factory=dict)
-    duration_s: float = 0.0
 
     @property
     def id(self) -> str:
         return derive_id(self.kind, self.config, self.parents, CODE_VERSION)
 
 
+@dataclass
+class StageResult:
+    artifacts: dict[str, bytes] = field(default_factory=dict)
+    metrics: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+    duration_s: float = 0.0
+
+
+# -- what a stage hands the next: the typed upstream record ------------------------------------------
+
+@dataclass(frozen=True)
+class Explored:
+    stage_id: str
+    exploration: Exploration
+    partition: UniformPartition
+
+
+@dataclass(frozen=True)
+class BuiltAMDP:
+    stage_id: str
+    amdp: AMDP
+    partition: UniformPartition | RegionPartition
+    reward_mode: str
+
+
+@dataclass(frozen=True)
+class Abstraction:
+    """What an AMDP-shaped learner needs: the solve stage's id, the partition (uniform, or Chapter 3's
+    regions), the AMDP, its values, and the rules they were solved under (so the potential's re-solves
+    follow them)."""
+
+    stage_id: str
+    partition: UniformPartition | RegionPartition
+    amdp: AMDP
+    values: np.ndarray
+    solve: SolveConfig
+    reward_mode: str
+
+
+@dataclass(frozen=True)
+class LatentModel:
+    """A trained VAE: Chapter 5's abstraction function."""
+
+    stage_id: str
+    weights: dict
+    latent: int
+
+
+@dataclass(frozen=True)
+class AbstractAgent:
+    stage_id: str
+    weights: dict
+
+
+@dataclass(frozen=True)
+class Upstream:
+    """The finished stages a computation may read; each stage fills in its own field."""
+
+    frames: np.ndarray | None = None
+    explored: Explored | None = None
+    amdp: BuiltAMDP | None = None
+    abstraction: Abstraction | None = None
+    vae: LatentModel | None = None
+    abstract_agent: AbstractAgent | None = None
+
+    def need(self, name: str):
+        value = getattr(self, name)
+        if value is None:  # a chain built wrongly, never a user's mistake
+            raise RuntimeError(f"stage needs upstream '{name}', which the chain did not provide")
+        return value
+
+
+# -- helpers ------------------------------------------------------------------------------------------
+
 def npz_bytes(**arrays: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def torch_bytes(state_dict: dict) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(state_dict, buffer)
     return buffer.getvalue()
 
 
@@ -85,34 +162,42 @@ def long_metrics(columns: dict[str, np.ndarray]) -> list[dict]:
             for key, values in columns.items() for i, v in enumerate(np.asarray(values, dtype=np.float64))]
 
 
-# -- configurations as stored (complete: everything that determines the result) -----------------------
-
-def partitions(cfg: ExploreConfig) -> tuple[UniformPartition, UniformPartition]:
-    spec = env_spec(cfg.env)
-    return (UniformPartition(spec.low, spec.high, cfg.partitions, spec.names),
-            UniformPartition(spec.low, spec.high, cfg.explore_partitions, spec.names))
+def _progress(report: Report | None, label: str, total: int) -> Callable[[int], None] | None:
+    return (lambda done: report(label, done, total)) if report else None
 
 
-def explore_config(cfg: ExploreConfig, seed: int) -> dict:
-    spec = env_spec(cfg.env)
-    return {**dataclasses.asdict(cfg), "seed": seed, "low": list(spec.low), "high": list(spec.high),
-            "names": list(spec.names)}
+def partitions(cfg: ExploreConfig, low=None, high=None) -> tuple[UniformPartition, UniformPartition]:
+    """The abstract and the exploration partition, over the configured bounds (or ``low``/``high``)."""
+    low, high = low if low is not None else cfg.low, high if high is not None else cfg.high
+    return (UniformPartition(low, high, cfg.partitions, cfg.names),
+            UniformPartition(low, high, cfg.explore_partitions, cfg.names))
 
 
-# -- the stages -------------------------------------------------------------------------------------
+def resolved_bounds(cfg: ExploreConfig, seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The configured bounds, with each unbounded dimension's replaced by the range that
+    ``cfg.range_episodes`` random episodes observe (widened by 1 where a dimension never moved)."""
+    if cfg.bounded:
+        return cfg.low, cfg.high  # type: ignore[return-value]
+    seen_low, seen_high = observed_range(make_env(cfg.env), episodes=cfg.range_episodes, seed=seed)
+    low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
+    high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
+    return low, tuple(h if h > lo else lo + 1.0 for lo, h in zip(low, high))
 
-def run_explore(cfg: ExploreConfig, seed: int, report: Report | None = None) -> tuple[StageOutput, Exploration]:
+
+# -- the upstream stages: (preset, seed, upstream, report) -> (result, upstream) ----------------------
+
+def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None,
+                    stage_id: str) -> tuple[StageResult, Upstream]:
+    """UPSA's exploration (thesis §4.2.2): least-count ε-greedy, every abstract transition recorded."""
+    cfg = preset.explore
     t0 = time.perf_counter()
-    partition, explore_partition = partitions(cfg)
-    label = f"explore seed {seed}"
+    partition, explore_partition = partitions(cfg, *resolved_bounds(cfg, seed))
     result = explore(make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
                      action_repeat=cfg.action_repeat, seed=seed,
-                     on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
+                     on_episode=_progress(report, f"explore seed {seed}", cfg.episodes))
     duration = time.perf_counter() - t0
-    arrays = result._asdict()
-    out = StageOutput(
-        kind="explore", config=explore_config(cfg, seed), seed=seed,
-        artifacts={"transitions.npz": npz_bytes(**arrays),
+    out = StageResult(
+        artifacts={"transitions.npz": npz_bytes(**result._asdict()),
                    "partition.json": json.dumps({"abstract": partition.to_dict(),
                                                  "exploration": explore_partition.to_dict()}).encode()},
         metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
@@ -123,33 +208,66 @@ def run_explore(cfg: ExploreConfig, seed: int, report: Report | None = None) -> 
                  "steps_per_s": float(result.episode_length.sum() / duration)},
         duration_s=duration,
     )
-    return out, result
+    return out, dataclasses.replace(upstream, explored=Explored(stage_id, result, partition))
 
 
-def run_amdp(explore_id: str, exploration: Exploration, partition: UniformPartition,
-             cfg: AMDPConfig) -> tuple[StageOutput, AMDP]:
+def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None,
+                 stage_id: str) -> tuple[StageResult, Upstream]:
+    """UPSA's AMDP from an exploration (thesis §4.2.3–4.2.5)."""
+    cfg, explored = preset.amdp, upstream.need("explored")
     t0 = time.perf_counter()
+    partition, exploration = explored.partition, explored.exploration
     goal = goal_mask(cfg.goal, partition.names, partition.centres())
     amdp = build_amdp(partition.n_states, exploration.src, exploration.dst, exploration.reward,
                       exploration.starts, goal, cfg.reward_mode)
-    out = StageOutput(
-        kind="amdp", config=dataclasses.asdict(cfg), parents=(explore_id,),
-        artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
-                   "partition.json": json.dumps(partition.to_dict()).encode()},
-        summary=coverage(amdp), duration_s=time.perf_counter() - t0,
-    )
-    return out, amdp
+    out = StageResult(artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
+                                 "partition.json": json.dumps(partition.to_dict()).encode()},
+                      summary=coverage(amdp), duration_s=time.perf_counter() - t0)
+    return out, dataclasses.replace(upstream, amdp=BuiltAMDP(stage_id, amdp, partition, cfg.reward_mode))
 
 
-def run_rollouts(cfg: RolloutConfig, seed: int, report: Report | None = None) -> StageOutput:
-    """Chapter 5's exploration: random rollouts for the VAE's frames (§5.10)."""
+def compute_knowledge_amdp(preset: FlagPreset, seed: int, upstream: Upstream, report: Report | None,
+                           stage_id: str) -> tuple[StageResult, Upstream]:
+    """Chapter 3's AMDP from domain knowledge (§3.2) over k×k tiles or the map's rooms."""
+    cfg = preset.amdp
     t0 = time.perf_counter()
-    label = f"rollouts seed {seed}"
-    env = make_env(cfg.env, early_stop=False)
-    result = collect(env, cfg, seed=seed, on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
+    layout = parse_layout(cfg.layout, cfg.env)
+    partition = tile_partition(layout, cfg.tile) if cfg.tile is not None else room_partition(layout)
+    amdp = knowledge_amdp(layout, partition)
+    out = StageResult(artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
+                                 "partition.json": json.dumps(partition.to_dict()).encode()},
+                      summary={"abstract_states": amdp.n_states, "regions": partition.n_regions,
+                               "abstract_actions": int(len(amdp.src))},
+                      duration_s=time.perf_counter() - t0)
+    # Chapter 3's abstract rewards are per transition, never a mean of ground returns (§3.2)
+    return out, dataclasses.replace(upstream, amdp=BuiltAMDP(stage_id, amdp, partition, "step-penalty"))
+
+
+def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstream, report: Report | None,
+                  stage_id: str) -> tuple[StageResult, Upstream]:
+    """Value iteration over the AMDP (thesis §4.3)."""
+    cfg, built = preset.solve, upstream.need("amdp")
+    result = value_iteration(built.amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen)
+    out = StageResult(
+        artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
+        summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
+                 "worst_value": result.worst,
+                 "seen_states_reaching_goal": int((result.reaches_goal & built.amdp.seen).sum())},
+        duration_s=result.seconds,
+    )
+    abstraction = Abstraction(stage_id, built.partition, built.amdp, result.values, cfg, built.reward_mode)
+    return out, dataclasses.replace(upstream, abstraction=abstraction)
+
+
+def compute_rollouts(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                     stage_id: str) -> tuple[StageResult, Upstream]:
+    """Chapter 5's exploration: random rollouts for the VAE's frames (§5.10)."""
+    cfg = preset.rollouts
+    t0 = time.perf_counter()
+    result = collect(make_env(cfg.env, early_stop=False), cfg, seed=seed,
+                     on_episode=_progress(report, f"rollouts seed {seed}", cfg.episodes))
     duration = time.perf_counter() - t0
-    return StageOutput(
-        kind="explore", config={**dataclasses.asdict(cfg), "seed": seed}, seed=seed,
+    out = StageResult(
         artifacts={"frames.npz": npz_bytes(frames=result.frames, episode=result.episode)},
         metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
                               "time_s": result.episode_time}),
@@ -157,211 +275,243 @@ def run_rollouts(cfg: RolloutConfig, seed: int, report: Report | None = None) ->
                  "steps_per_s": float(result.episode_length.sum() / duration)},
         duration_s=duration,
     )
+    return out, dataclasses.replace(upstream, frames=result.frames)
 
 
-def run_vae(explore_id: str, frames: np.ndarray, cfg: VAEConfig, seed: int, device: str,
-            report: Report | None = None) -> StageOutput:
+def compute_vae(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                stage_id: str) -> tuple[StageResult, Upstream]:
     """``train-vae``: the VAE on an exploration's frames, with Figs 5.5–5.7 as artifacts."""
+    cfg, frames = preset.vae, upstream.need("frames")
     t0 = time.perf_counter()
-    label = f"vae seed {seed}"
-    result = train_vae(frames, cfg, seed=seed, device=device,
-                       on_batch=(lambda done: report(label, done, cfg.batches)) if report else None)
-    weights = io.BytesIO()
-    torch.save(result.weights, weights)
-    artifacts = {"vae.pt": weights.getvalue(),
+    result = train_vae(frames, cfg, seed=seed, device=preset.device,
+                       on_batch=_progress(report, f"vae seed {seed}", cfg.batches))
+    artifacts = {"vae.pt": torch_bytes(result.weights),
                  "reconstructions.npz": npz_bytes(sample=result.sample, batches=np.array(list(result.snapshots)),
                                                   reconstructions=np.stack(list(result.snapshots.values()))),
                  "loss.png": loss_figure(result.loss, result.reconstruction_error, result.kl)}
     for batches, images in result.snapshots.items():
         artifacts[f"reconstructions-{batches}.png"] = reconstruction_figure(result.sample, images, batches)
-    seconds = float(result.seconds[-1])
-    return StageOutput(
-        kind="vae", config={**dataclasses.asdict(cfg), "seed": seed, "device": device}, parents=(explore_id,),
-        seed=seed, artifacts=artifacts,
+    out = StageResult(
+        artifacts=artifacts,
         metrics=long_metrics({"loss": result.loss, "reconstruction_error": result.reconstruction_error,
                               "kl": result.kl, "time_s": result.seconds}),
         summary={"batches": cfg.batches, "final_loss_50": float(result.loss[-50:].mean()),
-                 "batches_per_s": cfg.batches / seconds, "frames": int(len(frames))},
+                 "batches_per_s": cfg.batches / float(result.seconds[-1]), "frames": int(len(frames))},
         duration_s=time.perf_counter() - t0,
     )
+    return out, dataclasses.replace(upstream, vae=LatentModel(stage_id, result.weights, cfg.latent))
 
 
-def run_knowledge_amdp(cfg: KnowledgeAMDPConfig) -> tuple[StageOutput, AMDP, RegionPartition]:
-    """Chapter 3's AMDP (§3.2) over k×k tiles or the map's rooms."""
-    t0 = time.perf_counter()
-    layout = parse_layout(cfg.layout, cfg.env)
-    partition = tile_partition(layout, cfg.tile) if cfg.abstraction == "tiling" else room_partition(layout)
-    amdp = knowledge_amdp(layout, partition)
-    out = StageOutput(
-        kind="amdp", config=dataclasses.asdict(cfg),
-        artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
-                   "partition.json": json.dumps(partition.to_dict()).encode()},
-        summary={"abstract_states": amdp.n_states, "regions": partition.n_regions,
-                 "abstract_actions": int(len(amdp.src))},
-        duration_s=time.perf_counter() - t0,
-    )
-    return out, amdp, partition
+def compute_abstract_agent(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                           stage_id: str) -> tuple[StageResult, Upstream]:
+    """LPSA's first stage: the abstract agent, trained (or reused) before the shaped ground agent."""
+    out = train_abstract(preset, seed, upstream, report)
+    weights = torch.load(io.BytesIO(out.artifacts["q_network.pt"]))
+    return out, dataclasses.replace(upstream, abstract_agent=AbstractAgent(stage_id, weights))
 
 
-def run_solve(amdp_id: str, amdp: AMDP, cfg: SolveConfig) -> tuple[StageOutput, VIResult]:
-    result = value_iteration(amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen)
-    out = StageOutput(
-        kind="solve", config=dataclasses.asdict(cfg), parents=(amdp_id,),
-        artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
-        summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
-                 "worst_value": result.worst,
-                 "seen_states_reaching_goal": int((result.reaches_goal & amdp.seen).sum())},
-        duration_s=result.seconds,
-    )
-    return out, result
+def check_explore(preset: ControlPreset, upstream: Upstream) -> None:
+    preset.explore.require_partitions()
 
 
-class Abstraction(NamedTuple):
-    """What a shaped learner needs from upstream: the solve stage's id, the partition (uniform, or
-    Chapter 3's regions), the AMDP and its values."""
-
-    solve_id: str
-    partition: UniformPartition | RegionPartition
-    amdp: AMDP
-    values: np.ndarray
+def check_amdp(preset: ControlPreset, upstream: Upstream) -> None:
+    """A goal that is missing, malformed or names no dimension of the partition."""
+    preset.amdp.require_goal(preset.env)
+    names = upstream.explored.partition.names if upstream.explored else preset.explore.names
+    goal_mask(preset.amdp.goal, names, np.zeros((1, len(names))))
 
 
-class LatentAbstraction(NamedTuple):
-    """What Chapter 5's agents need from upstream: the parent stage's id (the VAE for the abstract
-    agent, the abstract agent for LPSA), the VAE's weights and latent size, the abstract agent's weights."""
-
-    parent_id: str
-    vae_weights: dict
-    latent: int
-    abstract_weights: dict | None = None
+def check_knowledge_amdp(preset: FlagPreset, upstream: Upstream) -> None:
+    if preset.amdp.abstraction == "none":
+        raise AbshapeError("build-amdp needs an abstraction: --tiling K or --abstraction rooms")
 
 
-def train_config(method: str, preset: Preset | FlagPreset | LPSAPreset, seed: int) -> dict:
-    if isinstance(preset, LPSAPreset):
-        agent = preset.abstract if method == "abstract" else preset.ground
-        config = {"method": method, "env": preset.env, "seed": seed, "dqn": dataclasses.asdict(agent)}
-        return config | ({"device": preset.device} if method != "abstract" else {}) | (
-            {"omega": preset.omega} if method == "lpsa" else {})
-    if method == "qlambda":
-        config = {"method": method, "env": preset.env, "seed": seed, "layout": preset.amdp.layout,
-                  "abstraction": preset.amdp.abstraction, "tile": preset.amdp.tile,
-                  "qlambda": dataclasses.asdict(preset.qlambda)}
-        return config | ({"omega": preset.omega} if preset.amdp.abstraction != "none" else {})
-    config = {"method": method, "env": preset.explore.env, "seed": seed, "dqn": dataclasses.asdict(preset.dqn)}
-    if method in ("upsa", "mrl"):
-        config["shaping"] = dataclasses.asdict(preset.shaping)
-    if method == "mrl":
-        config["mrl"] = {**dataclasses.asdict(preset.mrl), "partitions": list(preset.explore.partitions)}
-    return config
+def check_vae(preset: LPSAPreset, upstream: Upstream) -> None:
+    if upstream.frames is None:
+        raise AbshapeError("that exploration has no frames: train-vae needs a CarRacing exploration "
+                           "(abshape explore --env abshape/CarRacingDiscrete-v0)")
 
 
-def run_train(method: str, preset: Preset | FlagPreset, seed: int, abstraction: Abstraction | None = None,
-              report: Report | None = None) -> StageOutput:
-    if method == "qlambda":
-        return run_train_qlambda(preset, seed, abstraction, report)
-    if isinstance(preset, LPSAPreset):
-        return run_train_car_racing(method, preset, seed, abstraction, report)
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    env = make_env(preset.explore.env, action_repeat=preset.shaping.action_repeat)
-    potential = None
-    if method == "upsa":
-        potential = AMDPPotential(abstraction.partition, abstraction.amdp, abstraction.values,
-                                  gamma=preset.solve.gamma, reward_mode=preset.amdp.reward_mode,
-                                  unseen=preset.solve.unseen, tol=preset.solve.tol, revise=preset.shaping.revise)
-    elif method == "mrl":
-        potential = MRLPotential(partitions(preset.explore)[0], gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
-    if potential is not None:
-        env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
-                               shape_on=preset.shaping.shape_on)
-    label = f"{method} seed {seed}"
-    result = train_dqn(env, preset.dqn, seed=seed,
-                       on_episode=(lambda done: report(label, done, preset.dqn.episodes)) if report else None)
-    weights = io.BytesIO()
-    torch.save(result.q_network, weights)
-    ep = result.episodes
-    returns = ep.episode_return
-    means = trailing_means(returns, 100)
-    summary = {"episodes": len(returns), "env_steps": int(ep.length.sum()), "train_seconds": float(ep.time[-1]),
-               "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])}
-    if method == "upsa":
-        summary |= {"revisions": potential.revisions, "abstract_transitions_after": int(len(potential.amdp.src))}
-    elif method == "mrl":
-        summary |= {"td_updates": potential.updates}
-    return StageOutput(
-        kind="train", config=train_config(method, preset, seed),
-        parents=(abstraction.solve_id,) if abstraction else (), seed=seed,
-        artifacts={"q_network.pt": weights.getvalue()},
-        metrics=long_metrics({"return": returns, "learner_return": ep.learner_return, "length": ep.length,
-                              "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
-                              "td_loss": ep.td_loss}),
-        summary=summary, duration_s=time.perf_counter() - t0,
-    )
+def _no_check(preset: AnyPreset, upstream: Upstream) -> None:
+    return None
 
 
-def run_train_qlambda(preset: FlagPreset, seed: int, abstraction: Abstraction | None,
-                      report: Report | None = None) -> StageOutput:
-    """Watkins' Q(λ) on a Flag Collection map, unshaped or shaped by a solved AMDP (§3.3)."""
-    t0 = time.perf_counter()
-    env = make_env(preset.env, layout=preset.amdp.layout)
-    if abstraction is not None:
-        potential = AMDPPotential(abstraction.partition, abstraction.amdp, abstraction.values,
-                                  gamma=preset.solve.gamma, reward_mode="step-penalty", unseen=preset.solve.unseen,
-                                  tol=preset.solve.tol, revise=False)
-        env = PotentialShaping(env, potential, gamma=preset.qlambda.gamma, omega=preset.omega)
-    label = f"qlambda {preset.amdp.abstraction}{preset.amdp.tile or ''} seed {seed}"
-    episodes = preset.qlambda.episodes
-    result = train_qlambda(env, preset.qlambda, seed=seed,
-                           on_episode=(lambda done: report(label, done, episodes)) if report else None)
-    means = trailing_means(result.episode_return, 100)
-    return StageOutput(
-        kind="train", config=train_config("qlambda", preset, seed),
-        parents=(abstraction.solve_id,) if abstraction else (), seed=seed,
-        artifacts={"q_table.npz": npz_bytes(q=result.q)},
-        metrics=long_metrics({"return": result.episode_return, "learner_return": result.learner_return,
-                              "length": result.length, "time_s": result.time,
-                              "env_steps": np.cumsum(result.length), "epsilon": result.epsilon}),
-        summary={"episodes": episodes, "env_steps": int(result.length.sum()), "train_seconds": float(result.time[-1]),
-                 "steps_per_s": float(result.length.sum() / result.time[-1]),
-                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
-        duration_s=time.perf_counter() - t0,
-    )
+@dataclass(frozen=True)
+class Stage:
+    """An upstream stage: its stored kind, its configuration (from the preset and seed), its computation,
+    and the check that refuses an input it would fail on, before anything is written."""
+
+    kind: str
+    config: Callable[[AnyPreset, int], dict]
+    compute: Callable[..., tuple[StageResult, Upstream]]
+    check: Callable[..., None] = _no_check
 
 
-def run_train_car_racing(method: str, preset: LPSAPreset, seed: int, upstream: LatentAbstraction | None,
-                         report: Report | None = None) -> StageOutput:
-    """Chapter 5's agents on CarRacing: ``abstract`` (DQN on stacked latents, §5.11), ``dqn`` (the CNN
-    ground agent, §5.12.1) and ``lpsa`` (the same, shaped by the abstract agent's values, §5.12)."""
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    env = make_env(preset.env)
-    cfg = preset.abstract if method == "abstract" else preset.ground
-    if method == "abstract":
-        env = LatentObservations(env, LatentEncoder(upstream.vae_weights, upstream.latent))
-    else:
-        if method == "lpsa":
-            weights = [w.numpy() for w in upstream.abstract_weights.values()]
-            env = LatentShaping(env, LatentEncoder(upstream.vae_weights, upstream.latent), weights,
-                                gamma=cfg.gamma, omega=preset.omega)
-        env = ground_observations(env)
-    label = f"{method} seed {seed}"
-    result = train_dqn(env, cfg, seed=seed, frames=method != "abstract",
-                       device="cpu" if method == "abstract" else preset.device,
-                       on_episode=(lambda done: report(label, done, cfg.episodes)) if report else None)
-    weights = io.BytesIO()
-    torch.save(result.q_network, weights)
+def _seeded(section: str) -> Callable[[AnyPreset, int], dict]:
+    return lambda preset, seed: {**section_value(preset, section), "seed": seed}
+
+
+def _unseeded(section: str) -> Callable[[AnyPreset, int], dict]:
+    return lambda preset, seed: section_value(preset, section)
+
+
+STAGES: dict[str, Stage] = {
+    "explore": Stage("explore", _seeded("explore"), compute_explore, check_explore),
+    "rollouts": Stage("explore", _seeded("rollouts"), compute_rollouts),
+    "amdp": Stage("amdp", _unseeded("amdp"), compute_amdp, check_amdp),
+    "knowledge-amdp": Stage("amdp", _unseeded("amdp"), compute_knowledge_amdp, check_knowledge_amdp),
+    "solve": Stage("solve", _unseeded("solve"), compute_solve),
+    "vae": Stage("vae", lambda preset, seed: {**section_value(preset, "vae"), "seed": seed,
+                                              "device": preset.device}, compute_vae, check_vae),
+    "abstract-agent": Stage("train", lambda preset, seed: train_config("abstract", preset, seed),
+                            compute_abstract_agent),
+}
+
+
+# -- training: (preset, seed, upstream, report) -> StageResult ---------------------------------------
+
+def _dqn_result(result: DQNResult, extra: dict | None = None) -> StageResult:
     ep = result.episodes
     means = trailing_means(ep.episode_return, 100)
     seconds = float(ep.time[-1])
-    return StageOutput(
-        kind="train", config=train_config(method, preset, seed),
-        parents=(upstream.parent_id,) if upstream else (), seed=seed,
-        artifacts={"q_network.pt": weights.getvalue()},
+    return StageResult(
+        artifacts={"q_network.pt": torch_bytes(result.q_network)},
         metrics=long_metrics({"return": ep.episode_return, "learner_return": ep.learner_return, "length": ep.length,
                               "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
                               "td_loss": ep.td_loss}),
         summary={"episodes": len(ep.episode_return), "env_steps": int(ep.length.sum()), "train_seconds": seconds,
                  "steps_per_s": float(ep.length.sum() / seconds),
-                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
-        duration_s=time.perf_counter() - t0,
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1]),
+                 **(extra or {})},
     )
+
+
+def _control_dqn(preset: ControlPreset, seed: int, label: str, report: Report | None,
+                 potential: AMDPPotential | MRLPotential | None = None) -> DQNResult:
+    """The MLP DQN on a control task, shaped by ``potential`` when one is given."""
+    torch.set_num_threads(1)
+    env = make_env(preset.env, action_repeat=preset.shaping.action_repeat)
+    if potential is not None:
+        env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
+                               shape_on=preset.shaping.shape_on)
+    return train_dqn(env, preset.dqn, seed=seed, on_episode=_progress(report, f"{label} seed {seed}", preset.dqn.episodes))
+
+
+def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
+    def timed(*args) -> StageResult:
+        t0 = time.perf_counter()
+        out = train(*args)
+        out.duration_s = time.perf_counter() - t0
+        return out
+    timed.__name__, timed.__doc__ = train.__name__, train.__doc__
+    return timed
+
+
+@_timed
+def train_dqn_stage(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """Plain DQN on a control task (the baseline of Chapter 4)."""
+    return _dqn_result(_control_dqn(preset, seed, "dqn", report))
+
+
+@_timed
+def train_upsa(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """DQN shaped by the solved AMDP's values, revised with the learner's new transitions (§4.3)."""
+    a = upstream.need("abstraction")
+    potential = AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
+                              unseen=a.solve.unseen, tol=a.solve.tol, revise=preset.shaping.revise)
+    result = _control_dqn(preset, seed, "upsa", report, potential)
+    return _dqn_result(result, {"revisions": potential.revisions,
+                                "abstract_transitions_after": int(len(potential.amdp.src))})
+
+
+@_timed
+def train_mrl(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """DQN shaped by MultiGrid RL's coarse-tile values, learned online by TD (§2.6.4, §4.4)."""
+    potential = MRLPotential(partitions(preset.explore)[0], gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
+    return _dqn_result(_control_dqn(preset, seed, "mrl", report, potential), {"td_updates": potential.updates})
+
+
+@_timed
+def train_qlambda_stage(preset: FlagPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """Watkins' Q(λ) on a Flag Collection map, unshaped or shaped by a solved AMDP (§3.3)."""
+    env = make_env(preset.env, layout=preset.amdp.layout)
+    a = upstream.abstraction
+    if a is not None:
+        potential = AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
+                                  unseen=a.solve.unseen, tol=a.solve.tol, revise=False)
+        env = PotentialShaping(env, potential, gamma=preset.qlambda.gamma, omega=preset.omega)
+    label = f"qlambda {preset.amdp.abstraction}{preset.amdp.tile or ''} seed {seed}"
+    result = train_qlambda(env, preset.qlambda, seed=seed, on_episode=_progress(report, label, preset.qlambda.episodes))
+    means = trailing_means(result.episode_return, 100)
+    return StageResult(
+        artifacts={"q_table.npz": npz_bytes(q=result.q)},
+        metrics=long_metrics({"return": result.episode_return, "learner_return": result.learner_return,
+                              "length": result.length, "time_s": result.time,
+                              "env_steps": np.cumsum(result.length), "epsilon": result.epsilon}),
+        summary={"episodes": preset.qlambda.episodes, "env_steps": int(result.length.sum()),
+                 "train_seconds": float(result.time[-1]), "steps_per_s": float(result.length.sum() / result.time[-1]),
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
+    )
+
+
+def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, *, frames: bool,
+             device: str) -> StageResult:
+    torch.set_num_threads(1)
+    result = train_dqn(env, cfg, seed=seed, frames=frames, device=device,
+                       on_episode=_progress(report, f"{label} seed {seed}", cfg.episodes))
+    return _dqn_result(result)
+
+
+@_timed
+def train_abstract(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """Chapter 5's abstract agent: a DQN on the last 4 latent means (§5.11), on the CPU."""
+    vae = upstream.need("vae")
+    env = LatentObservations(make_env(preset.env), LatentEncoder(vae.weights, vae.latent))
+    return _car_dqn(env, preset.abstract, seed, "abstract", report, frames=False, device="cpu")
+
+
+@_timed
+def train_cnn_dqn(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """Chapter 5's ground agent, unshaped: the CNN DQN on grey frame stacks (§5.12.1)."""
+    env = ground_observations(make_env(preset.env))
+    return _car_dqn(env, preset.ground, seed, "dqn", report, frames=True, device=preset.device)
+
+
+@_timed
+def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """LPSA (§5.12): the CNN DQN shaped by V(z) = max_a Q_abstract(z, a) over the VAE's latents."""
+    vae, agent = upstream.need("vae"), upstream.need("abstract_agent")
+    weights = [w.numpy() for w in agent.weights.values()]
+    env = LatentShaping(make_env(preset.env), LatentEncoder(vae.weights, vae.latent), weights,
+                        gamma=preset.ground.gamma, omega=preset.omega)
+    return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, frames=True, device=preset.device)
+
+
+TRAIN = {"train_dqn": train_dqn_stage, "train_upsa": train_upsa, "train_mrl": train_mrl,
+         "train_qlambda": train_qlambda_stage, "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn,
+         "train_lpsa": train_lpsa}
+"""The train functions :data:`abshape_cli.methods.METHODS` names."""
+
+
+def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,
+            report: Report | None) -> tuple[StageResult, Upstream]:
+    """Compute one stage of a chain: an upstream stage, or the method's training."""
+    seed = key.seed if key.seed is not None else 0
+    if key.name == "train":
+        recipe = method(method_name).recipe(preset.env)
+        return TRAIN[recipe.train](preset, seed, upstream, report), upstream
+    return STAGES[key.name].compute(preset, seed, upstream, report, key.id)
+
+
+def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream,
+              report: Report | None = None,
+              on_result: Callable[[StageKey, StageResult], None] | None = None) -> list[tuple[StageKey, StageResult]]:
+    """Compute ``keys`` in order, each stage reading what the ones before it produced. ``on_result`` is
+    called as each stage finishes (the driver records it at once); the results are also returned."""
+    results = []
+    for key in keys:
+        result, upstream = compute(key, method_name, preset, upstream, report)
+        if on_result:
+            on_result(key, result)
+        results.append((key, result))
+    return results

@@ -108,7 +108,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0-9")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset]")
-    parser.add_argument("--upsa", default="preset", help="UPSA variant of SPEC §2 (see variants()) [preset]")
+    parser.add_argument("--upsa", default="preset", help="UPSA variant of docs/readings.md (see variants()) [preset]")
     parser.add_argument("--extra", action="append", default=[], metavar="ENV:VARIANT",
                         help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable)")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")

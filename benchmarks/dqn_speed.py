@@ -4,11 +4,13 @@ Both learn MountainCar-v0 for the same number of environment steps with the same
 learning rate, batch, replay size, warm-up, one gradient step per environment step, soft target
 updates with the same τ after every step, Huber loss, no gradient clipping (SB3's clip set to infinity)
 and one torch thread. Each is warmed up first, so one-time imports stay out of the timing. Run: `make benchmarks` (installs SB3) or `python benchmarks/dqn_speed.py`.
+`--quick` (CI): 600 steps once, updates from step 200, and SB3 skipped when it is not installed.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import time
 
@@ -46,17 +48,30 @@ def sb3(steps: int, cfg: DQNConfig, seed: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20_000)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=None, help="20 000 (--quick: 600)")
+    parser.add_argument("--repeats", type=int, default=None, help="2 (--quick: 1)")
+    parser.add_argument("--quick", action="store_true",
+                        help="Smoke run: a few hundred steps, updates from step 200, SB3 skipped if not installed.")
     args = parser.parse_args()
+    steps = args.steps if args.steps is not None else (600 if args.quick else 20_000)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 2)
     torch.set_num_threads(1)
-    cfg = DQNConfig()
+    # quick: start updating after 200 steps instead of 1 000, so the few steps still exercise the updates
+    cfg = DQNConfig(learning_starts=200) if args.quick else DQNConfig()
+    with_sb3 = not args.quick or importlib.util.find_spec("stable_baselines3") is not None
     print(f"machine: {describe()}, torch {torch.__version__}, "
-          f"{args.steps} steps, best of {args.repeats}")
-    ours(400, cfg, 0), sb3(400, cfg, 0)  # warm-up: one-time imports and first calls stay out of the timing
-    ours_rate = max(ours(args.steps, cfg, seed) for seed in range(args.repeats))
-    sb3_rate = max(sb3(args.steps, cfg, seed) for seed in range(args.repeats))
+          f"{steps} steps, best of {repeats}")
+    if args.quick:
+        print("quick mode: timings are not comparable to the full run")
+    ours(400, cfg, 0)  # warm-up: one-time imports and first calls stay out of the timing
+    if with_sb3:
+        sb3(400, cfg, 0)
+    ours_rate = max(ours(steps, cfg, seed) for seed in range(repeats))
     print(f"abshape DQN: {ours_rate:8.0f} steps/s")
+    if not with_sb3:
+        print("SB3 DQN:     skipped (stable_baselines3 is not installed; `make benchmarks` installs it)")
+        return
+    sb3_rate = max(sb3(steps, cfg, seed) for seed in range(repeats))
     print(f"SB3 DQN:     {sb3_rate:8.0f} steps/s")
     print(f"speed-up:    {ours_rate / sb3_rate:8.2f}x")
 

@@ -1,11 +1,13 @@
 """Environment step rates: our Puddle World and Catcher beside Gymnasium's MountainCar-v0.
 
 Each environment as `gym.make` builds it (with its TimeLimit and checker wrappers), random actions,
-reset at episode ends; best of 3 runs of 100 000 steps. Run: `python benchmarks/env_speed.py`.
+reset at episode ends; best of 3 runs of 100 000 steps. Run: `python benchmarks/env_speed.py` (`--quick`:
+one run of 2 000 steps per environment, for CI).
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import gymnasium as gym
@@ -29,11 +31,18 @@ def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="Smoke run: one run of 2 000 steps per environment (seconds); numbers mean little.")
+    args = parser.parse_args()
+    steps, repeats = (2_000, 1) if args.quick else (100_000, 3)
     print(f"machine: {describe()}")
+    if args.quick:
+        print(f"quick mode: best of {repeats} x {steps:,} steps, timings are not comparable to the full run")
     print("| environment | steps/s |")
     print("|---|---|")
     for env_id in ("MountainCar-v0", "abshape/PuddleWorld-v0", "abshape/Catcher-v0"):
-        print(f"| {env_id} | {max(rate(env_id) for _ in range(3)):,.0f} |")
+        print(f"| {env_id} | {max(rate(env_id, steps) for _ in range(repeats)):,.0f} |")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 Raw rate: `gym.make("MountainCar-v0")` (with RecordEpisodeStatistics, as abshape builds it) stepped with
 random actions and reset at episode ends, nothing else. Exploration rate: `explore()` with the preset
 (50×50 abstract states, 5×5 exploration states, action repeat 64, ε = 0.1): every ground step is
-partitioned and every abstract change recorded. Run: `python benchmarks/exploration_speed.py`.
+partitioned and every abstract change recorded. Run: `python benchmarks/exploration_speed.py` (`--quick`:
+a few episodes, once, for CI).
 """
 
 from __future__ import annotations
@@ -32,15 +33,21 @@ def exploration_rate(episodes: int, action_repeat: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=500)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=None, help="500 (--quick: 5)")
+    parser.add_argument("--repeats", type=int, default=None, help="3 (--quick: 1)")
+    parser.add_argument("--quick", action="store_true",
+                        help="Smoke run: a few episodes, once (seconds); numbers mean little.")
     args = parser.parse_args()
-    print(f"machine: {describe()}; best of {args.repeats}")
-    raw = max(rate("MountainCar-v0", args.episodes * 200, make=make_env) for _ in range(args.repeats))
+    episodes = args.episodes if args.episodes is not None else (5 if args.quick else 500)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
+    print(f"machine: {describe()}; best of {repeats}")
+    if args.quick:
+        print(f"quick mode: {episodes} episodes, timings are not comparable to the full run")
+    raw = max(rate("MountainCar-v0", episodes * 200, make=make_env) for _ in range(repeats))
     print(f"raw MountainCar-v0: {raw:,.0f} steps/s")
     for repeat in (64, 16, 1):
-        rate = max(exploration_rate(args.episodes, repeat) for _ in range(args.repeats))
-        print(f"exploration, action repeat {repeat:2d}: {rate:,.0f} steps/s = {rate / raw:.0%} of raw")
+        explored = max(exploration_rate(episodes, repeat) for _ in range(repeats))
+        print(f"exploration, action repeat {repeat:2d}: {explored:,.0f} steps/s = {explored / raw:.0%} of raw")
 
 
 if __name__ == "__main__":

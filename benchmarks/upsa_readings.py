@@ -1,4 +1,4 @@
-"""The open readings of UPSA (SPEC §2) on one domain, each against the preset, same seeds.
+"""The open readings of UPSA (docs/readings.md) on one domain, each against the preset, same seeds.
 
 Variants: the preset (unseen = worst, AMDP revised with the learner's transitions, shaping every step,
 Table 4.1's exploration action repeat); no revision; unseen = zero (the thesis's rule), with and without

@@ -5,7 +5,8 @@
 - Mountain Car at 400×400 (160 000 abstract states) from a 2 000-episode exploration;
 - synthetic 4-neighbour grids of 320×320 (102 400) and 1000×1000 (10^6) states, step penalty, goal in one
   corner: the longest shortest paths (640 and 2 000 transitions), the hardest case for sweep counts.
-Each is the median of several solves. Run: `python benchmarks/value_iteration_speed.py`.
+Each is the median of several solves. Run: `python benchmarks/value_iteration_speed.py` (`--quick`: the same
+cases at toy sizes, a few seconds, for CI).
 """
 
 from __future__ import annotations
@@ -78,13 +79,23 @@ def timed(amdp: AMDP, repeats: int) -> tuple[float, int, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-million", action="store_true", help="Leave out the 10^6-state grid.")
+    parser.add_argument("--quick", action="store_true",
+                        help="Smoke run: the same cases at toy sizes (seconds, not minutes); numbers mean nothing.")
     args = parser.parse_args()
     print(f"machine: {describe()}, numpy {np.__version__}, gamma {GAMMA}")
-    cases = [("MountainCar 50x50 (preset)", mountain_car_amdp(50, 500), 50),
-             ("MountainCar 400x400, 2000 episodes", mountain_car_amdp(400, 2000), 5),
-             ("grid 320x320", grid_amdp(320), 3)]
-    if not args.skip_million:
-        cases.append(("grid 1000x1000", grid_amdp(1000), 1))
+    if args.quick:
+        print("quick mode: toy sizes, timings are not comparable to the full run")
+        cases = [("MountainCar 50x50, 200 episodes (quick)", mountain_car_amdp(50, 200), 3),
+                 ("MountainCar 100x100, 200 episodes (quick)", mountain_car_amdp(100, 200), 1),
+                 ("grid 32x32 (quick)", grid_amdp(32), 1)]
+        if not args.skip_million:
+            cases.append(("grid 100x100 (quick)", grid_amdp(100), 1))
+    else:
+        cases = [("MountainCar 50x50 (preset)", mountain_car_amdp(50, 500), 50),
+                 ("MountainCar 400x400, 2000 episodes", mountain_car_amdp(400, 2000), 5),
+                 ("grid 320x320", grid_amdp(320), 3)]
+        if not args.skip_million:
+            cases.append(("grid 1000x1000", grid_amdp(1000), 1))
     print("| AMDP | abstract states | abstract transitions | sweeps | seen states with a path to a goal | time |")
     print("|---|---|---|---|---|---|")
     for name, amdp, repeats in cases:

@@ -10,7 +10,7 @@ import typer
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.cli import app
-from abshape_cli.stages import run_label, select_runs
+from abshape_cli.results import run_label, select_runs
 from cli_helpers import SMALL, STORE, run_json, store_state
 from registry import RunStore
 

@@ -196,7 +196,7 @@ def test_build_amdp_solve_and_train_from_the_cli(cli, tmp_path):
     map_file.write_text(TINY)
     mine = run_json(cli, "train", "--method", "qlambda", "--env", "abshape/FlagCollection-v0", "--map", str(map_file),
                     "--abstraction", "rooms", "--episodes", "2")
-    assert mine[0]["config"]["layout"] == TINY and mine[0]["summary"]["episodes"] == 2
+    assert mine[0]["config"]["amdp"]["layout"] == TINY and mine[0]["summary"]["episodes"] == 2
     for figure in ("curves", "timing"):
         code, out, err = cli("plot", "--env", STANDARD, "--figure", figure, "--out", f"fig-{figure}")
         assert code == 0, err
@@ -209,7 +209,7 @@ def test_build_amdp_solve_and_train_from_the_cli(cli, tmp_path):
 FLAG_BAD_INPUTS = [
     (["train", "--method", "upsa", "--env", STANDARD], "choose one of: qlambda"),
     (["train", "--method", "qlambda", "--env", "MountainCar-v0"], "does not train on MountainCar-v0"),
-    (["train", "--method", "dqn", "--tiling", "5"], "for --method qlambda"),
+    (["train", "--method", "dqn", "--tiling", "5"], "--tiling does not apply"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--abstraction", "boxes"], "abstraction in"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--tiling", "0"], "tile size"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--tiling", "3", "--abstraction", "rooms"], "contradict"),

@@ -137,7 +137,7 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     assert abstract["reused"] and lpsa["parents"] == [abstract["id"]] and abstract["parents"] == [vae["id"]]
     assert lpsa["config"]["omega"] == 2.5e-3 and lpsa["summary"]["episodes"] == 2
     [dqn] = run_json(cli, "train", "--method", "dqn", "--env", CAR, "--episodes", "2", "--device", "cpu")
-    assert dqn["parents"] == [] and dqn["config"]["dqn"]["learning_rate"] == 4e-4
+    assert dqn["parents"] == [] and dqn["config"]["ground"]["learning_rate"] == 4e-4
     # --device auto (the default) is resolved before the run is recorded; the abstract agent has none
     assert dqn["config"]["device"] == lpsa["config"]["device"] == "cpu" and "device" not in abstract["config"]
     code, out, err = cli("plot", "--env", CAR, "--window", "2", "--out", "fig510")
@@ -149,14 +149,14 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     (["train-vae", "--explore", "UPSA", "--batches", "0"], "VAE batches"),
     (["train-vae", "--explore", "UPSA"], "has no frames"),
     (["train-vae", "--explore", "UPSA", "--device", "tpu"], "device"),
-    (["explore", "--env", CAR, "--partitions", "5,5"], "only --episodes"),
-    (["train", "--method", "lpsa", "--env", CAR], "need --vae"),
+    (["explore", "--env", CAR, "--partitions", "5,5"], "--partitions does not apply"),
+    (["train", "--method", "lpsa", "--env", CAR], "needs --vae"),
     (["train", "--method", "abstract", "--env", CAR, "--vae", "UPSA"], "not a vae stage"),
     (["train", "--method", "upsa", "--env", CAR], "does not train on"),
     (["train", "--method", "lpsa", "--env", "MountainCar-v0"], "does not train on"),
     (["train", "--method", "lpsa", "--env", CAR, "--profile", "huge"], "unknown profile"),
     (["train", "--method", "dqn", "--env", CAR, "--device", "tpu"], "device"),
-    (["train", "--method", "dqn", "--env", "MountainCar-v0", "--device", "cuda"], "CNN agents"),
+    (["train", "--method", "dqn", "--env", "MountainCar-v0", "--device", "cuda"], "--device does not apply"),
 ])
 def test_chapter5_bad_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     upsa = run_json(cli, "explore", *SMALL, "--episodes", "2")

@@ -4,7 +4,7 @@ import pytest
 
 from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.abstraction.partition import UniformPartition
-from abshape_cli.shaping.wrapper import AMDPPotential, PotentialShaping
+from abshape_cli.shaping import AMDPPotential, PotentialShaping
 
 
 class TablePotential:
@@ -140,3 +140,66 @@ def test_mrl_shapes_from_the_first_step_with_a_potential_that_changes(corridor):
     for action in (1, 1):
         env.step(action)
     assert mrl.updates == 1 and mrl.value(0) == pytest.approx(0.5 * -2.0)
+
+
+class PositionPotential:
+    """Φ(s) = 0.5·(index of the 0.01-wide MountainCar position bin of s): higher further right."""
+
+    def abstract_state(self, obs):
+        return int(round((float(obs[0]) + 1.2) * 100))
+
+    def value(self, z):
+        return 0.5 * z
+
+    def observe(self, z, z_next, reward, steps, terminated):
+        pass
+
+    def end_episode(self):
+        pass
+
+
+def test_stable_baselines3_dqn_learns_through_the_shaping_wrapper():
+    """Any agent can use the wrapper: SB3's DQN trains on the shaped reward, the raw one stays in info."""
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    gamma, potential = 0.99, PositionPotential()
+
+    class Record(BaseCallback):
+        """(s, s', terminated, reward SB3 got, info) of every step; called before SB3 stores the step."""
+
+        def __init__(self):
+            super().__init__()
+            self.steps = []
+
+        def _on_step(self):
+            info, done = self.locals["infos"][0], bool(self.locals["dones"][0])
+            s_next = info["terminal_observation"] if done else self.locals["new_obs"][0]
+            terminated = done and not info.get("TimeLimit.truncated", False)
+            self.steps.append((self.model._last_obs[0].copy(), np.array(s_next), terminated,
+                               float(self.locals["rewards"][0]), dict(info)))
+            return True
+
+    env = PotentialShaping(gym.make("MountainCar-v0"), potential, gamma=gamma, omega=1.0)
+    model = DQN("MlpPolicy", env, learning_starts=50, train_freq=4, buffer_size=1_000, batch_size=32,
+                gamma=gamma, seed=0, device="cpu")
+    before = [p.detach().clone() for p in model.q_net.parameters()]
+    record = Record()
+    model.learn(total_timesteps=300, callback=record)
+
+    assert model.num_timesteps == 300 and len(record.steps) == 300
+    assert sum(1 for *_, info in record.steps if "terminal_observation" in info) == 1  # truncated at 200
+    phi = lambda obs: potential.value(potential.abstract_state(obs))  # noqa: E731
+    for s, s_next, terminated, reward, info in record.steps:
+        assert info["raw_reward"] == -1.0
+        expected = gamma * (0.0 if terminated else phi(s_next)) - phi(s)
+        assert info["shaping"] == pytest.approx(expected, abs=1e-9)
+        assert reward - info["raw_reward"] == pytest.approx(expected, abs=1e-5)  # SB3's rewards are float32
+    moved = [abs(potential.abstract_state(s_next) - potential.abstract_state(s)) for s, s_next, *_ in record.steps]
+    assert max(moved) >= 1  # the potential did change along the way, not only the (γ − 1)Φ(s) term
+    # the replay buffer DQN learned from holds the shaped rewards, not the raw −1
+    np.testing.assert_allclose(model.replay_buffer.rewards[:300, 0], [r for *_, r, _ in record.steps], atol=1e-6)
+    assert not np.allclose(model.replay_buffer.rewards[:300, 0], -1.0)
+    after = list(model.q_net.parameters())
+    assert any(not torch.equal(b, a.detach()) for b, a in zip(before, after))

@@ -3,17 +3,21 @@
 import numpy as np
 import pytest
 
-from abshape_cli.presets import preset, replace
-from abshape_cli.stages import seed_job
+from abshape_cli.config import override
+from abshape_cli.pipeline import Upstream, run_chain
+from abshape_cli.presets import preset
+from abshape_cli.stages import chain
 
 pytestmark = pytest.mark.slow
 
 
 def test_preset_exploration_reaches_the_goal_and_upsa_learns_early():
     """At the preset (Table 4.1) exploration finds Mountain Car's goal, and within 150 episodes the
-    shaped DQN beats the −200 of a car that never gets out (SPEC §2's first measurement)."""
+    shaped DQN beats the −200 of a car that never gets out (docs/readings.md: action repeat)."""
     config = preset("MountainCar-v0")
-    explored, built, solved, trained = seed_job("upsa", replace(config, dqn=replace(config.dqn, episodes=150)), 0, {})
+    config = override(config, dqn=override(config.dqn, episodes=150))
+    explored, built, solved, trained = (result for _, result in run_chain(chain("upsa", config, 0), "upsa", config,
+                                                                          Upstream()))
     assert explored.summary["goal_episodes"] >= 1
     assert built.summary["goal_states_reached"] >= 1
     assert solved.summary["seen_states_reaching_goal"] > 100

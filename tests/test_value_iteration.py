@@ -84,7 +84,7 @@ def test_unseen_state_rules(unseen, expected):
 
 def test_zero_rule_makes_an_entered_unseen_state_a_false_goal_when_re_solved():
     """The thesis's rule (§4.3): an unexplored state is worth 0, so after re-solving with the transition
-    into it, its predecessor looks one step from a goal. SPEC §2 measured the harm; we keep the rule."""
+    into it, its predecessor looks one step from a goal. We keep the rule (its harm: docs/readings.md)."""
     seen = np.ones(6, dtype=bool)
     seen[5] = False
     amdp = AMDP(6, np.arange(4), np.arange(1, 5), -np.ones(4), np.r_[chain().goal, False], seen)

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from abshape_cli.config import REWARD_MODES
 
-REWARD_MODES = ("step-penalty", "mean-return")
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> 
 
 
 def coverage(amdp: AMDP) -> dict:
-    """How much of the abstract state space exploration saw: report it with every AMDP (SPEC §2)."""
+    """How much of the abstract state space exploration saw: report it with every AMDP (docs/readings.md)."""
     has_exit = np.zeros(amdp.n_states, dtype=bool)
     has_exit[amdp.src] = True
     reached_goals = amdp.goal & amdp.seen

@@ -2,7 +2,7 @@
 
 In the current *exploration state* (a coarse partition) the agent takes the action it has chosen least
 often there, ε-greedy, ties broken at random, and repeats it ``action_repeat`` ground steps (our reading
-of Table 4.1's "Action Rep.", SPEC §2). Every change of *abstract state* (the fine AMDP partition)
+of Table 4.1's "Action Rep.", docs/readings.md). Every change of *abstract state* (the fine AMDP partition)
 s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entered and the number of steps.
 """
 
@@ -107,3 +107,20 @@ def explore(
         episode_length=np.array(lengths, dtype=np.int64), episode_time=np.array(times, dtype=np.float64),
         episode_terminated=np.array(terminated_flags, dtype=bool),
     )
+
+
+def observed_range(env: gym.Env, *, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest and largest value of each observation dimension over ``episodes`` episodes of
+    uniformly random actions: the bounds of a dimension the observation space leaves unbounded."""
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    low = high = np.asarray(obs, dtype=np.float64)
+    for _ in range(episodes):
+        done = False
+        while not done:
+            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            low, high = np.minimum(low, obs), np.maximum(high, obs)
+            done = terminated or truncated
+        obs, _ = env.reset()
+        low, high = np.minimum(low, obs), np.maximum(high, obs)
+    return low, high

@@ -1,6 +1,6 @@
 """Random rollouts that favour acceleration, from random start tiles: the VAE's data (thesis §5.10).
 
-The policy is the one World Models implementations use to collect CarRacing frames (domains.md §5,
+The policy is the one World Models implementations use to collect CarRacing frames (docs/sources.md,
 "favours acceleration"), on our 20 discrete actions: full gas straight for the first 7 agent steps
 (≈ 20 frames) to get the car moving, then every 7 agent steps a new action drawn as 10 % coast, 40 %
 gas (half or full), 20 % steer left, 20 % right, 10 % brake. Each episode starts on a random track
@@ -12,14 +12,13 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
 from abshape_cli.envs.car_racing import PEDALS, STEER, vae_frame
-from abshape_cli.errors import check
+from abshape_cli.config import RolloutConfig
 
 
 def action_index(steer: float, pedals: tuple[float, float]) -> int:
@@ -34,21 +33,6 @@ CHOICES = ([action_index(0.0, COAST)] * 2 + [action_index(0.0, HALF)] * 4 + [act
 """20 equally likely entries: 10 % coast, 40 % gas, 20 % left, 20 % right, 10 % brake."""
 
 
-@dataclass(frozen=True)
-class RolloutConfig:
-    env: str
-    episodes: int = 100
-    """Ours: 100 rollouts × 100 steps = 10 000 frames, enough for 5 000 batches of 128 to see each
-    frame ~64 times (the thesis does not give the data size)."""
-    steps: int = 100
-    """Agent steps per rollout (×3 frames: World Models' 300)."""
-    refresh: int = 7
-    """Agent steps between policy draws (≈ 20 frames, World Models' action_refresh_rate)."""
-
-    def __post_init__(self) -> None:
-        check(self.episodes >= 1, "rollout episodes >= 1", self.episodes)
-        check(self.steps >= 1, "steps per rollout >= 1", self.steps)
-        check(self.refresh >= 1, "refresh >= 1", self.refresh)
 
 
 class Rollouts(NamedTuple):

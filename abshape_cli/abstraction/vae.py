@@ -1,5 +1,5 @@
 """The convolutional VAE of World Models, with Chapter 5's latent size (thesis §5.10, Fig 5.4;
-domains.md §5): the encoder is LPSA's abstraction function Z_S.
+docs/sources.md: World Models VAE): the encoder is LPSA's abstraction function Z_S.
 
 Encoder: 4 convolutions (kernel 4, stride 2, no padding, ReLU) 3→32→64→128→256 channels, 64→31→14→6→2
 pixels, flattened to 1 024, then linear heads for μ and log σ² (latent size 128, §5.10). Decoder: linear
@@ -13,35 +13,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
+from abshape_cli.config import VAEConfig
 from abshape_cli.errors import check
 
 
-@dataclass(frozen=True)
-class VAEConfig:
-    latent: int = 128
-    """Latent dimensions (§5.10)."""
-    batch_size: int = 128
-    """Frames per update (§5.10)."""
-    batches: int = 5000
-    """Updates (§5.10: 5 000)."""
-    learning_rate: float = 1e-4
-    """Ours: World Models' Adam step size (the thesis does not give one)."""
-    snapshots: tuple[int, ...] = (50, 500, 5000)
-    """Batches after which reconstructions are kept (Figs 5.6–5.7)."""
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "snapshots", tuple(self.snapshots))
-        check(self.latent >= 1, "latent size >= 1", self.latent)
-        check(self.batch_size >= 1, "VAE batch size >= 1", self.batch_size)
-        check(self.batches >= 1, "VAE batches >= 1", self.batches)
-        check(self.learning_rate > 0, "VAE learning rate > 0", self.learning_rate)
 
 
 class ConvVAE(nn.Module):

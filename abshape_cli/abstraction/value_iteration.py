@@ -9,13 +9,13 @@ edges, takes r + γ·V(s̄') and a segmented max per source (``np.maximum.reduce
 that rose by more than ``tol``. No loop over states, and a sweep costs the size of the changing frontier,
 not of the AMDP (docs/benchmarks.md has the timings).
 
-A state with no path to a goal keeps −∞ and then gets a value by rule, never the goal's 0 (SPEC §2):
+A state with no path to a goal keeps −∞ and then gets a value by rule, never the goal's 0 (docs/readings.md):
 
 - *seen in exploration but no way to a goal* (a dead end, or a trap): the worst finite value, so it
   looks no better than the worst state that can reach a goal;
 - *never seen in exploration*: ``unseen="zero"`` is the thesis's rule (§4.3: value 0, and such a state
   with no observed exit is fixed at 0 like a goal when re-solving); ``unseen="worst"`` treats it like a
-  dead end, which SPEC §2 found to learn far better on Mountain Car.
+  dead end, which learned far better on Mountain Car (docs/readings.md: unseen states).
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from typing import NamedTuple
 import numpy as np
 
 from abshape_cli.abstraction.amdp import AMDP
+from abshape_cli.config import UNSEEN_RULES
 
-UNSEEN_RULES = ("worst", "zero")
 
 
 class VIResult(NamedTuple):

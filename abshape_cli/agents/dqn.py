@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -20,52 +19,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check
 from abshape_cli.agents.frame_replay import FrameReplay
 from abshape_cli.agents.ground_network import ground_greedy_action, ground_network, ground_q_values
 from abshape_cli.agents.replay import Batch, ReplayBuffer
 
 
-@dataclass(frozen=True)
-class DQNConfig:
-    episodes: int = 500
-    """Training episodes (Table 4.1)."""
-    learning_rate: float = 1e-3
-    """Adam step size α (Table 4.1)."""
-    gamma: float = 0.995
-    """Discount γ (Table 4.1); also the γ of the shaping term."""
-    tau: float = 1e-2
-    """Soft target update rate τ (Table 4.1): target ← τ·online + (1 − τ)·target after each update."""
-    epsilon_start: float = 0.1
-    """ε at the first episode (Table 4.1)."""
-    epsilon_end: float = 0.01
-    """ε at the last episode (Table 4.1); linear in between (§4.3)."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths. Ours: Figure 4.3 is lost; two layers of 64 are the usual choice for
-    low-dimensional control (SB3's default MLP) and keep an update well under a millisecond."""
-    batch_size: int = 64
-    """Ours: a common DQN batch size for small control tasks."""
-    buffer_size: int = 50_000
-    """Ours: half of a 500-episode Mountain Car run, so old exploratory data ages out."""
-    learning_starts: int = 1_000
-    """Ours: environment steps before the first update, enough for a first batch of varied data."""
-    train_frequency: int = 1
-    """Ours: one gradient step per environment step, as the thesis's per-step soft update suggests."""
-    max_grad_norm: float | None = None
-    """Gradient-norm clip, off by default. Ours: the Huber loss already bounds each sample's gradient,
-    and the clip costs a fifth of an update on a network this small."""
-
-    def __post_init__(self) -> None:
-        # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
-        check(self.episodes >= 1, "episodes >= 1", self.episodes)
-        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
-        check(0.0 < self.tau <= 1.0, "0 < tau <= 1", self.tau)
-        check(self.learning_rate > 0, "learning_rate > 0", self.learning_rate)
-        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
-              (self.epsilon_start, self.epsilon_end))
-        check(1 <= self.batch_size <= self.buffer_size, "1 <= batch_size <= buffer_size",
-              (self.batch_size, self.buffer_size))
-        check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
 
 
 class Episodes(NamedTuple):

@@ -14,39 +14,14 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.errors import check
+from abshape_cli.config import QLambdaConfig
 
 
-@dataclass(frozen=True)
-class QLambdaConfig:
-    episodes: int = 1000
-    """Episodes per run. The thesis tunes them per map and does not print them (§3.4; 10 000 on Standard
-    in Fig 3.4). Ours: 1 000 on every map — unshaped and ω = 1 runs have settled by then on our maps, and
-    10 seeds × every abstraction fit in an hour on 2 cores."""
-    alpha: float = 0.1
-    """Step size α (§3.4)."""
-    lam: float = 0.9
-    """Trace decay λ (§3.4)."""
-    gamma: float = 0.99
-    """Discount γ (§3.4); also the γ of the shaping term."""
-    epsilon_start: float = 0.5
-    """ε at the first episode (§3.4)."""
-    epsilon_end: float = 0.05
-    """ε at the last episode (§3.4); linear in between, over the run."""
-
-    def __post_init__(self) -> None:
-        check(self.episodes >= 1, "episodes >= 1", self.episodes)
-        check(0.0 < self.alpha <= 1.0, "0 < alpha <= 1", self.alpha)
-        check(0.0 <= self.lam <= 1.0, "0 <= lambda <= 1", self.lam)
-        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
-        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
-              (self.epsilon_start, self.epsilon_end))
 
 
 class QLambdaResult(NamedTuple):

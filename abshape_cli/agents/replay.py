@@ -1,7 +1,7 @@
 """Uniform experience replay in preallocated numpy arrays (Mnih et al. 2015).
 
 ``terminated`` is stored as the bootstrap mask; a time-limit truncation is *not* terminal, so its
-transition bootstraps from the true final observation like any other (SPEC §1, domains.md §7).
+transition bootstraps from the true final observation like any other (docs/sources.md: time-limit truncation).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.box2d import car_racing as gym_car_racing
 
-from abshape_cli.envs import ActionRepeat
+from abshape_cli.envs.wrappers import ActionRepeat
 
 WINDOW_W, WINDOW_H = gym_car_racing.WINDOW_W, gym_car_racing.WINDOW_H
 
@@ -173,7 +173,7 @@ def ground_observations(env: gym.Env, stack: int = 4) -> gym.Env:
 
 def vae_frame(frames: np.ndarray) -> np.ndarray:
     """96×96×3 frames → the VAE's 64×64×3 uint8 input: the top 84 rows (without the indicator bar, as
-    World Models does, domains.md §5), box-filtered to 64×64 (ours: exact area averaging in numpy)."""
+    World Models does, docs/sources.md), box-filtered to 64×64 (ours: exact area averaging in numpy)."""
     channels_first = np.moveaxis(np.asarray(frames)[..., :84, :, :], -1, -3).astype(np.float32)  # (..., 3, 84, 96)
     rows = _area_weights(np.linspace(0, 84, 65), 84).astype(np.float32)
     cols = _area_weights(np.linspace(0, 96, 65), 96).astype(np.float32)

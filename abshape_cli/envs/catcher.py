@@ -1,5 +1,5 @@
 """Catcher, the PyGame Learning Environment game (Tasfi 2016), re-implemented in plain Python from the
-facts in domains.md §1, with the thesis's settings (§4.6.3). No pygame needed.
+facts in docs/sources.md (Catcher (PLE)), with the thesis's settings (§4.6.3). No pygame needed.
 
 ## Description
 A paddle at the bottom of a 64×64 screen catches falling square fruit. Three misses end the game.

@@ -1,5 +1,5 @@
 """Continuous Puddle World (the Gaussian-puddle variant of gym-puddle; Degris, White & Sutton 2012),
-re-implemented from the facts in domains.md §2 with the thesis's settings (§4.6.2).
+re-implemented from the facts in docs/sources.md (Puddle World) with the thesis's settings (§4.6.2).
 
 ## Description
 A point moves on the unit square from (0.2, 0.4) towards the top-right corner, through three Gaussian

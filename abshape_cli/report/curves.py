@@ -16,8 +16,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-
-from abshape_cli.report.statistics import t_quantile  # noqa: E402
+from scipy import stats  # noqa: E402
 
 COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
 VARIANT_COLOURS = ("tab:orange", "tab:red", "tab:purple", "tab:brown")
@@ -50,8 +49,8 @@ def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.nda
         warnings.simplefilter("ignore", RuntimeWarning)
         mean = np.nanmean(values, axis=0)
         sd = np.nanstd(values, axis=0, ddof=1)
-    quantiles = np.array([t_quantile(0.5 + level / 2, k - 1) if k > 1 else np.nan for k in np.ravel(n)])
-    return mean, quantiles.reshape(np.shape(n)) * sd / np.sqrt(np.maximum(n, 1))
+    quantiles = stats.t.ppf(0.5 + level / 2, np.where(n > 1, n - 1, np.nan))
+    return mean, quantiles * sd / np.sqrt(np.maximum(n, 1))
 
 
 def smooth(x: np.ndarray, window: int) -> np.ndarray:

@@ -1,6 +1,5 @@
 """Summaries of learning curves for results tables: time and steps to a threshold, best running mean,
-and the statistics that compare methods across seeds (Student t quantiles, Welch's interval for a
-difference of means).
+and Welch's interval for a difference of means across seeds (from scipy.stats).
 
 A run "reaches" the threshold at the first episode whose trailing ``window``-episode mean return is at
 least the threshold; the time and environment steps there count everything the method spent, so for
@@ -9,11 +8,11 @@ UPSA they include exploration (the curve's offset).
 
 from __future__ import annotations
 
-import functools
-import math
+import warnings
 from typing import NamedTuple
 
 import numpy as np
+from scipy import stats
 
 
 class Reaching(NamedTuple):
@@ -43,16 +42,6 @@ def reaching(returns: np.ndarray, seconds: np.ndarray, env_steps: np.ndarray, th
     return Reaching(True, i + 1, float(seconds[i]), int(env_steps[i]), best)
 
 
-@functools.lru_cache(maxsize=None)
-def t_quantile(p: float, df: float) -> float:
-    """Student's t quantile by integrating its density (no scipy needed): t(0.975, 9) = 2.262."""
-    x = np.linspace(0.0, 60.0, 600_001)
-    log_c = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-    pdf = np.exp(log_c - (df + 1) / 2 * np.log1p(x * x / df))
-    cdf = 0.5 + np.concatenate([[0.0], np.cumsum((pdf[1:] + pdf[:-1]) / 2 * np.diff(x))])
-    return float(np.interp(p, cdf, x))
-
-
 class Difference(NamedTuple):
     """mean(a) − mean(b) with the half-width of its Welch 95 % interval."""
 
@@ -77,9 +66,9 @@ def difference(a, b, level: float = 0.95) -> Difference:
     a, b = a[np.isfinite(a)], b[np.isfinite(b)]
     if min(len(a), len(b)) < 2:
         return Difference(float("nan"), float("nan"))
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    se = np.sqrt(va + vb)
-    if se == 0:
+    if a.var(ddof=1) == 0 and b.var(ddof=1) == 0:  # scipy's t statistic would be 0/0
         return Difference(float(a.mean() - b.mean()), 0.0)
-    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    return Difference(float(a.mean() - b.mean()), float(t_quantile(0.5 + level / 2, df) * se))
+    with warnings.catch_warnings():  # near-identical samples: scipy warns of catastrophic cancellation
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(level)
+    return Difference(float(a.mean() - b.mean()), float((ci.high - ci.low) / 2))

@@ -1,0 +1,442 @@
+"""Every typed configuration of abshape, torch-free: the agents', the stages' and the presets' shape.
+
+Each field's docstring says where its default comes from: a thesis table or section, or *ours* with the
+reason. The values per domain are in :mod:`abshape_cli.presets`. :func:`apply_settings` changes any
+field from the command line (``--set dqn.learning_rate=3e-4``) or a TOML file, typed and validated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, get_args, get_origin, get_type_hints
+
+from abshape_cli.errors import AbshapeError, check
+
+REWARD_MODES = ("step-penalty", "mean-return")
+"""An abstract transition's reward: −1 (Puddle World, Catcher) or the mean ground reward seen over it
+(Mountain Car), thesis §4.6.4."""
+UNSEEN_RULES = ("worst", "zero")
+"""The value of an abstract state exploration never saw: the worst seen value (ours) or 0 (§4.3)."""
+SHAPE_ON = ("every-step", "abstract-change")
+"""When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
+ABSTRACTIONS = ("none", "tiling", "rooms")
+"""Chapter 3's abstractions: no shaping, k×k tiles (§3.2) or the map's hand-labelled rooms (§3.4)."""
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    episodes: int = 500
+    """Training episodes (Table 4.1)."""
+    learning_rate: float = 1e-3
+    """Adam step size α (Table 4.1)."""
+    gamma: float = 0.995
+    """Discount γ (Table 4.1); also the γ of the shaping term."""
+    tau: float = 1e-2
+    """Soft target update rate τ (Table 4.1): target ← τ·online + (1 − τ)·target after each update."""
+    epsilon_start: float = 0.1
+    """ε at the first episode (Table 4.1)."""
+    epsilon_end: float = 0.01
+    """ε at the last episode (Table 4.1); linear in between (§4.3)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths. Ours: Figure 4.3 is lost; two layers of 64 are the usual choice for
+    low-dimensional control (SB3's default MLP) and keep an update well under a millisecond."""
+    batch_size: int = 64
+    """Ours: a common DQN batch size for small control tasks."""
+    buffer_size: int = 50_000
+    """Ours: half of a 500-episode Mountain Car run, so old exploratory data ages out."""
+    learning_starts: int = 1_000
+    """Ours: environment steps before the first update, enough for a first batch of varied data."""
+    train_frequency: int = 1
+    """Ours: one gradient step per environment step, as the thesis's per-step soft update suggests."""
+    max_grad_norm: float | None = None
+    """Gradient-norm clip, off by default. Ours: the Huber loss already bounds each sample's gradient,
+    and the clip costs a fifth of an update on a network this small."""
+
+    def __post_init__(self) -> None:
+        # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
+        check(self.episodes >= 1, "episodes >= 1", self.episodes)
+        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
+        check(0.0 < self.tau <= 1.0, "0 < tau <= 1", self.tau)
+        check(self.learning_rate > 0, "learning_rate > 0", self.learning_rate)
+        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
+              (self.epsilon_start, self.epsilon_end))
+        check(1 <= self.batch_size <= self.buffer_size, "1 <= batch_size <= buffer_size",
+              (self.batch_size, self.buffer_size))
+        check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
+
+
+@dataclass(frozen=True)
+class QLambdaConfig:
+    episodes: int = 1000
+    """Episodes per run. The thesis tunes them per map and does not print them (§3.4; 10 000 on Standard
+    in Fig 3.4). Ours: 1 000 on every map — unshaped and ω = 1 runs have settled by then on our maps, and
+    10 seeds × every abstraction fit in an hour on 2 cores."""
+    alpha: float = 0.1
+    """Step size α (§3.4)."""
+    lam: float = 0.9
+    """Trace decay λ (§3.4)."""
+    gamma: float = 0.99
+    """Discount γ (§3.4); also the γ of the shaping term."""
+    epsilon_start: float = 0.5
+    """ε at the first episode (§3.4)."""
+    epsilon_end: float = 0.05
+    """ε at the last episode (§3.4); linear in between, over the run."""
+
+    def __post_init__(self) -> None:
+        check(self.episodes >= 1, "episodes >= 1", self.episodes)
+        check(0.0 < self.alpha <= 1.0, "0 < alpha <= 1", self.alpha)
+        check(0.0 <= self.lam <= 1.0, "0 <= lambda <= 1", self.lam)
+        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
+        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
+              (self.epsilon_start, self.epsilon_end))
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    env: str
+    episodes: int = 100
+    """Ours: 100 rollouts × 100 steps = 10 000 frames, enough for 5 000 batches of 128 to see each
+    frame ~64 times (the thesis does not give the data size)."""
+    steps: int = 100
+    """Agent steps per rollout (×3 frames: World Models' 300)."""
+    refresh: int = 7
+    """Agent steps between policy draws (≈ 20 frames, World Models' action_refresh_rate)."""
+
+    def __post_init__(self) -> None:
+        check(self.episodes >= 1, "rollout episodes >= 1", self.episodes)
+        check(self.steps >= 1, "steps per rollout >= 1", self.steps)
+        check(self.refresh >= 1, "refresh >= 1", self.refresh)
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    latent: int = 128
+    """Latent dimensions (§5.10)."""
+    batch_size: int = 128
+    """Frames per update (§5.10)."""
+    batches: int = 5000
+    """Updates (§5.10: 5 000)."""
+    learning_rate: float = 1e-4
+    """Ours: World Models' Adam step size (the thesis does not give one)."""
+    snapshots: tuple[int, ...] = (50, 500, 5000)
+    """Batches after which reconstructions are kept (Figs 5.6–5.7)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "snapshots", tuple(self.snapshots))
+        check(self.latent >= 1, "latent size >= 1", self.latent)
+        check(self.batch_size >= 1, "VAE batch size >= 1", self.batch_size)
+        check(self.batches >= 1, "VAE batches >= 1", self.batches)
+        check(self.learning_rate > 0, "VAE learning rate > 0", self.learning_rate)
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    env: str
+    partitions: tuple[int, ...]
+    """Abstract-state bins per dimension (Table 4.1, "Abs. Size"); empty where no preset gives them."""
+    explore_partitions: tuple[int, ...]
+    """Exploration-state bins per dimension, coarser (Table 4.1, "Exp. Size"; §4.2.2)."""
+    episodes: int
+    """Exploration episodes (Table 4.1, "Exp. Episodes")."""
+    action_repeat: int
+    """Ground steps per exploratory action (Table 4.1, "Action Rep.", read as the exploration phase's
+    repeat: without it exploration never reaches Mountain Car's goal; docs/readings.md)."""
+    names: tuple[str, ...]
+    """State dimension names, for goal expressions (``x0, x1, …`` where the environment has none)."""
+    low: tuple[float | None, ...]
+    """Partition bounds per dimension; values outside fall into the edge bins (§4.2.1). ``None`` where
+    the observation space is unbounded: the bound is then the range the exploration observed."""
+    high: tuple[float | None, ...]
+    epsilon: float = 0.1
+    """Ours: ε of the least-count exploration policy; the value of the first measurement on Mountain Car
+    (docs/readings.md)."""
+    range_episodes: int = 10
+    """Ours: random-action episodes that measure the range of unbounded dimensions before exploring
+    (only where a bound is ``None``): enough to see the states a start-up policy reaches."""
+
+    def __post_init__(self) -> None:
+        for name in ("partitions", "explore_partitions", "names", "low", "high"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        d = len(self.names)
+        check(len(self.low) == d and len(self.high) == d, f"{d} bounds (one per dimension)", (self.low, self.high))
+        for option, bins in (("--partitions", self.partitions), ("--explore-partitions", self.explore_partitions)):
+            if bins and len(bins) != d:
+                raise AbshapeError(
+                    f"{option} has {len(bins)} bin counts but {self.env} has {d} dimensions "
+                    f"({', '.join(self.names)}); give one count per dimension, e.g. {option} " + ",".join(["10"] * d))
+            check(all(b >= 1 for b in bins), f"{option} counts >= 1", bins)
+        check(self.episodes >= 1, "exploration episodes >= 1", self.episodes)
+        check(self.action_repeat >= 1, "exploration action repeat >= 1", self.action_repeat)
+        check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
+        check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
+
+    def require_partitions(self) -> None:
+        """UPSA and MRL need both partitions; a task without a preset has none until the user gives them."""
+        for option, bins in (("--partitions", self.partitions), ("--explore-partitions", self.explore_partitions)):
+            if not bins:
+                raise AbshapeError(f"{self.env} has no preset partition: give {option} with one bin count per "
+                                   f"dimension ({', '.join(self.names)}), e.g. {option} " + ",".join(["6"] * len(self.names)))
+
+    @property
+    def bounded(self) -> bool:
+        return None not in self.low and None not in self.high
+
+
+@dataclass(frozen=True)
+class AMDPConfig:
+    reward_mode: str
+    """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
+    goal: str
+    """Goal predicate on abstract-state centres (§4.6.1–4.6.3)."""
+
+    def __post_init__(self) -> None:
+        check(self.reward_mode in REWARD_MODES, f"reward mode in {REWARD_MODES}", self.reward_mode)
+
+    def require_goal(self, env: str) -> None:
+        """UPSA's AMDP needs a goal; a task without a preset has none until the user gives one."""
+        if not self.goal.strip():
+            raise AbshapeError(f"{env} has no preset goal: give --goal, a condition on the state's dimensions "
+                               "(e.g. --goal \"x0 > 0.5\")")
+
+
+@dataclass(frozen=True)
+class SolveConfig:
+    gamma: float
+    """Discount of the AMDP: the ground agent's γ (Table 4.1), so that F = γΦ(s') − Φ(s) is PBRS."""
+    tol: float = 1e-6
+    """Ours: stop when no value rises by more than this; far below any shaping term's size."""
+    unseen: str = "worst"
+    """Value of abstract states exploration never saw: ``zero`` (thesis §4.3) or ``worst``.
+    Ours: ``worst``, from the evidence in docs/readings.md (0 acts as a false goal under negative rewards)."""
+
+    def __post_init__(self) -> None:
+        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
+        check(self.tol > 0, "tol > 0", self.tol)
+        check(self.unseen in UNSEEN_RULES, f"unseen rule in {UNSEEN_RULES}", self.unseen)
+
+
+@dataclass(frozen=True)
+class ShapingConfig:
+    omega: float = 1.0
+    """Scale ω of F (Table 4.1: 1 in every domain)."""
+    shape_on: str = "every-step"
+    """Ours: shape every transition (standard PBRS); ``abstract-change`` is the thesis's wording (§4.3)."""
+    revise: bool = True
+    """Ours: add the learner's new abstract transitions to the AMDP and re-solve after each episode
+    (§4.3's re-solve, generalised as in §6.4.1) — so states first met in training get real values."""
+    action_repeat: int = 1
+    """Ours: ground steps per learner action in training; 1, since Table 4.1's repeat is read as the
+    exploration phase's (docs/readings.md)."""
+
+    def __post_init__(self) -> None:
+        check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
+        check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
+
+
+@dataclass(frozen=True)
+class MRLConfig:
+    alpha: float = 0.1
+    """Ours: step size α_v of MRL's TD update over coarse tiles (the papers' values could not be
+    recovered, docs/sources.md). The tiles are the preset's abstract partition ("Abs. Size"): MRL's
+    "second partition, the same way that we do" (thesis §4.4)."""
+
+    def __post_init__(self) -> None:
+        check(0.0 < self.alpha <= 1.0, "0 < MRL alpha <= 1", self.alpha)
+
+
+@dataclass(frozen=True)
+class KnowledgeAMDPConfig:
+    """Chapter 3's AMDP from domain knowledge (§3.2) over a Flag Collection map."""
+
+    env: str
+    layout: str
+    """The map's text (stored whole, so a run records the exact map it learned on)."""
+    abstraction: str = "none"
+    """``none`` (no shaping), ``tiling`` (k×k tiles, §3.2) or ``rooms`` (hand-labelled, §3.4)."""
+    tile: int | None = None
+    """k of a ``tiling``."""
+
+    def __post_init__(self) -> None:
+        check(self.abstraction in ABSTRACTIONS, f"abstraction in {ABSTRACTIONS}", self.abstraction)
+        if self.abstraction == "tiling":
+            check(self.tile is not None and self.tile >= 1, "a tiling's tile size k >= 1", self.tile)
+        elif self.tile is not None:
+            raise AbshapeError(f"--tiling {self.tile} and --abstraction {self.abstraction} contradict each other; "
+                               "give one of them")
+
+
+# -- what one run of each environment family needs -------------------------------------------------
+
+@dataclass(frozen=True)
+class ControlPreset:
+    """A run on a control task (Chapter 4's domains, or any Gymnasium task with a Box observation):
+    UPSA's stages, the shaping, the DQN and MRL."""
+
+    explore: ExploreConfig
+    amdp: AMDPConfig
+    solve: SolveConfig
+    shaping: ShapingConfig
+    dqn: DQNConfig
+    mrl: MRLConfig = MRLConfig()
+
+    @property
+    def env(self) -> str:
+        return self.explore.env
+
+
+@dataclass(frozen=True)
+class FlagPreset:
+    """A Chapter 3 run: the map and its abstraction, value iteration, shaping and Q(λ)."""
+
+    amdp: KnowledgeAMDPConfig
+    solve: SolveConfig
+    qlambda: QLambdaConfig
+    omega: float = 20.0
+    """Shaping scale ω (§3.4)."""
+
+    @property
+    def env(self) -> str:
+        return self.amdp.env
+
+
+@dataclass(frozen=True)
+class LPSAPreset:
+    """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω."""
+
+    rollouts: RolloutConfig
+    vae: VAEConfig
+    abstract: DQNConfig
+    """The abstract agent on stacked latents (Table 5.2, right column)."""
+    ground: DQNConfig
+    """The ground agent on grey frame stacks (Table 5.2, left column), plain (``dqn``) or shaped (``lpsa``)."""
+    omega: float = 2.5e-3
+    """Shaping scale ω (Table 5.2)."""
+    device: str = "auto"
+    """Where the CNN ground agent (``dqn``, ``lpsa``) learns: ``auto`` (a GPU when there is one), ``cpu``
+    or ``cuda``; resolved before a run is recorded. The abstract agent's MLP stays on the CPU."""
+
+    @property
+    def env(self) -> str:
+        return self.rollouts.env
+
+
+AnyPreset = ControlPreset | FlagPreset | LPSAPreset
+
+
+# -- changing configurations ----------------------------------------------------------------------
+
+def override(config, **changes):
+    """``dataclasses.replace`` that ignores ``None`` (an option the user did not give)."""
+    return dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
+
+
+FIXED = ("env", "layout")
+"""Fields that say *what* is run, not how: chosen by ``--env`` / ``--map``, never by ``--set``."""
+
+
+def setting_keys(config) -> list[str]:
+    """Every key :func:`apply_settings` accepts for ``config``: ``dqn.learning_rate``, ``omega``, …"""
+    keys = []
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            keys += [f"{f.name}.{key}" for key in setting_keys(value)]
+        elif f.name not in FIXED:
+            keys.append(f.name)
+    return keys
+
+
+def apply_settings(config, settings: Mapping[str, Any]):
+    """``config`` with each ``"section.field": value`` changed; values may be text (``"128,128"``,
+    ``"3e-4"``, ``"none"``) or already typed (from TOML). A bad key or value is a one-line error."""
+    for key, value in settings.items():
+        config = _set(config, key.split("."), value, key, config)
+    return config
+
+
+def parse_settings(pairs: list[str]) -> dict[str, str]:
+    """``["dqn.hidden=128,128", …]`` → ``{"dqn.hidden": "128,128", …}``."""
+    settings = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.strip():
+            raise AbshapeError(f"--set '{pair}' is malformed; write KEY=VALUE, e.g. --set dqn.learning_rate=3e-4")
+        settings[key.strip()] = value.strip()
+    return settings
+
+
+def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A TOML document's nested tables → dotted keys (``[dqn] hidden = [128, 128]`` → ``dqn.hidden``)."""
+    flat: dict[str, Any] = {}
+    for key, value in table.items():
+        if isinstance(value, Mapping):
+            flat |= flatten(value, f"{prefix}{key}.")
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _set(config, path: list[str], value, key: str, root):
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    name = path[0]
+    if name not in fields or name in FIXED or (len(path) > 1) != dataclasses.is_dataclass(getattr(config, name, None)):
+        raise AbshapeError(f"unknown setting '{key}'; valid keys: {', '.join(setting_keys(root))}")
+    current = getattr(config, name)
+    if len(path) > 1:
+        return dataclasses.replace(config, **{name: _set(current, path[1:], value, key, root)})
+    hint = get_type_hints(type(config))[name]
+    return dataclasses.replace(config, **{name: _coerce(value, hint, key)})
+
+
+def _coerce(value, hint, key: str):
+    """``value`` as the type ``hint`` says (bool, int, float, str, tuples of them, ``X | None``)."""
+    origin, args = get_origin(hint), get_args(hint)
+    bad = AbshapeError(f"setting '{key}' expects {_type_name(hint)}, got '{value}'")
+    if origin in (types.UnionType, typing.Union):
+        if value is None or (isinstance(value, str) and value.lower() == "none"):
+            if type(None) in args:
+                return None
+            raise bad
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(value, arg, key)
+            except AbshapeError:
+                continue
+        raise bad
+    if origin is tuple:
+        items = value.split(",") if isinstance(value, str) else value
+        if not isinstance(items, (list, tuple)) or (isinstance(value, str) and not value.strip()):
+            raise bad
+        return tuple(_coerce(item.strip() if isinstance(item, str) else item, args[0], key) for item in items)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        text = str(value).lower()
+        if text in ("true", "yes", "1", "on"):
+            return True
+        if text in ("false", "no", "0", "off"):
+            return False
+        raise bad
+    try:
+        if hint is int and not isinstance(value, bool) and float(value) == int(float(value)):
+            return int(float(value))
+        if hint is float and not isinstance(value, bool):
+            return float(value)
+        if hint is str and isinstance(value, str):
+            return value
+    except (TypeError, ValueError):
+        pass
+    raise bad
+
+
+def _type_name(hint) -> str:
+    origin, args = get_origin(hint), get_args(hint)
+    if origin is tuple:
+        return f"comma-separated {_type_name(args[0])}s"
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join("none" if a is type(None) else _type_name(a) for a in args)
+    return getattr(hint, "__name__", str(hint))

@@ -1,0 +1,144 @@
+"""The method table: every training method, declared once.
+
+A method says, per environment family it serves (:data:`abshape_cli.envs.FAMILIES`), which stages come
+before its training (:data:`abshape_cli.pipeline.STAGES` names them), which sections of the preset its
+training records as configuration, which section is its learning agent, which stored stages the user
+must name (``--vae``), and the :mod:`abshape_cli.pipeline` function that trains it. The CLI's checks
+and help, the stage chain, the pipeline and the plot labels all read this table, so adding a method is
+one entry here plus its algorithm module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from abshape_cli.config import AnyPreset, ControlPreset, FlagPreset
+from abshape_cli.envs import FAMILIES, env_family
+from abshape_cli.errors import AbshapeError
+
+
+def _always(*stages: str) -> Callable[[AnyPreset], tuple[str, ...]]:
+    return lambda preset: stages
+
+
+def _shaped(preset: AnyPreset) -> bool:
+    """Q(λ) is shaped only when the map has an abstraction (tiles or rooms)."""
+    return isinstance(preset, FlagPreset) and preset.amdp.abstraction != "none"
+
+
+def _qlambda_upstream(preset: AnyPreset) -> tuple[str, ...]:
+    return ("knowledge-amdp", "solve") if _shaped(preset) else ()
+
+
+def _qlambda_sections(preset: AnyPreset) -> tuple[str, ...]:
+    return ("amdp", "qlambda", "omega") if _shaped(preset) else ("amdp", "qlambda")  # no ω without shaping
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How a method trains on one environment family."""
+
+    train: str
+    """The :mod:`abshape_cli.pipeline` function that trains it: ``(preset, seed, upstream, report) -> StageResult``."""
+    agent: str
+    """The preset section of the learner (``--episodes`` sets its ``episodes``)."""
+    sections: tuple[str, ...] | Callable[[AnyPreset], tuple[str, ...]]
+    """Preset sections (``dqn``) or fields (``explore.partitions``) its training stage records (or a
+    function of the preset that says which)."""
+    upstream: Callable[[AnyPreset], tuple[str, ...]] = _always()
+    """Stages computed (or reused) before training, in order; each is the next one's parent."""
+    inputs: tuple[str, ...] = ()
+    """Stored stages the user names by id (``vae``): the first stage's parent."""
+    check: Callable[[AnyPreset], None] = lambda preset: None
+    """Refuses a preset the training cannot run on, before anything is written."""
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    summary: str
+    """One line for the help and the docs."""
+    recipes: dict[str, Recipe]
+    """Environment family → how it trains there."""
+    label: Callable[[dict], str] = field(default=lambda config: config["method"])
+    """Its legend in figures, from a training stage's configuration."""
+
+    def recipe(self, env: str) -> Recipe:
+        family = env_family(env)
+        if family not in self.recipes:
+            serving = [m.name for m in METHODS.values() if family in m.recipes]
+            raise AbshapeError(f"--method {self.name} does not train on {env} ({FAMILIES[family]}); there choose "
+                               f"one of: {', '.join(serving)}")
+        return self.recipes[family]
+
+
+def _qlambda_label(config: dict) -> str:
+    amdp = config["amdp"]
+    return {"none": "Q(λ)", "rooms": "rooms"}.get(amdp["abstraction"], f"{amdp['tile']}×{amdp['tile']} tiles")
+
+
+_MRL_TILES = ("explore.partitions", "explore.names", "explore.low", "explore.high")
+"""MRL's coarse tiles are the preset's abstract partition, "the same way that we do" (thesis §4.4)."""
+
+
+def _check_mrl_tiles(preset: AnyPreset) -> None:
+    """MRL learns over fixed tiles from the first step: it needs partitions and bounds on every dimension."""
+    if isinstance(preset, ControlPreset):
+        cfg = preset.explore
+        cfg.require_partitions()
+        if not cfg.bounded:
+            raise AbshapeError(f"MRL's tiles need bounds on every dimension of {cfg.env}; give them with "
+                               f"--set explore.low=... --set explore.high=... ({len(cfg.names)} values each)")
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("dqn", "DQN, unshaped (thesis §2.4): the baseline of Chapters 4 and 5", {
+        "control": Recipe("train_dqn", "dqn", ("dqn",)),
+        "car": Recipe("train_cnn_dqn", "ground", ("ground", "device")),
+    }),
+    Method("upsa", "DQN shaped by UPSA: explore, build the AMDP, solve it, shape (thesis Chapter 4)", {
+        "control": Recipe("train_upsa", "dqn", ("dqn", "shaping"), _always("explore", "amdp", "solve")),
+    }),
+    Method("mrl", "DQN shaped by MultiGrid RL's online coarse-tile values (thesis §2.6.4, §4.4)", {
+        "control": Recipe("train_mrl", "dqn", ("dqn", "shaping", "mrl", *_MRL_TILES), check=_check_mrl_tiles),
+    }),
+    Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
+        "flag": Recipe("train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream),
+    }, label=_qlambda_label),
+    Method("abstract", "the abstract agent: a DQN on the VAE's stacked latents (thesis §5.11)", {
+        "car": Recipe("train_abstract", "abstract", ("abstract",), inputs=("vae",)),
+    }),
+    Method("lpsa", "the CNN DQN shaped by the abstract agent's values (LPSA, thesis §5.12)", {
+        "car": Recipe("train_lpsa", "ground", ("ground", "device", "omega"), _always("abstract-agent"),
+                      inputs=("vae",)),
+    }),
+)}
+
+
+def method(name: str) -> Method:
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise AbshapeError(f"unknown method '{name}'; choose one of: {', '.join(METHODS)}") from None
+
+
+def train_config(name: str, preset: AnyPreset, seed: int) -> dict:
+    """A training stage's configuration: the method, the environment, the seed and the preset sections
+    the method records (nothing else, so runs that differ only elsewhere share an id)."""
+    config: dict = {"method": name, "env": preset.env, "seed": seed}
+    sections = method(name).recipe(preset.env).sections
+    for section in sections(preset) if callable(sections) else sections:
+        head, _, tail = section.partition(".")
+        value = section_value(preset, head)
+        if tail:
+            config.setdefault(head, {})[tail] = value[tail]
+        else:
+            config[head] = value
+    return config
+
+
+def section_value(preset: AnyPreset, name: str):
+    """A preset section as stored: a dict for a configuration, the plain value for a field (``omega``)."""
+    value = getattr(preset, name)
+    return dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
