@@ -174,9 +174,12 @@ class ExploreConfig:
         check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
         check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
 
-    def require_partitions(self) -> None:
-        """UPSA and MRL need both partitions; a task without a preset has none until the user gives them."""
-        for option, bins in (("--partitions", self.partitions), ("--explore-partitions", self.explore_partitions)):
+    def require_partitions(self, *, exploration: bool = True) -> None:
+        """UPSA needs both partitions, MRL the abstract one (``exploration=False``); a task without a
+        preset has none until the user gives them."""
+        needed = (("--partitions", self.partitions),) + ((("--explore-partitions", self.explore_partitions),)
+                                                         if exploration else ())
+        for option, bins in needed:
             if not bins:
                 raise AbshapeError(f"{self.env} has no preset partition: give {option} with one bin count per "
                                    f"dimension ({', '.join(self.names)}), e.g. {option} " + ",".join(["6"] * len(self.names)))
@@ -411,7 +414,10 @@ def _coerce(value, hint, key: str):
         items = value.split(",") if isinstance(value, str) else value
         if not isinstance(items, (list, tuple)) or (isinstance(value, str) and not value.strip()):
             raise bad
-        return tuple(_coerce(item.strip() if isinstance(item, str) else item, args[0], key) for item in items)
+        try:
+            return tuple(_coerce(item.strip() if isinstance(item, str) else item, args[0], key) for item in items)
+        except AbshapeError:
+            raise bad from None
     if hint is bool:
         if isinstance(value, bool):
             return value

@@ -87,7 +87,7 @@ def _check_mrl_tiles(preset: AnyPreset) -> None:
     """MRL learns over fixed tiles from the first step: it needs partitions and bounds on every dimension."""
     if isinstance(preset, ControlPreset):
         cfg = preset.explore
-        cfg.require_partitions()
+        cfg.require_partitions(exploration=False)
         if not cfg.bounded:
             raise AbshapeError(f"MRL's tiles need bounds on every dimension of {cfg.env}; give them with "
                                f"--set explore.low=... --set explore.high=... ({len(cfg.names)} values each)")

@@ -427,7 +427,9 @@ def train_upsa(preset: ControlPreset, seed: int, upstream: Upstream, report: Rep
 @_timed
 def train_mrl(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
     """DQN shaped by MultiGrid RL's coarse-tile values, learned online by TD (§2.6.4, §4.4)."""
-    potential = MRLPotential(partitions(preset.explore)[0], gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
+    cfg = preset.explore
+    tiles = UniformPartition(cfg.low, cfg.high, cfg.partitions, cfg.names)
+    potential = MRLPotential(tiles, gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
     return _dqn_result(_control_dqn(preset, seed, "mrl", report, potential), {"td_updates": potential.updates})
 
 

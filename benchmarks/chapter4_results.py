@@ -10,7 +10,8 @@ between methods, with Welch 95 % intervals. Thresholds are ours: Mountain Car's 
 "solved" mark; Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
 
 Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
-`python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`.
+`python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`
+(`--quick`, for CI: every domain, method and an extra UPSA variant at a few episodes, into a temporary store).
 """
 
 from __future__ import annotations
@@ -22,11 +23,14 @@ from pathlib import Path
 
 import numpy as np
 from machine import describe
+from quick import add_quick, pick, scratch, tiny_control
 
-from abshape_cli.report.statistics import difference, reaching
+from abshape_cli.config import ControlPreset, override
+from abshape_cli.presets import preset
 from abshape_cli.report.curves import mean_ci, step_at
-from abshape_cli.presets import Preset, preset, replace
-from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, train_stage, upstream
+from abshape_cli.report.statistics import difference, reaching
+from abshape_cli.results import metrics_frame, plot_stage, upstream
+from abshape_cli.stages import open_store, parse_seeds, train_stage
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -36,21 +40,21 @@ COMPARED = {"mean_return_until_cut": "mean return until the cut", "best_mean": "
             "seconds": "time to reach (s; seeds that reach)"}
 
 
-def variants(base: Preset) -> dict[str, tuple[str, Preset]]:
+def variants(base: ControlPreset) -> dict[str, tuple[str, ControlPreset]]:
     """Variant key -> (row label, configuration)."""
     repeat = max(1, base.explore.action_repeat // 4)
     return {
         "preset": (f"preset (worst, revise, every step, repeat {base.explore.action_repeat})", base),
-        "no-revise": ("no revision", replace(base, shaping=replace(base.shaping, revise=False))),
-        "unseen-zero": ("unseen = zero (thesis §4.3)", replace(base, solve=replace(base.solve, unseen="zero"))),
+        "no-revise": ("no revision", override(base, shaping=override(base.shaping, revise=False))),
+        "unseen-zero": ("unseen = zero (thesis §4.3)", override(base, solve=override(base.solve, unseen="zero"))),
         "unseen-zero-no-revise": ("unseen = zero, no revision",
-                                  replace(base, solve=replace(base.solve, unseen="zero"),
-                                          shaping=replace(base.shaping, revise=False))),
+                                  override(base, solve=override(base.solve, unseen="zero"),
+                                          shaping=override(base.shaping, revise=False))),
         "abstract-change": ("shape on abstract change (§4.3 wording)",
-                            replace(base, shaping=replace(base.shaping, shape_on="abstract-change"))),
+                            override(base, shaping=override(base.shaping, shape_on="abstract-change"))),
         "repeat-quarter": (f"exploration action repeat {repeat}",
-                           replace(base, explore=replace(base.explore, action_repeat=repeat))),
-        "omega-0.1": ("ω = 0.1 (diagnostic: shaping scale)", replace(base, shaping=replace(base.shaping, omega=0.1))),
+                           override(base, explore=override(base.explore, action_repeat=repeat))),
+        "omega-0.1": ("ω = 0.1 (diagnostic: shaping scale)", override(base, shaping=override(base.shaping, omega=0.1))),
     }
 
 
@@ -105,15 +109,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
     parser.add_argument("--envs", default=",".join(THRESHOLDS))
-    parser.add_argument("--seeds", default="0-9")
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset]")
+    parser.add_argument("--seeds", default=None, help="[0-9] (--quick: 0-1)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
+    parser.add_argument("--episodes", type=int, default=None, help="Training episodes [preset] (--quick: 2)")
     parser.add_argument("--upsa", default="preset", help="UPSA variant of docs/readings.md (see variants()) [preset]")
-    parser.add_argument("--extra", action="append", default=[], metavar="ENV:VARIANT",
-                        help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable)")
+    parser.add_argument("--extra", action="append", default=None, metavar="ENV:VARIANT",
+                        help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable) "
+                             "(--quick: MountainCar-v0:omega-0.1)")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
+    add_quick(parser)
     args = parser.parse_args()
+    args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    args.episodes = pick(args.episodes, args.quick, 2, None)
+    args.extra = pick(args.extra, args.quick, ["MountainCar-v0:omega-0.1"], [])
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            args.store, args.figure, args.json = str(tmp / "store"), str(tmp / "figure-4-4"), str(tmp / "chapter4.json")
+        run(parser, args)
+
+
+def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "extra": args.extra,
@@ -126,7 +143,8 @@ def main() -> None:
     ids = []
     for env in args.envs.split(","):
         config = preset(env)
-        config = replace(config, dqn=replace(config.dqn, episodes=args.episodes))
+        config = tiny_control(config, args.episodes) if args.quick else \
+            override(config, dqn=override(config.dqn, episodes=args.episodes))
         domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "methods": {}}
         entries = [(m, m, variants(config)[args.upsa][1] if m == "upsa" else config) for m in METHODS]
         entries += [(f"upsa {v}", "upsa", variants(config)[v][1]) for e, v in extras if e == env]

@@ -1,0 +1,115 @@
+"""UPSA against DQN on Gymnasium tasks the thesis never used: Acrobot-v1 and CartPole-v1.
+
+Each task runs through the same path as ``abshape train --env <id> --partitions … --goal …``: the task
+preset of ours (``abshape_cli.presets.task_preset``: every value chosen before any run on these tasks)
+plus the three things only the user can give, the partitions and the goal. Nothing here was tuned on
+the seeds it reports. Writes docs/figures/new-tasks.{png,pdf} and docs/results/new-tasks.json, and
+prints the markdown table of docs/results-new-tasks.md.
+
+    python benchmarks/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2
+    python benchmarks/new_tasks_results.py --quick          # a few episodes, a temporary store
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from abshape_cli import CODE_VERSION
+from abshape_cli.config import override
+from abshape_cli.presets import preset
+from abshape_cli.report.statistics import difference, trailing_means
+from abshape_cli.results import metrics_frame, plot_stage
+from abshape_cli.stages import open_store, parse_seeds, train_stage
+
+TASKS = {
+    # Acrobot's height −cos θ1 − cos(θ1 + θ2) > 1 is its own termination condition, written on the
+    # observation (cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2); the partition is 6 bins a dimension (the
+    # example of the issue that asked for this page), exploration 2.
+    "Acrobot-v1": dict(partitions=(6,) * 6, explore_partitions=(2,) * 6, goal="-x0 - (x0*x2 - x1*x3) > 1"),
+    # CartPole has no goal to reach, only a fall to avoid: the goal is "upright and slow" (the pole's
+    # angle x2 and angular velocity x3 near 0), the states a balancing policy keeps returning to. The
+    # velocities are unbounded in the observation space: their bounds are the range the exploration saw.
+    "CartPole-v1": dict(partitions=(6,) * 4, explore_partitions=(3,) * 4, goal="abs(x2) < 0.1 and abs(x3) < 0.5"),
+}
+METHODS = ("dqn", "upsa")
+
+
+def task_config(env: str, episodes: int | None, explore_episodes: int | None):
+    base, task = preset(env), TASKS[env]
+    return override(base, explore=override(base.explore, partitions=task["partitions"],
+                                           explore_partitions=task["explore_partitions"], episodes=explore_episodes),
+                    amdp=override(base.amdp, goal=task["goal"]), dqn=override(base.dqn, episodes=episodes))
+
+
+def summarise(store, runs: list[dict]) -> dict:
+    """Per seed: the mean return of all training episodes (area under the curve) and the best trailing
+    100-episode mean; for UPSA also the exploration's cost."""
+    rows = []
+    for run in runs:
+        returns = metrics_frame(store, run["id"])["return"].to_numpy()
+        rows.append({"seed": run["seed"], "id": run["id"], "mean_return": float(returns.mean()),
+                     "best_mean_100": float(trailing_means(returns, 100).max()),
+                     "final_mean_100": float(trailing_means(returns, 100)[-1]),
+                     "train_seconds": run["summary"]["train_seconds"]})
+    return {"runs": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--seeds", default="0-4")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--episodes", type=int, default=None, help="training episodes [task preset: 300]")
+    parser.add_argument("--explore-episodes", type=int, default=None, help="[task preset: 200]")
+    parser.add_argument("--figure", default="docs/figures/new-tasks")
+    parser.add_argument("--json", default="docs/results/new-tasks.json")
+    parser.add_argument("--quick", action="store_true", help="3 episodes, 2 seeds, a temporary store (CI)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        if args.quick:
+            args.store, args.seeds, args.episodes, args.explore_episodes, args.jobs = f"{scratch}/store", "0-1", 3, 3, 1
+            args.figure, args.json = f"{scratch}/new-tasks", f"{scratch}/new-tasks.json"
+        run(args)
+
+
+def run(args) -> None:
+    store, seeds = open_store(args.store), parse_seeds(None, args.seeds)
+    report: dict = {"code_version": CODE_VERSION, "seeds": seeds, "tasks": {}}
+    ids = []
+    for env in TASKS:
+        config = task_config(env, args.episodes, args.explore_episodes)
+        results = {}
+        for method in METHODS:
+            runs = train_stage(store, method, config, seeds, jobs=args.jobs)
+            ids += [r["id"] for r in runs]
+            results[method] = summarise(store, runs)
+        per = {m: np.array([r["mean_return"] for r in results[m]["runs"]]) for m in METHODS}
+        best = {m: np.array([r["best_mean_100"] for r in results[m]["runs"]]) for m in METHODS}
+        results["upsa_minus_dqn"] = {"mean_return": difference(per["upsa"], per["dqn"])._asdict(),
+                                     "best_mean_100": difference(best["upsa"], best["dqn"])._asdict()}
+        report["tasks"][env] = {"settings": {k: list(v) if isinstance(v, tuple) else v for k, v in TASKS[env].items()},
+                                **results}
+    paths = plot_stage(store, ids, None, Path(args.figure), window=25)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2))
+    print(f"code version {CODE_VERSION}; seeds {args.seeds}; wrote {', '.join(map(str, paths))}, {args.json}")
+    print("| task | method | mean return, all episodes | best 100-episode mean | final 100-episode mean |")
+    print("|---|---|---|---|---|")
+    for env, task in report["tasks"].items():
+        for m in METHODS:
+            rows = task[m]["runs"]
+            cells = [np.mean([r[k] for r in rows]) for k in ("mean_return", "best_mean_100", "final_mean_100")]
+            print(f"| {env} | {m} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+        d = task["upsa_minus_dqn"]
+        print(f"| {env} | UPSA − DQN (Welch 95 %) | {d['mean_return']['difference']:+.1f} ± "
+              f"{d['mean_return']['half_width']:.1f} | {d['best_mean_100']['difference']:+.1f} ± "
+              f"{d['best_mean_100']['half_width']:.1f} | |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""``--quick`` for the results scripts: the same code path end to end at tiny budgets, into a temporary run
+store whose directory also takes every figure and json, so a smoke run (``make benchmarks-smoke``) never
+touches docs/ or a real store. Its numbers mean nothing."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from abshape_cli.config import ControlPreset, override
+
+QUICK_HELP = ("Smoke run (seconds): tiny budgets, into a temporary store; figures and json go to that "
+              "temporary directory (never docs/, never --store), and are deleted at the end.")
+
+
+def add_quick(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help=QUICK_HELP)
+
+
+@contextmanager
+def scratch(quick: bool) -> Iterator[Path | None]:
+    """A temporary directory for a quick run (removed afterwards), or ``None`` for a full one."""
+    if not quick:
+        yield None
+        return
+    with tempfile.TemporaryDirectory(prefix="abshape-quick-") as tmp:
+        print(f"quick mode: tiny budgets, store and outputs in {tmp} (removed at the end); numbers mean nothing")
+        yield Path(tmp)
+
+
+def pick(given, quick: bool, quick_value, full_value):
+    """An option's value: the user's if given, else the quick or the full default."""
+    if given is not None:
+        return given
+    return quick_value if quick else full_value
+
+
+def tiny_control(config: ControlPreset, episodes: int = 2) -> ControlPreset:
+    """A control preset at smoke-test size: a few exploration and training episodes, coarse partitions,
+    and a DQN that starts updating within the first episode (so the updates run too)."""
+    explore = config.explore
+    return override(
+        config,
+        explore=override(explore, episodes=3, range_episodes=2,
+                         partitions=tuple(min(b, 10) for b in explore.partitions),
+                         explore_partitions=tuple(min(b, 3) for b in explore.explore_partitions)),
+        dqn=override(config.dqn, episodes=episodes, learning_starts=64, batch_size=32, buffer_size=5_000),
+    )
