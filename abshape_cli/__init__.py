@@ -21,3 +21,7 @@ CODE_VERSION = os.environ.get("ABSHAPE_CODE_VERSION") or _code_version()
 """Recorded with every stage and part of its id. ``ABSHAPE_CODE_VERSION`` pins it to an earlier version
 (as ``abshape runs show`` lists it), to reuse that version's runs after an edit that cannot change them:
 a report, a plot, a docstring. The new stages then record that version too; use it knowingly."""
+
+# Gymnasium's convention (as `import ale_py`): importing the package registers its environments, so
+# `import abshape_cli; gym.make("abshape/Catcher-v0")` works.
+from abshape_cli import envs as envs  # noqa: E402

@@ -137,6 +137,13 @@ def _cell(value) -> str:
     return "" if value is None else str(value)
 
 
+def _stages():
+    """The stages layer, imported only once a command's checks have passed (it brings torch)."""
+    from abshape_cli import stages
+
+    return stages
+
+
 def _bins(text: str | None) -> tuple[int, ...] | None:
     from abshape_cli.abstraction.partition import parse_bins
 
@@ -216,7 +223,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
     """Explore without learning and record every abstract transition (thesis §4.2.2); on CarRacing,
     random rollouts for the VAE (§5.10)."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import open_store
         from abshape_cli.envs import env_family
         from abshape_cli.presets import preset
 
@@ -229,7 +236,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
         base = preset(env, names=_names(names), profile=profile)
         cfg = configure(base, env, options, keys, config_file, settings)
         with progress_bars(as_json) as report:
-            result = stages.run_stage(stages.open_store(store), stage, cfg, seed or 0, force=force, report=report)
+            result = _stages().run_stage(open_store(store), stage, cfg, seed or 0, force=force, report=report)
     show(result, as_json)
 
 
@@ -243,24 +250,24 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
                force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Build the AMDP: from an exploration (thesis §4.2.3–4.2.5) or, on Flag Collection, from domain knowledge (§3.2)."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import existing_store, open_store, stored_preset
         from abshape_cli.envs import env_family
         from abshape_cli.presets import preset
 
         if explore_id is not None:
             if env or tiling or abstraction or map_file:
                 raise AbshapeError("--explore builds a UPSA AMDP; --env/--tiling/--abstraction/--map are for Flag Collection")
-            run_store = stages.existing_store(store)
-            base = stages.stored_preset(run_store, explore_id, "explore")
+            run_store = existing_store(store)
+            base = stored_preset(run_store, explore_id, "explore")
             cfg = configure(base, base.env, {"reward": reward, "goal": goal},
                             {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
-            result = stages.run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
+            result = _stages().run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
         elif env is not None and env_family(env) == "flag":
             if reward or goal:
                 raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
             cfg = configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
                             config_file, settings)
-            result = stages.run_stage(stages.open_store(store), "knowledge-amdp", cfg, force=force)
+            result = _stages().run_stage(open_store(store), "knowledge-amdp", cfg, force=force)
         else:
             raise AbshapeError("give --explore ID (UPSA) or --env abshape/FlagCollection-<map>-v0 with --tiling K or "
                                "--abstraction rooms" + (f"; '{env}' is not a Flag Collection map" if env else ""))
@@ -276,13 +283,13 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Solve the AMDP by value iteration: V over abstract states (thesis §4.3)."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import existing_store, stored_preset
 
-        run_store = stages.existing_store(store)
-        base = stages.stored_preset(run_store, amdp_id, "amdp")
+        run_store = existing_store(store)
+        base = stored_preset(run_store, amdp_id, "amdp")
         cfg = configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
                         {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"}, config_file, settings)
-        result = stages.run_stage(run_store, "solve", cfg, parent=amdp_id, force=force)
+        result = _stages().run_stage(run_store, "solve", cfg, parent=amdp_id, force=force)
     show(result, as_json)
 
 
@@ -297,16 +304,16 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
               seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import existing_store
         from abshape_cli.presets import lpsa_preset
 
-        run_store = stages.existing_store(store)
+        run_store = existing_store(store)
         options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _bins(snapshots),
                    "device": device}
         keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
         cfg = configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file, settings)
         with progress_bars(as_json) as report:
-            result = stages.run_stage(run_store, "vae", cfg, seed or 0, parent=explore_id, force=force, report=report)
+            result = _stages().run_stage(run_store, "vae", cfg, seed or 0, parent=explore_id, force=force, report=report)
     show(result, as_json)
 
 
@@ -338,13 +345,13 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
 
     Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.config import parse_seeds
         from abshape_cli.envs import env_family
         from abshape_cli.methods import method as find_method
         from abshape_cli.presets import preset
 
         recipe = find_method(method).recipe(env)
-        chosen = stages.parse_seeds(seed, seeds)
+        chosen = parse_seeds(seed, seeds)
         if jobs < 1:
             raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
         options = {"episodes": episodes, "explore_episodes": explore_episodes, "partitions": _bins(partitions),
@@ -357,10 +364,12 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         base = preset(env, names=_names(names), map_file=map_file, abstraction=abstraction, tile=tiling,
                       profile=profile)
         config = configure(base, env, options, keys, config_file, settings)
+        from abshape_cli.store import existing_store, open_store
+
         # an input's id prefix is resolved in an existing store, before any store is created
-        run_store = stages.existing_store(store) if vae is not None else stages.open_store(store)
+        run_store = existing_store(store) if vae is not None else open_store(store)
         with progress_bars(as_json) as report:
-            result = stages.train_stage(run_store, method, config, chosen, inputs={"vae": vae}, jobs=jobs,
+            result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, jobs=jobs,
                                         force=force, report=report)
     show(result, as_json)
 
@@ -378,7 +387,8 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
-        from abshape_cli import results, stages
+        from abshape_cli import results
+        from abshape_cli.store import existing_store
         from abshape_cli.envs import env_family
         from abshape_cli.presets import flag_preset
 
@@ -390,7 +400,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
             cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
             paths = results.plot_partition_stage(cfg, out)
         else:
-            paths = results.plot_stage(stages.existing_store(store), run_ids, env, out, window, figure)
+            paths = results.plot_stage(existing_store(store), run_ids, env, out, window, figure)
     if as_json:
         typer.echo(json.dumps([str(p) for p in paths]))
     else:
@@ -403,9 +413,9 @@ def runs_list(kind: Annotated[str | None, typer.Option(help="Only stages of this
               store: Store = None, as_json: Json = False) -> None:
     """List the stages, newest first."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import existing_store
 
-        records = stages.existing_store(store).stages(kind=kind, status=status)
+        records = existing_store(store).stages(kind=kind, status=status)
     for record in records:
         record["method"] = record["config"].get("method", "")
         record["env"] = record["config"].get("env", "")
@@ -424,9 +434,9 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
               store: Store = None, as_json: Json = False) -> None:
     """Show one stage: configuration, lineage, status, timings, summary and artifacts."""
     with user_errors():
-        from abshape_cli import stages
+        from abshape_cli.store import existing_store
 
-        run_store = stages.existing_store(store)
+        run_store = existing_store(store)
         record = run_store.get(run_id)
         record["artifacts"] = run_store.artifacts(record["id"])
         record["children"] = run_store.children(record["id"])
@@ -449,9 +459,10 @@ def runs_export(run_id: Annotated[str, typer.Argument(help="Stage id (a unique p
                 store: Store = None, as_json: Json = False) -> None:
     """Export a stage as files a notebook reads: metrics.csv (pandas), *.npz (numpy), stage.json."""
     with user_errors():
-        from abshape_cli import results, stages
+        from abshape_cli import results
+        from abshape_cli.store import existing_store
 
-        run_store = stages.existing_store(store)
+        run_store = existing_store(store)
         record = run_store.get(run_id)
         paths = results.export_stage(run_store, record["id"], out or Path(f"export-{record['id']}"))
     if as_json:

@@ -446,3 +446,19 @@ def _type_name(hint) -> str:
     if origin in (types.UnionType, typing.Union):
         return " or ".join("none" if a is type(None) else _type_name(a) for a in args)
     return getattr(hint, "__name__", str(hint))
+
+
+def parse_seeds(seed: int | None, seeds: str | None) -> list[int]:
+    """``--seed 3`` → [3]; ``--seeds 0-9`` → [0..9]; ``--seeds 1,4,7`` → [1, 4, 7]."""
+    if seeds is None:
+        return [0 if seed is None else seed]
+    try:
+        result: list[int] = []
+        for part in seeds.split(","):
+            first, _, last = part.partition("-")
+            result += list(range(int(first), int(last or first) + 1))
+    except ValueError:
+        raise AbshapeError(f"seeds '{seeds}' are malformed; write e.g. --seeds 0-9 or --seeds 1,4,7") from None
+    if not result or min(result) < 0:
+        raise AbshapeError(f"seeds '{seeds}' must be non-negative integers, e.g. --seeds 0-9")
+    return sorted(set(result))

@@ -22,7 +22,7 @@ from abshape_cli.methods import METHODS
 from abshape_cli.presets import preset as domain_preset
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.stages import done_stage
+from abshape_cli.store import done_stage
 from registry import RunStore
 
 

@@ -14,10 +14,8 @@ import dataclasses
 import io
 import json
 import multiprocessing
-import os
 import queue as queue_module
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from pathlib import Path
 
 import torch
 
@@ -28,57 +26,16 @@ from abshape_cli.abstraction.knowledge_amdp import RegionPartition
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.vae import pick_device
 from abshape_cli.config import AnyPreset, SolveConfig, override
-from abshape_cli.presets import preset
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import method, train_config
 from abshape_cli.pipeline import (
     STAGES, Abstraction, AbstractAgent, BuiltAMDP, Explored, LatentModel, Report, StageKey, StageResult, Upstream,
     compute, load_npz, run_chain,
 )
+from abshape_cli.store import done_stage
 from registry import RunStore
 
-STORE_ENV = "ABSHAPE_STORE"
-DEFAULT_STORE = "abshape-runs"
-
-
-def store_path(path: str | Path | None) -> Path:
-    return Path(path or os.environ.get(STORE_ENV) or DEFAULT_STORE)
-
-
-def open_store(path: str | Path | None = None) -> RunStore:
-    return RunStore(store_path(path), code_version=CODE_VERSION)
-
-
-def existing_store(path: str | Path | None = None) -> RunStore:
-    """Open a store that must already exist (for reading commands): never create one by mistake."""
-    root = store_path(path)
-    if not (root / "index.db").exists():
-        raise AbshapeError(f"no run store at {root}; run a stage first or pass --store / set {STORE_ENV}")
-    return open_store(root)
-
-
 # -- reading upstream stages ------------------------------------------------------------------------
-
-def done_stage(store: RunStore, stage_id: str, kind: str) -> dict:
-    stage = store.get(stage_id)
-    if stage["kind"] != kind:
-        raise AbshapeError(f"run {stage['id']} is a {stage['kind']} stage, not a {kind} stage")
-    if stage["status"] != "done":
-        raise AbshapeError(f"run {stage['id']} is {stage['status']}, not done; rerun it with --force")
-    return stage
-
-
-def stored_preset(store: RunStore, stage_id: str, kind: str) -> AnyPreset:
-    """The preset of the environment a finished ``kind`` stage ran on, as its chain's root recorded it
-    (a control task's dimension names; a Flag Collection map's text and abstraction)."""
-    stage = done_stage(store, stage_id, kind)
-    while stage["parents"]:
-        stage = store.get(stage["parents"][0])
-    root = stage["config"]
-    names = tuple(root["names"]) if "names" in root else None
-    return preset(root["env"], names=names, layout=root.get("layout"), abstraction=root.get("abstraction"),
-                  tile=root.get("tile"))
-
 
 def torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
     """A stored torch artifact (a state_dict), or a one-line error to rerun its stage if it is corrupt."""
@@ -318,19 +275,3 @@ def _drain(progress, report: Report | None) -> None:
             return
         if report:
             report(*message)
-
-
-def parse_seeds(seed: int | None, seeds: str | None) -> list[int]:
-    """``--seed 3`` → [3]; ``--seeds 0-9`` → [0..9]; ``--seeds 1,4,7`` → [1, 4, 7]."""
-    if seeds is None:
-        return [0 if seed is None else seed]
-    try:
-        result: list[int] = []
-        for part in seeds.split(","):
-            first, _, last = part.partition("-")
-            result += list(range(int(first), int(last or first) + 1))
-    except ValueError:
-        raise AbshapeError(f"seeds '{seeds}' are malformed; write e.g. --seeds 0-9 or --seeds 1,4,7") from None
-    if not result or min(result) < 0:
-        raise AbshapeError(f"seeds '{seeds}' must be non-negative integers, e.g. --seeds 0-9")
-    return sorted(set(result))

@@ -8,7 +8,8 @@ episodes), the trailing 100-episode mean at the end, the episode at which that m
 Fig 3.4), each as mean ± 95 % CI (Student t). The optimal return is computed by breadth-first search
 over (cell, flags) states. ω = 20 is the thesis's (§3.4); ω = 1 is ours, measured beside it.
 
-Run: `make results-ch3`, or e.g. `python benchmarks/chapter3_results.py --maps Standard --seeds 0-2`.
+Run: `make results-ch3`, or e.g. `python benchmarks/chapter3_results.py --maps Standard --seeds 0-2`
+(`--quick`, for CI: Standard and Open, 2 seeds × 5 episodes, into a temporary store).
 """
 
 from __future__ import annotations
@@ -21,13 +22,17 @@ from pathlib import Path
 import numpy as np
 from chapter4_results import ci
 from machine import describe
+from quick import add_quick, pick, scratch
 
-from abshape_cli.report.statistics import trailing_means
-from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
-from abshape_cli.report.gridworld import plot_episodes, plot_maps, plot_partition, plot_timing
 from abshape_cli.abstraction.knowledge_amdp import tile_partition
-from abshape_cli.presets import flag_preset, replace
-from abshape_cli.stages import episode_curve, open_store, parse_seeds, train_stage
+from abshape_cli.config import override, parse_seeds
+from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
+from abshape_cli.presets import flag_preset
+from abshape_cli.report.gridworld import plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.report.statistics import trailing_means
+from abshape_cli.results import episode_curve
+from abshape_cli.stages import train_stage
+from abshape_cli.store import open_store
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as
@@ -62,22 +67,34 @@ def variants(name: str, omegas: list[float]):
     env = env_id(name)
     yield "Q(λ)", None, flag_preset(env)
     for omega in omegas:
-        yield "rooms", omega, replace(flag_preset(env, abstraction="rooms"), omega=omega)
+        yield "rooms", omega, override(flag_preset(env, abstraction="rooms"), omega=omega)
         for k in TILINGS.get(name, DEFAULT_TILINGS):
-            yield f"{k}×{k} tiles", omega, replace(flag_preset(env, tile=k), omega=omega)
+            yield f"{k}×{k} tiles", omega, override(flag_preset(env, tile=k), omega=omega)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
-    parser.add_argument("--maps", default=",".join(MAPS))
-    parser.add_argument("--seeds", default="0-9")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--maps", default=None, help=f"[{','.join(MAPS)}] (--quick: Standard,Open)")
+    parser.add_argument("--seeds", default=None, help="[0-9] (--quick: 0-1)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--omegas", default="20,1", help="Shaping scales (thesis: 20)")
-    parser.add_argument("--episodes", type=int, default=None, help="Episodes per run [preset: 1000]")
+    parser.add_argument("--episodes", type=int, default=None, help="Episodes per run [preset: 1000] (--quick: 5)")
     parser.add_argument("--figures", default="docs/figures")
     parser.add_argument("--json", default="docs/results/chapter3.json")
+    add_quick(parser)
     args = parser.parse_args()
+    args.maps = pick(args.maps, args.quick, "Standard,Open", ",".join(MAPS))
+    args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    args.episodes = pick(args.episodes, args.quick, 5, None)
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            args.store, args.figures, args.json = str(tmp / "store"), str(tmp / "figures"), str(tmp / "chapter3.json")
+        reproduce(args)
+
+
+def reproduce(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     omegas = [float(w) for w in args.omegas.split(",")]
@@ -92,7 +109,7 @@ def main() -> None:
               "optimal (seeds) | run time incl. AMDP + solve (s) |")
         print("|---|---|---|---|---|---|")
         for label, omega, config in variants(name, omegas):
-            config = replace(config, qlambda=replace(config.qlambda, episodes=args.episodes))
+            config = override(config, qlambda=override(config.qlambda, episodes=args.episodes))
             runs = train_stage(store, "qlambda", config, seeds, jobs=args.jobs)
             group = [episode_curve(store, run) for run in runs]
             for w in ([omega] if omega is not None else omegas):

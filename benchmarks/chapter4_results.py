@@ -25,12 +25,13 @@ import numpy as np
 from machine import describe
 from quick import add_quick, pick, scratch, tiny_control
 
-from abshape_cli.config import ControlPreset, override
+from abshape_cli.config import ControlPreset, override, parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.curves import mean_ci, step_at
 from abshape_cli.report.statistics import difference, reaching
 from abshape_cli.results import metrics_frame, plot_stage, upstream
-from abshape_cli.stages import open_store, parse_seeds, train_stage
+from abshape_cli.stages import train_stage
+from abshape_cli.store import open_store
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -127,10 +128,10 @@ def main() -> None:
     with scratch(args.quick) as tmp:
         if tmp is not None:
             args.store, args.figure, args.json = str(tmp / "store"), str(tmp / "figure-4-4"), str(tmp / "chapter4.json")
-        run(parser, args)
+        reproduce(parser, args)
 
 
-def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "extra": args.extra,

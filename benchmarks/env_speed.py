@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from machine import describe
 
-import abshape_cli.envs  # noqa: F401  (registers abshape/…)
+import abshape_cli  # noqa: F401  (registers abshape/…)
 
 
 def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:

@@ -8,7 +8,8 @@ Mountain Car: reached the goal) and the first of them. A Puddle World run stuck 
 episode at a wall and never ended an episode early has settled on "stay away from the puddles" without
 ever finding the goal.
 
-Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0`.
+Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0` (`--quick`, for
+CI: first trains DQN, MRL and UPSA for 2 seeds × 2 episodes into a temporary store, then reads that).
 """
 
 from __future__ import annotations
@@ -17,10 +18,16 @@ import argparse
 
 import gymnasium as gym
 import numpy as np
+from quick import add_quick, scratch, tiny_control
 
 from abshape_cli.agents.dqn import greedy_action
 from abshape_cli.envs import make_env
-from abshape_cli.stages import existing_store, metrics_frame, run_label, select_runs, torch_artifact
+from abshape_cli.presets import preset
+from abshape_cli.results import metrics_frame, run_label, select_runs
+from abshape_cli.stages import torch_artifact, train_stage
+from abshape_cli.store import existing_store, open_store
+
+QUICK_METHODS = ("dqn", "mrl", "upsa")
 
 
 def greedy_episodes(env_id: str, state: dict, episodes: int, seed: int) -> np.ndarray:
@@ -42,9 +49,24 @@ def greedy_episodes(env_id: str, state: dict, episodes: int, seed: int) -> np.nd
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
-    parser.add_argument("--env", required=True)
+    parser.add_argument("--env", default=None, help="required (--quick: abshape/PuddleWorld-v0)")
     parser.add_argument("--episodes", type=int, default=5)
+    add_quick(parser)
     args = parser.parse_args()
+    if args.env is None:
+        if not args.quick:
+            parser.error("the following arguments are required: --env")
+        args.env = "abshape/PuddleWorld-v0"
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            args.store = str(tmp / "store")
+            config = tiny_control(preset(args.env))
+            for method in QUICK_METHODS:
+                train_stage(open_store(args.store), method, config, [0, 1])
+        show(args)
+
+
+def show(args: argparse.Namespace) -> None:
     store = existing_store(args.store)
     runs = sorted(select_runs(store, None, args.env), key=lambda r: (run_label(r["config"]), r["config"]["seed"]))
     limit = gym.spec(args.env).max_episode_steps

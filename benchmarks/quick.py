@@ -39,12 +39,13 @@ def pick(given, quick: bool, quick_value, full_value):
 
 
 def tiny_control(config: ControlPreset, episodes: int = 2) -> ControlPreset:
-    """A control preset at smoke-test size: a few exploration and training episodes, coarse partitions,
-    and a DQN that starts updating within the first episode (so the updates run too)."""
+    """A control preset at smoke-test size: coarse partitions, 10 exploration episodes (Puddle World and
+    Catcher then reach their goals, so their shaping is not zero), ``episodes`` training episodes, and a
+    DQN that starts updating within the first episode (so the updates run too)."""
     explore = config.explore
     return override(
         config,
-        explore=override(explore, episodes=3, range_episodes=2,
+        explore=override(explore, episodes=10, range_episodes=2,
                          partitions=tuple(min(b, 10) for b in explore.partitions),
                          explore_partitions=tuple(min(b, 3) for b in explore.explore_partitions)),
         dqn=override(config.dqn, episodes=episodes, learning_starts=64, batch_size=32, buffer_size=5_000),

@@ -5,7 +5,8 @@ Table 4.1's exploration action repeat); no revision; unseen = zero (the thesis's
 revision; shaping only on abstract change (the thesis's wording); exploration action repeat a quarter
 of Table 4.1's; and ω = 0.1 (a diagnostic of the shaping's scale, not a reading). Prints one markdown
 row per variant. Run: `python benchmarks/upsa_readings.py --env abshape/Catcher-v0 --seeds 0-2
---variants preset,abstract-change,repeat-quarter,omega-0.1`.
+--variants preset,abstract-change,repeat-quarter,omega-0.1` (`--quick`, for CI: every variant, 2 seeds × 2
+episodes, into a temporary store).
 """
 
 from __future__ import annotations
@@ -15,26 +16,40 @@ import json
 from pathlib import Path
 
 from chapter4_results import THRESHOLDS, ci, curve, variants
+from quick import add_quick, pick, scratch, tiny_control
 
-from abshape_cli.report.statistics import reaching
+from abshape_cli.config import parse_seeds
 from abshape_cli.presets import preset
-from abshape_cli.stages import open_store, parse_seeds, train_stage
+from abshape_cli.report.statistics import reaching
+from abshape_cli.stages import train_stage
+from abshape_cli.store import open_store
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
     parser.add_argument("--env", default="MountainCar-v0", choices=sorted(THRESHOLDS))
-    parser.add_argument("--seeds", default="0-4")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--seeds", default=None, help="[0-4] (--quick: 0-1)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--variants", default="preset,no-revise,unseen-zero,unseen-zero-no-revise,"
                                                "abstract-change,repeat-quarter")
     parser.add_argument("--json", default=None, help="[docs/results/upsa-readings-<domain>.json]")
+    add_quick(parser)
     args = parser.parse_args()
+    args.seeds = pick(args.seeds, args.quick, "0-1", "0-4")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            args.store, args.json = str(tmp / "store"), str(tmp / "upsa-readings.json")
+        reproduce(args)
+
+
+def reproduce(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     threshold = THRESHOLDS[args.env]
-    table = variants(preset(args.env))
+    base = preset(args.env)
+    table = variants(tiny_control(base) if args.quick else base)
     results = {}
     print(f"| variant | seeds reaching {threshold:g} | time to reach (s) | best 100-episode mean | "
           "abstract states seen | goal states reached |")
@@ -43,7 +58,7 @@ def main() -> None:
         name, config = table[key]
         numbers = []
         for run in train_stage(store, "upsa", config, seeds, jobs=args.jobs):
-            c = curve(store, run)
+            c = curve(store, stage)
             numbers.append({**reaching(c["returns"], c["seconds"], c["env_steps"], threshold)._asdict(),
                             "coverage": c["coverage"]})
         results[name] = numbers
@@ -55,6 +70,8 @@ def main() -> None:
     path = Path(args.json or f"docs/results/upsa-readings-{slug}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2, default=float))
+    if args.quick:
+        print(f"json: {path}")
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import abshape_cli.envs  # noqa: F401  (registers the abshape/ environments)
+import abshape_cli  # noqa: F401  (registers the abshape/ environments, as the README says)
 from abshape_cli.envs import catcher
 from abshape_cli.envs.puddle_world import puddle_reward
 

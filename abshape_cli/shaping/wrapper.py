@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import Protocol
 
 import gymnasium as gym
-import numpy as np
 
 from abshape_cli.config import SHAPE_ON
 

@@ -1,0 +1,151 @@
+"""The method table, any Gymnasium task, typed settings, the presets pinned, and the layers' promises."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from abshape_cli.config import ControlPreset, DQNConfig, apply_settings, setting_keys
+from abshape_cli.envs import env_family
+from abshape_cli.errors import AbshapeError
+from abshape_cli.methods import METHODS, train_config
+from abshape_cli.presets import PRESETS, lpsa_preset, preset
+from cli_helpers import STORE, assert_user_error, run_json
+
+ACROBOT = ["--env", "Acrobot-v1", "--partitions", "3,3,3,3,3,3", "--explore-partitions", "2,2,2,2,2,2",
+           "--goal", "-x0 - (x0*x2 - x1*x3) > 1", "--episodes", "1", "--explore-episodes", "2"]
+
+
+def test_import_registers_every_abshape_environment():
+    """Gymnasium's convention: `import abshape_cli` is all `gym.make("abshape/…")` needs."""
+    code = ("import gymnasium as gym, abshape_cli; "
+            "print(sorted(k for k in gym.registry if k.startswith('abshape/')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "abshape/Catcher-v0" in out and "abshape/PuddleWorld-v0" in out and "abshape/CarRacingDiscrete-v0" in out
+    assert "abshape/FlagCollection-Standard-v0" in out
+
+
+def test_the_cli_help_loads_neither_torch_nor_matplotlib():
+    code = ("import sys; from abshape_cli.cli import app; from typer.testing import CliRunner; "
+            "CliRunner().invoke(app, ['train', '--help']); CliRunner().invoke(app, ['train', '--method', 'ppo']); "
+            "print(sorted(m for m in ('torch', 'matplotlib', 'pandas') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_table_4_1_presets_are_pinned():
+    """Thesis Table 4.1 (and §4.6): a change to these is a change to the reproduction."""
+    rows = {env: (p.explore.partitions, p.explore.explore_partitions, p.explore.episodes, p.explore.action_repeat,
+                  p.dqn.episodes, p.dqn.learning_rate, p.dqn.gamma, p.dqn.tau, p.dqn.epsilon_start, p.dqn.epsilon_end,
+                  p.shaping.omega, p.solve.gamma, p.amdp.reward_mode, p.amdp.goal) for env, p in PRESETS.items()}
+    assert rows == {
+        "MountainCar-v0": ((50, 50), (5, 5), 500, 64, 500, 1e-3, 0.995, 1e-2, 0.1, 0.01, 1.0, 0.995,
+                           "mean-return", "position > 0.5"),
+        "abshape/PuddleWorld-v0": ((50, 50), (5, 5), 1000, 64, 1000, 5e-4, 0.99, 1e-2, 0.2, 0.05, 1.0, 0.99,
+                                   "step-penalty", "x > 0.9 and y > 0.9"),
+        "abshape/Catcher-v0": ((20, 10, 20, 10), (10, 5, 10, 5), 500, 16, 1000, 1e-5, 0.95, 1e-2, 0.1, 0.01, 1.0,
+                               0.95, "step-penalty", "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"),
+    }
+    paper = lpsa_preset("paper")  # Table 5.2
+    assert (paper.ground.learning_rate, paper.ground.gamma, paper.ground.batch_size, paper.ground.episodes,
+            paper.ground.learning_starts, paper.omega, paper.vae.latent, paper.vae.batches) == \
+        (4e-4, 0.95, 128, 8000, 10_000, 2.5e-3, 128, 5000)
+
+
+def test_every_method_declares_families_and_a_train_function():
+    from abshape_cli.pipeline import STAGES, TRAIN
+
+    for method in METHODS.values():
+        assert method.recipes and set(method.recipes) <= {"control", "flag", "car"}
+        for recipe in method.recipes.values():
+            assert recipe.train in TRAIN
+            for family_env in {"control": "MountainCar-v0", "flag": "abshape/FlagCollection-Standard-v0",
+                               "car": "abshape/CarRacingDiscrete-v0"}.items():
+                if family_env[0] in method.recipes:
+                    assert set(method.recipes[family_env[0]].upstream(preset(family_env[1]))) <= set(STAGES)
+
+
+def test_a_training_config_holds_exactly_the_sections_its_method_records():
+    config = preset("MountainCar-v0")
+    assert set(train_config("dqn", config, 3)) == {"method", "env", "seed", "dqn"}
+    assert set(train_config("upsa", config, 3)) == {"method", "env", "seed", "dqn", "shaping"}
+    mrl = train_config("mrl", config, 3)
+    assert mrl["explore"] == {"partitions": (50, 50), "names": ("position", "velocity"), "low": (-1.2, -0.07),
+                              "high": (0.6, 0.07)}
+
+
+def test_any_gymnasium_task_gets_names_and_bounds_from_its_spaces():
+    acrobot, cartpole = preset("Acrobot-v1"), preset("CartPole-v1")
+    assert env_family("Acrobot-v1") == "control" and acrobot.explore.names == tuple(f"x{i}" for i in range(6))
+    assert acrobot.explore.low[:4] == (-1.0,) * 4 and acrobot.explore.bounded
+    assert cartpole.explore.low[1] is None and cartpole.explore.high[3] is None and not cartpole.explore.bounded
+    assert preset("Acrobot-v1", names=tuple("abcdef")).explore.names == tuple("abcdef")
+
+
+def test_settings_are_typed_validated_and_list_the_valid_keys():
+    config = preset("MountainCar-v0")
+    changed = apply_settings(config, {"dqn.learning_rate": "3e-4", "dqn.hidden": "128,128", "shaping.revise": "false",
+                                      "dqn.max_grad_norm": "none", "explore.partitions": [20, 20]})
+    assert (changed.dqn.learning_rate, changed.dqn.hidden, changed.shaping.revise, changed.dqn.max_grad_norm,
+            changed.explore.partitions) == (3e-4, (128, 128), False, None, (20, 20))
+    assert "dqn.learning_rate" in setting_keys(config) and "explore.env" not in setting_keys(config)
+    with pytest.raises(AbshapeError, match="valid keys: .*dqn.learning_rate"):
+        apply_settings(config, {"dqn.lr": "1"})
+    with pytest.raises(AbshapeError, match="expects comma-separated ints"):
+        apply_settings(config, {"dqn.hidden": "wide"})
+    with pytest.raises(AbshapeError, match="gamma"):
+        apply_settings(config, {"dqn.gamma": "2"})
+    assert isinstance(changed, ControlPreset) and isinstance(changed.dqn, DQNConfig)
+
+
+def test_upsa_and_dqn_train_on_acrobot_from_the_cli(cli, tmp_path):
+    [upsa] = run_json(cli, "train", "--method", "upsa", *ACROBOT)
+    [dqn] = run_json(cli, "train", "--method", "dqn", *ACROBOT[:2], "--episodes", "1")
+    assert upsa["status"] == dqn["status"] == "done" and upsa["summary"]["episodes"] == 1
+    solve = run_json(cli, "runs", "show", upsa["parents"][0])
+    amdp = run_json(cli, "runs", "show", solve["parents"][0])
+    assert amdp["config"]["goal"] == "-x0 - (x0*x2 - x1*x3) > 1" and amdp["summary"]["abstract_states"] == 3 ** 6
+
+
+def test_unbounded_dimensions_take_the_explorations_observed_range(cli, tmp_path):
+    explored = run_json(cli, "explore", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
+                        "2,2,2,2", "--episodes", "2", "--names", "x,v,angle,spin")
+    partition = json.loads((tmp_path / STORE / "artifacts" / explored["id"] / "partition.json").read_text())["abstract"]
+    assert partition["names"] == ["x", "v", "angle", "spin"] and partition["low"][0] == pytest.approx(-4.8)
+    assert -10 < partition["low"][1] < 0 < partition["high"][1] < 10  # observed, not ±inf
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "abs(angle) < 0.1")
+    assert amdp["status"] == "done"
+
+
+def test_set_and_config_file_reach_the_stored_configuration(cli, tmp_path):
+    (tmp_path / "mine.toml").write_text("[dqn]\nhidden = [32, 32]\nlearning_rate = 3e-4\n")
+    [run] = run_json(cli, "train", "--method", "dqn", "--episodes", "1", "--config", "mine.toml",
+                     "--set", "dqn.learning_rate=1e-4")
+    assert run["config"]["dqn"]["hidden"] == [32, 32] and run["config"]["dqn"]["learning_rate"] == 1e-4
+
+
+def test_two_jobs_train_seeds_in_worker_processes(cli):
+    runs = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "2", "--seeds", "0-1",
+                    "--jobs", "2", "--partitions", "10,10", "--explore-partitions", "3,3")
+    assert [r["seed"] for r in runs] == [0, 1] and all(r["status"] == "done" and not r["reused"] for r in runs)
+    serial = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "2",
+                      "--seeds", "0-1", "--partitions", "10,10", "--explore-partitions", "3,3")
+    assert [r["id"] for r in serial] == [r["id"] for r in runs] and all(r["reused"] for r in serial)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--method", "upsa", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
+      "2,2,2,2"], "no preset goal"),
+    (["train", "--method", "upsa", "--env", "CartPole-v1", "--goal", "x0 > 0"], "no preset partition"),
+    (["train", "--method", "mrl", "--env", "CartPole-v1", "--partitions", "4,4,4,4"], "need bounds"),
+    (["train", "--method", "dqn", "--env", "ALE/Pong-v5"], "unknown environment"),
+    (["train", "--method", "dqn", "--env", "CarRacing-v3"], "Box observation and Discrete actions"),
+    (["train", "--method", "dqn", "--set", "dqn.lr=1"], "valid keys"),
+    (["train", "--method", "dqn", "--set", "nonsense"], "KEY=VALUE"),
+    (["train", "--method", "dqn", "--config", "missing.toml"], "not a readable TOML"),
+    (["train", "--method", "dqn", "--env", "Acrobot-v1", "--names", "a,b"], "6 distinct names"),
+])
+def test_bad_task_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
+    run_json(cli, "train", "--method", "dqn", "--episodes", "1")
+    assert_user_error(cli, tmp_path / STORE, args, message)
