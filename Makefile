@@ -9,7 +9,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-ch3 results-ch5 upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-ch3 results-ch5 results-new-tasks upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -23,7 +23,9 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)  ## create .venv and install abshape (torch pinned; override with TORCH=...)
 
-test: $(STAMP)  ## run the fast test suite (slow tests excluded)
+test: $(STAMP)  ## lint (ruff), type-check (mypy), then run the fast test suite (slow tests excluded)
+	$(BIN)/ruff check abshape_cli registry tests benchmarks
+	$(BIN)/mypy abshape_cli registry
 	$(BIN)/python -m pytest -q abshape_cli registry tests
 
 test-slow: $(STAMP)  ## run only the slow tests
@@ -32,7 +34,7 @@ test-slow: $(STAMP)  ## run only the slow tests
 demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (~6 min on 2 cores)
 	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
 	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
-	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --out docs/figures/demo-mountaincar
+	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --method dqn --method upsa --out $(STORE)/figures/demo-mountaincar
 
 benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQN comparison)
 	$(BIN)/pip install --quiet -e ".[test,benchmark]"
@@ -43,8 +45,9 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/qlambda_speed.py --long
 	$(BIN)/python benchmarks/car_racing_speed.py
 	$(BIN)/python benchmarks/lpsa_speed.py
+	$(BIN)/python benchmarks/cli_speed.py
 
-benchmarks-smoke: $(STAMP)  ## every benchmark script in its quick mode (CI runs it)
+benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick mode (temporary stores; CI runs it)
 	$(BIN)/python benchmarks/value_iteration_speed.py --quick
 	$(BIN)/python benchmarks/exploration_speed.py --quick
 	$(BIN)/python benchmarks/env_speed.py --quick
@@ -52,8 +55,16 @@ benchmarks-smoke: $(STAMP)  ## every benchmark script in its quick mode (CI runs
 	$(BIN)/python benchmarks/qlambda_speed.py --quick
 	$(BIN)/python benchmarks/car_racing_speed.py --quick
 	$(BIN)/python benchmarks/lpsa_speed.py --quick
+	$(BIN)/python benchmarks/chapter3_results.py --quick
+	$(BIN)/python benchmarks/figure_3_4.py --quick
+	$(BIN)/python benchmarks/chapter4_results.py --quick
+	$(BIN)/python benchmarks/upsa_readings.py --quick
+	$(BIN)/python benchmarks/greedy_policies.py --quick
+	$(BIN)/python benchmarks/chapter5_results.py --quick
+	$(BIN)/python benchmarks/new_tasks_results.py --quick
+	$(BIN)/python benchmarks/cli_speed.py --quick
 
-reproduce: results-mountaincar results-ch4 upsa-readings results-ch3 results-ch5  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -72,6 +83,9 @@ results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five ma
 
 results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA on CarRacing, 3 seeds (< 30 min)
 	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2
+
+results-new-tasks: $(STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (~40 min)
+	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) --jobs $(JOBS) --seeds 0-4
 
 upsa-readings: $(STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (~25 min)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -159,7 +160,7 @@ def _names(text: str | None) -> tuple[str, ...] | None:
     return names
 
 
-def configure(base, env: str, options: dict[str, Any], keys: dict[str, str | None], config_file: Path | None,
+def configure(base, env: str, options: dict[str, Any], keys: Mapping[str, str | None], config_file: Path | None,
               settings: list[str] | None):
     """``base`` with the options the user gave (each mapped to its setting by ``keys``: ``None`` for an
     option the caller uses itself), then the TOML file, then ``--set``. An option that has no meaning on
@@ -223,9 +224,9 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
     """Explore without learning and record every abstract transition (thesis §4.2.2); on CarRacing,
     random rollouts for the VAE (§5.10)."""
     with user_errors():
-        from abshape_cli.store import open_store
         from abshape_cli.envs import env_family
         from abshape_cli.presets import preset
+        from abshape_cli.store import open_store
 
         if env_family(env) not in EXPLORE_OPTIONS:
             raise AbshapeError("Flag Collection AMDPs come from domain knowledge, not exploration: "
@@ -250,9 +251,9 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
                force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Build the AMDP: from an exploration (thesis §4.2.3–4.2.5) or, on Flag Collection, from domain knowledge (§3.2)."""
     with user_errors():
-        from abshape_cli.store import existing_store, open_store, stored_preset
         from abshape_cli.envs import env_family
         from abshape_cli.presets import preset
+        from abshape_cli.store import existing_store, open_store, stored_preset
 
         if explore_id is not None:
             if env or tiling or abstraction or map_file:
@@ -304,8 +305,8 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
               seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
     with user_errors():
-        from abshape_cli.store import existing_store
         from abshape_cli.presets import lpsa_preset
+        from abshape_cli.store import existing_store
 
         run_store = existing_store(store)
         options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _bins(snapshots),
@@ -375,36 +376,53 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
 
 
 @app.command()
-def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot (default: the newest group of each method).")] = None,
+def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot (default: every finished one the filters keep).")] = None,
          env: Annotated[str | None, typer.Option(help="Only runs on this environment.")] = None,
+         method: Annotated[list[str] | None, typer.Option("--method", help="Only runs of these methods (repeatable).")] = None,
+         where: Annotated[list[str] | None, typer.Option("--where", help="Only runs whose configuration has KEY=VALUE, e.g. --where dqn.learning_rate=3e-4 or --where explore.partitions=20,20 (repeatable).")] = None,
+         label: Annotated[list[str] | None, typer.Option("--label", help="Configuration keys the legend shows, e.g. --label shaping.omega (default: the keys in which the curves differ).")] = None,
+         merge_versions: Annotated[bool, typer.Option("--merge-versions", help="Draw runs of one configuration made by different code versions as one curve.")] = False,
          out: Annotated[Path, typer.Option(help="Output path without suffix: writes .png and .pdf.")] = Path("figures/comparison"),
          window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
          figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
-    """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4."""
+    """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.
+
+    One curve per configuration (everything but the seed) and code version: runs that differ in any
+    value are never averaged together; the legend names the values in which the curves differ."""
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
-        from abshape_cli import results
-        from abshape_cli.store import existing_store
+        from abshape_cli.config import parse_settings
         from abshape_cli.envs import env_family
-        from abshape_cli.presets import flag_preset
 
+        groups: list = []
         if figure == "maps":
+            from abshape_cli import results
+
             paths = results.plot_maps_stage(out)
         elif figure == "partition":
             if env is None or env_family(env) != "flag":
                 raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
+            from abshape_cli import results
+            from abshape_cli.presets import flag_preset
+
             cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
             paths = results.plot_partition_stage(cfg, out)
         else:
-            paths = results.plot_stage(existing_store(store), run_ids, env, out, window, figure)
+            filters = parse_settings(where or [], option="--where")
+            from abshape_cli import results
+            from abshape_cli.store import existing_store
+
+            paths, groups = results.plot_stage(existing_store(store), run_ids, env, out, window, figure, method=method,
+                                               where=filters, label_keys=label, merge_versions=merge_versions)
     if as_json:
-        typer.echo(json.dumps([str(p) for p in paths]))
+        typer.echo(json.dumps({"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}, indent=2))
     else:
-        typer.echo("\n".join(f"wrote {p}" for p in paths))
+        typer.echo("\n".join([*(f"{g.label}: n={len(g.runs)}, seeds {','.join(map(str, g.seeds))}" for g in groups),
+                              *(f"wrote {p}" for p in paths)]))
 
 
 @runs_app.command("list")

@@ -182,7 +182,8 @@ class ExploreConfig:
         for option, bins in needed:
             if not bins:
                 raise AbshapeError(f"{self.env} has no preset partition: give {option} with one bin count per "
-                                   f"dimension ({', '.join(self.names)}), e.g. {option} " + ",".join(["6"] * len(self.names)))
+                                   f"dimension ({', '.join(self.names)}), e.g. {option} "
+                                   + ",".join(["6"] * len(self.names)))
 
     @property
     def bounded(self) -> bool:
@@ -361,13 +362,13 @@ def apply_settings(config, settings: Mapping[str, Any]):
     return config
 
 
-def parse_settings(pairs: list[str]) -> dict[str, str]:
+def parse_settings(pairs: list[str], option: str = "--set") -> dict[str, str]:
     """``["dqn.hidden=128,128", …]`` → ``{"dqn.hidden": "128,128", …}``."""
     settings = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.strip():
-            raise AbshapeError(f"--set '{pair}' is malformed; write KEY=VALUE, e.g. --set dqn.learning_rate=3e-4")
+            raise AbshapeError(f"{option} '{pair}' is malformed; write KEY=VALUE, e.g. {option} dqn.learning_rate=3e-4")
         settings[key.strip()] = value.strip()
     return settings
 

@@ -141,4 +141,4 @@ def train_config(name: str, preset: AnyPreset, seed: int) -> dict:
 def section_value(preset: AnyPreset, name: str):
     """A preset section as stored: a dict for a configuration, the plain value for a field (``omega``)."""
     value = getattr(preset, name)
-    return dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+    return dataclasses.asdict(value) if dataclasses.is_dataclass(value) and not isinstance(value, type) else value

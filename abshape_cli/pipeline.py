@@ -138,7 +138,8 @@ class Upstream:
 
 def npz_bytes(**arrays: np.ndarray) -> bytes:
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
+    # numpy's stub lets **kwds reach allow_pickle: bool, so a dict of arrays does not type-check
+    np.savez_compressed(buffer, **arrays)  # type: ignore[arg-type]
     return buffer.getvalue()
 
 
@@ -173,11 +174,19 @@ def partitions(cfg: ExploreConfig, low=None, high=None) -> tuple[UniformPartitio
             UniformPartition(low, high, cfg.explore_partitions, cfg.names))
 
 
+def configured_bounds(cfg: ExploreConfig) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """``(low, high)`` as configured when every dimension has both (``cfg.bounded``), else None."""
+    if not cfg.bounded:
+        return None
+    return tuple(b for b in cfg.low if b is not None), tuple(b for b in cfg.high if b is not None)
+
+
 def resolved_bounds(cfg: ExploreConfig, seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The configured bounds, with each unbounded dimension's replaced by the range that
     ``cfg.range_episodes`` random episodes observe (widened by 1 where a dimension never moved)."""
-    if cfg.bounded:
-        return cfg.low, cfg.high  # type: ignore[return-value]
+    bounds = configured_bounds(cfg)
+    if bounds is not None:
+        return bounds
     seen_low, seen_high = observed_range(make_env(cfg.env), episodes=cfg.range_episodes, seed=seed)
     low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
     high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
@@ -362,7 +371,7 @@ STAGES: dict[str, Stage] = {
     "knowledge-amdp": Stage("amdp", _unseeded("amdp"), compute_knowledge_amdp, check_knowledge_amdp),
     "solve": Stage("solve", _unseeded("solve"), compute_solve),
     "vae": Stage("vae", lambda preset, seed: {**section_value(preset, "vae"), "seed": seed,
-                                              "device": preset.device}, compute_vae, check_vae),
+                                              "device": section_value(preset, "device")}, compute_vae, check_vae),
     "abstract-agent": Stage("train", lambda preset, seed: train_config("abstract", preset, seed),
                             compute_abstract_agent),
 }
@@ -394,7 +403,8 @@ def _control_dqn(preset: ControlPreset, seed: int, label: str, report: Report | 
     if potential is not None:
         env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
                                shape_on=preset.shaping.shape_on)
-    return train_dqn(env, preset.dqn, seed=seed, on_episode=_progress(report, f"{label} seed {seed}", preset.dqn.episodes))
+    on_episode = _progress(report, f"{label} seed {seed}", preset.dqn.episodes)
+    return train_dqn(env, preset.dqn, seed=seed, on_episode=on_episode)
 
 
 def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
@@ -428,7 +438,10 @@ def train_upsa(preset: ControlPreset, seed: int, upstream: Upstream, report: Rep
 def train_mrl(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
     """DQN shaped by MultiGrid RL's coarse-tile values, learned online by TD (§2.6.4, §4.4)."""
     cfg = preset.explore
-    tiles = UniformPartition(cfg.low, cfg.high, cfg.partitions, cfg.names)
+    bounds = configured_bounds(cfg)
+    if bounds is None:  # a chain built wrongly: the method's check refuses such a preset before any stage runs
+        raise RuntimeError(f"MRL's tiles need bounds on every dimension of {cfg.env}")
+    tiles = UniformPartition(*bounds, cfg.partitions, cfg.names)
     potential = MRLPotential(tiles, gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
     return _dqn_result(_control_dqn(preset, seed, "mrl", report, potential), {"td_updates": potential.updates})
 

@@ -8,9 +8,23 @@ environment's family decides which table it reads.
 
 from __future__ import annotations
 
+from typing import cast
+
 from abshape_cli.config import (
-    AMDPConfig, AnyPreset, ControlPreset, DQNConfig, ExploreConfig, FlagPreset, KnowledgeAMDPConfig, LPSAPreset,
-    QLambdaConfig, RolloutConfig, ShapingConfig, SolveConfig, VAEConfig, override,
+    AMDPConfig,
+    AnyPreset,
+    ControlPreset,
+    DQNConfig,
+    ExploreConfig,
+    FlagPreset,
+    KnowledgeAMDPConfig,
+    LPSAPreset,
+    QLambdaConfig,
+    RolloutConfig,
+    ShapingConfig,
+    SolveConfig,
+    VAEConfig,
+    override,
 )
 from abshape_cli.envs import CAR_RACING, EnvSpec, env_family, env_spec
 from abshape_cli.envs.flag_collection import MAPS, env_id, load_layout
@@ -97,7 +111,7 @@ def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | Non
     if layout is None:
         if (name is None) == (map_file is None):
             raise AbshapeError("give --map FILE with --env abshape/FlagCollection-v0 (and only with it)")
-        layout = load_layout(map_file or name).text
+        layout = load_layout(cast(str, map_file or name)).text  # exactly one of them is given: checked above
     kind = abstraction or ("tiling" if tile is not None else "none")
     return FlagPreset(amdp=KnowledgeAMDPConfig(env=env, layout=layout, abstraction=kind, tile=tile),
                       solve=FLAG_SOLVE, qlambda=QLambdaConfig())

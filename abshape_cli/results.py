@@ -6,8 +6,10 @@ figure, a new table). The figures themselves are drawn by :mod:`abshape_cli.repo
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,6 @@ from abshape_cli.envs import env_family
 from abshape_cli.envs.flag_collection import MAPS, load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
-from abshape_cli.presets import preset as domain_preset
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
 from abshape_cli.store import done_stage
@@ -36,7 +37,8 @@ def metrics_frame(store: RunStore, stage_id: str) -> pd.DataFrame:
 
 def upstream(store: RunStore, train: dict) -> list[dict]:
     """The stages a training run's chain consists of before it (explore, amdp, solve for UPSA), root first."""
-    chain, stage = [], train
+    chain: list[dict] = []
+    stage = train
     while stage["parents"]:
         stage = store.get(stage["parents"][0])
         chain.insert(0, stage)
@@ -44,70 +46,159 @@ def upstream(store: RunStore, train: dict) -> list[dict]:
 
 
 def run_label(config: dict) -> str:
-    """What a training run is, for legends: its method's label, with its ω where that is not the
-    preset's (a variant is a curve of its own)."""
-    label = METHODS[config["method"]].label(config)
-    omega = config.get("shaping", {}).get("omega")
-    if omega is not None and omega != getattr(domain_preset(config["env"]), "shaping").omega:
-        return f"{label} (ω = {omega:g})"
-    return label
+    """A training run's method, as legends name it (``upsa``, ``5×5 tiles``): its method's label."""
+    return METHODS[config["method"]].label(config)
 
 
-def run_curve(store: RunStore, train: dict) -> RunCurve:
+@dataclass(frozen=True)
+class RunGroup:
+    """Runs of one configuration (everything but the seed) and one code version: one curve."""
+
+    label: str
+    config: dict
+    """The shared configuration, seed left out."""
+    code_version: str
+    runs: tuple[dict, ...]
+
+    @property
+    def seeds(self) -> list[int]:
+        return sorted(run["seed"] for run in self.runs)
+
+    def as_json(self) -> dict:
+        return {"label": self.label, "env": self.config["env"], "method": self.config["method"],
+                "code_version": self.code_version, "seeds": self.seeds, "runs": [run["id"] for run in self.runs]}
+
+
+def flat(config: dict, prefix: str = "") -> dict[str, object]:
+    """A nested configuration as dotted keys: ``{"dqn": {"gamma": 0.99}}`` → ``{"dqn.gamma": 0.99}``."""
+    out: dict[str, object] = {}
+    for key, value in config.items():
+        if isinstance(value, dict):
+            out |= flat(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _shown(value) -> str:
+    """A configuration value as a legend shows it: ``[20, 20]`` → ``20×20``, a map's text → its hash."""
+    if isinstance(value, list):
+        return "×".join(_shown(v) for v in value)
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, str) and len(value) > 24:
+        return "#" + hashlib.sha256(value.encode()).hexdigest()[:6]
+    return str(value)
+
+
+def _name(key: str, keys: list[str]) -> str:
+    """The shortest unambiguous name of ``key`` among ``keys`` (its last part, unless two share it)."""
+    last = key.rsplit(".", 1)[-1]
+    name = key if sum(k.rsplit(".", 1)[-1] == last for k in keys) > 1 else last
+    return "ω =" if name == "omega" else name
+
+
+def full_config(store: RunStore, train: dict) -> dict:
+    """A training run's configuration with its upstream stages' (by kind, seed left out): UPSA's partition
+    is its exploration's, so two UPSA runs that differ only there must still be told apart."""
+    config = dict(train["config"])
+    for stage in upstream(store, train):
+        key = stage["kind"] if stage["kind"] not in config else f"{stage['kind']}_stage"
+        config[key] = {k: v for k, v in stage["config"].items() if k != "seed"}
+    return config
+
+
+def group_runs(runs: list[dict], *, label_keys: list[str] | None = None, merge_versions: bool = False) -> list[RunGroup]:
+    """Runs grouped by their whole configuration but the seed (and by code version unless
+    ``merge_versions``). Each group's label is its method's, followed by the values in which it differs
+    from the other groups of that method on that environment (or the values of ``label_keys``)."""
+    grouped: dict[str, list[dict]] = {}
+    for run in runs:
+        shared = {k: v for k, v in run.get("full_config", run["config"]).items() if k != "seed"}
+        version = "" if merge_versions else run["code_version"]
+        grouped.setdefault(json.dumps([shared, version], sort_keys=True), []).append(run)
+    groups = []
+    for members in grouped.values():
+        config = {k: v for k, v in members[0].get("full_config", members[0]["config"]).items() if k != "seed"}
+        versions = sorted({m["code_version"] for m in members})
+        groups.append((config, ",".join(versions), members))
+    labelled = []
+    for config, version, members in groups:
+        rivals = [(c, v) for c, v, _ in groups if c["env"] == config["env"] and run_label(c) == run_label(config)]
+        mine = flat(config) | {"code": version}
+        if label_keys:
+            keys = [k for k in label_keys if k in mine]
+        else:
+            keys = sorted(k for k in mine if len({json.dumps((flat(c) | {"code": v}).get(k)) for c, v in rivals}) > 1)
+        parts = [f"{_name(k, keys)} {_shown(mine[k])}" for k in keys]
+        label = ", ".join([run_label(config), *parts])
+        labelled.append(RunGroup(label, config, version, tuple(sorted(members, key=lambda m: m["seed"]))))
+    return sorted(labelled, key=lambda g: (g.config["env"], g.label))
+
+
+def _matches(config: dict, where: dict[str, str]) -> bool:
+    values = flat(config)
+    return all(key in values and where[key] in (str(values[key]), _shown(values[key]),
+                                                 ",".join(map(str, values[key])) if isinstance(values[key], list) else None)
+               for key in where)
+
+
+def run_curve(store: RunStore, train: dict, label: str) -> RunCurve:
     m = metrics_frame(store, train["id"])
     stages = upstream(store, train)
     offset = sum(s["duration_s"] for s in stages)
     explore = metrics_frame(store, stages[0]["id"]) if stages else pd.DataFrame({"return": [], "time_s": []})
-    return RunCurve(env=train["config"]["env"], label=run_label(train["config"]), seed=train["seed"],
+    return RunCurve(env=train["config"]["env"], label=label, seed=train["seed"],
                     returns=m["return"].to_numpy(), times=offset + m["time_s"].to_numpy(),
                     explore_returns=explore["return"].to_numpy(), explore_times=explore["time_s"].to_numpy(),
                     explore_end=offset if stages else None)
 
 
-def episode_curve(store: RunStore, train: dict) -> EpisodeCurve:
+def episode_curve(store: RunStore, train: dict, label: str | None = None) -> EpisodeCurve:
     seconds = train["duration_s"] + sum(s["duration_s"] for s in upstream(store, train))
-    return EpisodeCurve(env=train["config"]["env"], label=run_label(train["config"]), seed=train["seed"],
+    return EpisodeCurve(env=train["config"]["env"], label=label or run_label(train["config"]), seed=train["seed"],
                         returns=metrics_frame(store, train["id"])["return"].to_numpy(), seconds=seconds)
 
 
-def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None) -> list[dict]:
-    """The given training runs, or for each environment and label (:func:`run_label`) the newest group
-    of seeds (same configuration but the seed)."""
+def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, method: list[str] | None = None,
+                where: dict[str, str] | None = None) -> list[dict]:
+    """The given training runs, or every finished one on ``env`` (all environments when None) whose
+    method is one of ``method`` (any when empty) and whose configuration has each ``where`` value (``dqn.learning_rate=3e-4``)."""
     if run_ids:
-        runs = [done_stage(store, rid, "train") for rid in run_ids]
+        runs = [{**stage, "full_config": full_config(store, stage)}
+                for stage in (done_stage(store, rid, "train") for rid in run_ids)]
     else:
-        groups: dict[tuple[str, str], list[dict]] = {}
-        for stage in store.stages(kind="train", status="done"):  # newest first
-            config = stage["config"]
-            if env and config["env"] != env:
-                continue
-            key = json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True)
-            newest = groups.setdefault((config["env"], run_label(config)), [])
-            if not newest or newest[0]["group"] == key:
-                newest.append({**stage, "group": key})
-        runs = [run for group in groups.values() for run in group]
+        runs = [{**stage, "full_config": full_config(store, stage)} for stage in store.stages(kind="train", status="done")
+                if (env is None or stage["config"]["env"] == env)
+                and (not method or stage["config"]["method"] in method)]
+        runs = [run for run in runs if _matches(run["full_config"], where or {})]
     if not runs:
-        where = f" for {env}" if env else ""
-        raise AbshapeError(f"no finished training runs{where}; run `abshape train` first")
+        filters = {"env": env, "method": ",".join(method or []), **(where or {})}
+        where_text = "".join(f" {k}={v}" for k, v in filters.items() if v)
+        raise AbshapeError(f"no finished training runs{' with' + where_text if where_text else ''}; "
+                           "run `abshape train` first or widen the filters")
     return runs
 
 
 # -- figures ----------------------------------------------------------------------------------------
 
-def _flag_curves(store: RunStore, runs: list[dict], out: Path, window: int, figure: str) -> list[Path]:
+def _flag_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
     """Fig 3.3 (return against episodes) or, with ``timing``, Fig 3.4 (seconds per run)."""
-    curves = [episode_curve(store, run) for run in runs]
+    curves = [episode_curve(store, run, g.label) for g in groups for run in g.runs]
     return plot_timing(curves, out) if figure == "timing" else plot_episodes(curves, out)
 
 
-def _car_curves(store: RunStore, runs: list[dict], out: Path, window: int, figure: str) -> list[Path]:
+def _car_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
     """Fig 5.10 (return against episodes) and Table 5.3 (agent steps per second)."""
-    return plot_episodes([episode_curve(store, run) for run in runs], out, window) + [steps_table(runs, out)]
+    curves = [episode_curve(store, run, g.label) for g in groups for run in g.runs]
+    return plot_episodes(curves, out, window) + [steps_table(groups, out)]
 
 
-def _control_curves(store: RunStore, runs: list[dict], out: Path, window: int, figure: str) -> list[Path]:
+def _control_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
     """Fig 4.4: return against wall-clock time (exploration included) and against episodes."""
-    return plot_comparison([run_curve(store, run) for run in runs], out, window=window)
+    return plot_comparison([run_curve(store, run, g.label) for g in groups for run in g.runs], out, window=window)
 
 
 FAMILY_FIGURES: dict[str, tuple[Callable[..., list[Path]], tuple[str, ...]]] = {
@@ -120,12 +211,14 @@ FIGURES = ("curves", "timing", "maps", "partition")
 
 
 def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int,
-               figure: str = "curves") -> list[Path]:
+               figure: str = "curves", *, method: list[str] | None = None, where: dict[str, str] | None = None,
+               label_keys: list[str] | None = None, merge_versions: bool = False) -> tuple[list[Path], list[RunGroup]]:
     """``curves``: Fig 4.4 for control runs, Fig 3.3 for Q(λ) runs, Fig 5.10 for CarRacing; ``timing``:
-    Fig 3.4. Runs of different families have different axes, so one figure holds one family."""
+    Fig 3.4. One curve per :class:`RunGroup`; runs of different families have different axes, so one
+    figure holds one family. Returns the files written and the groups drawn."""
     if figure not in ("curves", "timing"):
         raise AbshapeError(f"unknown figure '{figure}'; choose one of: {', '.join(FIGURES)}")
-    runs = select_runs(store, run_ids, env)
+    runs = select_runs(store, run_ids, env, method=method, where=where)
     families = sorted({env_family(run["config"]["env"]) for run in runs})
     if len(families) > 1:
         raise AbshapeError(f"these runs are of different kinds ({', '.join(families)}) with different axes; "
@@ -133,17 +226,18 @@ def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out:
     draw, kinds = FAMILY_FIGURES[families[0]]
     if figure not in kinds:
         raise AbshapeError(f"--figure {figure} is Fig 3.4, for Q(λ) runs on Flag Collection")
-    return draw(store, runs, out, window, figure)
+    groups = group_runs(runs, label_keys=label_keys, merge_versions=merge_versions)
+    return draw(store, groups, out, window, figure), groups
 
 
-def steps_table(runs: list[dict], out: Path) -> Path:
-    """Table 5.3: agent steps per second of each method (mean ± 95 % CI over its runs), as markdown."""
+def steps_table(groups: list[RunGroup], out: Path) -> Path:
+    """Table 5.3: agent steps per second of each group (mean ± 95 % CI over its runs), as markdown."""
     lines = ["| agent | runs | agent steps per second |", "|---|---|---|"]
-    for label in sorted({run_label(r["config"]) for r in runs}):
-        rates = np.array([[r["summary"]["steps_per_s"]] for r in runs if run_label(r["config"]) == label])
+    for group in groups:
+        rates = np.array([[r["summary"]["steps_per_s"]] for r in group.runs])
         mean, half = mean_ci(rates)
         spread = "" if np.isnan(half[0]) else f" ± {half[0]:.2f}"
-        lines.append(f"| {label} | {len(rates)} | {mean[0]:.2f}{spread} |")
+        lines.append(f"| {group.label} | {len(rates)} | {mean[0]:.2f}{spread} |")
     path = out.with_name(out.name + "-steps-per-second.md")
     path.write_text("\n".join(lines) + "\n")
     return path

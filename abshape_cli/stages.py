@@ -29,8 +29,19 @@ from abshape_cli.config import AnyPreset, SolveConfig, override
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import method, train_config
 from abshape_cli.pipeline import (
-    STAGES, Abstraction, AbstractAgent, BuiltAMDP, Explored, LatentModel, Report, StageKey, StageResult, Upstream,
-    compute, load_npz, run_chain,
+    STAGES,
+    AbstractAgent,
+    Abstraction,
+    BuiltAMDP,
+    Explored,
+    LatentModel,
+    Report,
+    StageKey,
+    StageResult,
+    Upstream,
+    compute,
+    load_npz,
+    run_chain,
 )
 from abshape_cli.store import done_stage
 from registry import RunStore
@@ -42,7 +53,8 @@ def torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
     try:
         return torch.load(io.BytesIO(store.read_artifact(stage_id, name)))
     except (RuntimeError, EOFError, ValueError) as error:
-        raise AbshapeError(f"artifact {name} of {stage_id} is unreadable ({error}); rerun that stage with --force") from None
+        raise AbshapeError(f"artifact {name} of {stage_id} is unreadable ({error}); "
+                           "rerun that stage with --force") from None
 
 
 def _load_explore(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
@@ -102,6 +114,12 @@ def load(store: RunStore, stage_id: str, kind: str, upstream: Upstream | None = 
     return stage["id"], LOADERS[kind](store, stage, upstream or Upstream())
 
 
+def load_abstraction(store: RunStore, solve_id: str) -> Abstraction:
+    """A finished solve stage as a shaped learner needs it: partition, AMDP, values and the rules they
+    were solved under (``abstraction.solve``, ``abstraction.reward_mode``)."""
+    return load(store, solve_id, "solve")[1].need("abstraction")
+
+
 # -- checks before any write --------------------------------------------------------------------------
 
 def check_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream) -> None:
@@ -139,7 +157,8 @@ def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = 
     """One upstream stage on its own (``explore``, ``build-amdp``, ``solve``, ``train-vae``): reuse the
     finished one for this request, or compute and store it. ``parent`` names the stage it reads."""
     preset = resolve_device(preset)
-    upstream, parents = Upstream(), ()
+    upstream = Upstream()
+    parents: tuple[str, ...] = ()
     if parent is not None:
         parent_id, upstream = load(store, parent, PARENT_KIND[STAGES[name].kind])
         parents = (parent_id,)

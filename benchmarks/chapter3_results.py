@@ -20,9 +20,6 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from chapter4_results import ci
-from machine import describe
-from quick import add_quick, pick, scratch
 
 from abshape_cli.abstraction.knowledge_amdp import tile_partition
 from abshape_cli.config import override, parse_seeds
@@ -33,6 +30,9 @@ from abshape_cli.report.statistics import trailing_means
 from abshape_cli.results import episode_curve
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from chapter4_results import ci
+from machine import describe
+from quick import add_quick, pick, scratch
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as

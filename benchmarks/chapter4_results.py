@@ -22,8 +22,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from machine import describe
-from quick import add_quick, pick, scratch, tiny_control
 
 from abshape_cli.config import ControlPreset, override, parse_seeds
 from abshape_cli.presets import preset
@@ -32,6 +30,8 @@ from abshape_cli.report.statistics import difference, reaching
 from abshape_cli.results import metrics_frame, plot_stage, upstream
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from machine import describe
+from quick import add_quick, pick, scratch, tiny_control
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")

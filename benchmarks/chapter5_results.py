@@ -6,7 +6,8 @@ shows that each stage works and what the shaping does early on, not the thesis's
 Table 5.2 (8 000 episodes per agent) for a GPU machine. Reports, per agent: episodes, agent steps,
 best and final 10-episode mean return, agent steps per second (Table 5.3); and the VAE's loss and
 batches per second. Run: `make results-ch5` (small), or
-`python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda`.
+`python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
+small profile shrunk to 2 rollouts, 3 VAE batches of 8 and 2 episodes per agent, 1 seed, into a temporary store).
 """
 
 from __future__ import annotations
@@ -16,39 +17,65 @@ import json
 import time
 from pathlib import Path
 
+from abshape_cli.config import LPSAPreset, override, parse_seeds
+from abshape_cli.envs import CAR_RACING
+from abshape_cli.methods import method as method_entry
+from abshape_cli.presets import lpsa_preset
+from abshape_cli.report.statistics import trailing_means
+from abshape_cli.results import metrics_frame, plot_stage
+from abshape_cli.stages import run_stage, train_stage
+from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
+from quick import add_quick, pick, scratch
 
-from abshape_cli.report.statistics import trailing_means
-from abshape_cli.envs import CAR_RACING
-from abshape_cli.presets import lpsa_preset, replace
-from abshape_cli.stages import metrics_frame, open_store, parse_seeds, plot_stage, rollout_stage, train_stage, vae_stage
+
+def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
+    """A CarRacing preset at smoke-test size: 2 short rollouts, 3 VAE batches of 8, and agents of 2
+    episodes that start updating within the first (so every stage's updates run)."""
+    agent = dict(episodes=2, learning_starts=16, batch_size=8, buffer_size=1_000)
+    return override(config, rollouts=override(config.rollouts, episodes=2, steps=10),
+                    vae=override(config.vae, batch_size=8, batches=3, snapshots=(1, 3)),
+                    abstract=override(config.abstract, **agent), ground=override(config.ground, **agent))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
     parser.add_argument("--profile", default="small")
-    parser.add_argument("--seeds", default="0-2")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--seeds", default=None, help="[0-2] (--quick: 0)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--device", default="auto", help="for the VAE and the CNN ground agents")
     parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200)")
     parser.add_argument("--figures", default="docs/figures/chapter5")
     parser.add_argument("--json", default="docs/results/chapter5-small.json")
+    add_quick(parser)
     args = parser.parse_args()
+    args.seeds = pick(args.seeds, args.quick, "0", "0-2")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            args.store, args.figures, args.json = str(tmp / "store"), str(tmp / "figures"), str(tmp / "chapter5.json")
+        reproduce(args)
+
+
+def reproduce(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     preset = lpsa_preset(args.profile)
+    if args.quick:
+        preset = tiny_lpsa(preset)
+    preset = override(preset, device=args.device)
     figures = Path(args.figures)
     figures.mkdir(parents=True, exist_ok=True)
     report = {"machine": describe(), "profile": args.profile, "seeds": seeds, "stages": {}}
     wall = {}
 
     t0 = time.perf_counter()
-    explored = rollout_stage(store, preset.rollouts, 0)
+    explored = run_stage(store, "rollouts", preset, 0)
     wall["rollouts"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    vae = vae_stage(store, explored["id"], preset.vae, 0, args.device)
+    vae = run_stage(store, "vae", preset, 0, parent=explored["id"])
     wall["vae"] = time.perf_counter() - t0
     for name in [a["name"] for a in store.artifacts(vae["id"])]:
         if name.endswith(".png"):
@@ -56,11 +83,11 @@ def main() -> None:
     report["stages"] = {"rollouts": explored["summary"], "vae": vae["summary"]}
     print(f"rollouts: {explored['summary']} ({wall['rollouts']:.0f} s)\nvae: {vae['summary']} ({wall['vae']:.0f} s)")
 
-    preset = replace(preset, vae_id=vae["id"], device=args.device)
     ids, agents = [], {}
     for method in ("abstract", "dqn", "lpsa"):  # lpsa reuses the abstract agents trained just before
         t0 = time.perf_counter()
-        runs = train_stage(store, method, preset, seeds, jobs=args.jobs)
+        inputs = {name: vae["id"] for name in method_entry(method).recipe(CAR_RACING).inputs}  # abstract, lpsa
+        runs = train_stage(store, method, preset, seeds, inputs=inputs, jobs=args.jobs)
         wall[method] = time.perf_counter() - t0
         ids += [r["id"] for r in runs]
         rows = []
@@ -75,13 +102,16 @@ def main() -> None:
     print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
           "| agent steps/s (Table 5.3) |\n|---|---|---|---|---|---|---|")
     for method, rows in agents.items():
-        print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | {ci([r['mean_return'] for r in rows])} | "
+        print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | "
+              f"{ci([r['mean_return'] for r in rows])} | "
               f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
               f"{ci([r['steps_per_s'] for r in rows])} |")
     paths = plot_stage(store, ids, CAR_RACING, figures / "figure-5-10", args.window)
     print("\nwall times (s):", {k: round(v) for k, v in wall.items()}, "\nfigures:", *paths)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2, default=float))
+    if args.quick:
+        print(f"json: {args.json}")
 
 
 if __name__ == "__main__":

@@ -12,14 +12,12 @@ from __future__ import annotations
 import argparse
 import time
 
-
-from env_speed import rate
-from machine import describe
-
-from abshape_cli.envs import make_env
 from abshape_cli.abstraction.exploration import explore
+from abshape_cli.envs import make_env
 from abshape_cli.pipeline import partitions
 from abshape_cli.presets import preset
+from env_speed import rate
+from machine import describe
 
 
 def exploration_rate(episodes: int, action_repeat: int) -> float:

@@ -12,15 +12,14 @@ import argparse
 import json
 from pathlib import Path
 
-from chapter3_results import variants
-from machine import describe
-from quick import add_quick, pick, scratch
-
 from abshape_cli.config import override
 from abshape_cli.report.gridworld import plot_timing
 from abshape_cli.results import episode_curve
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from chapter3_results import variants
+from machine import describe
+from quick import add_quick, pick, scratch
 
 
 def main() -> None:

@@ -18,7 +18,6 @@ import argparse
 
 import gymnasium as gym
 import numpy as np
-from quick import add_quick, scratch, tiny_control
 
 from abshape_cli.agents.dqn import greedy_action
 from abshape_cli.envs import make_env
@@ -26,6 +25,7 @@ from abshape_cli.presets import preset
 from abshape_cli.results import metrics_frame, run_label, select_runs
 from abshape_cli.stages import torch_artifact, train_stage
 from abshape_cli.store import existing_store, open_store
+from quick import add_quick, scratch, tiny_control
 
 QUICK_METHODS = ("dqn", "mrl", "upsa")
 

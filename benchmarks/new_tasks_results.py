@@ -20,11 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from abshape_cli import CODE_VERSION
-from abshape_cli.config import override
+from abshape_cli.config import override, parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, trailing_means
 from abshape_cli.results import metrics_frame, plot_stage
-from abshape_cli.stages import open_store, parse_seeds, train_stage
+from abshape_cli.stages import train_stage
+from abshape_cli.store import open_store
 
 TASKS = {
     # Acrobot's height −cos θ1 − cos(θ1 + θ2) > 1 is its own termination condition, written on the
@@ -94,7 +95,7 @@ def run(args) -> None:
                                      "best_mean_100": difference(best["upsa"], best["dqn"])._asdict()}
         report["tasks"][env] = {"settings": {k: list(v) if isinstance(v, tuple) else v for k, v in TASKS[env].items()},
                                 **results}
-    paths = plot_stage(store, ids, None, Path(args.figure), window=25)
+    paths, _ = plot_stage(store, ids, None, Path(args.figure), window=25)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2))
     print(f"code version {CODE_VERSION}; seeds {args.seeds}; wrote {', '.join(map(str, paths))}, {args.json}")

@@ -15,14 +15,13 @@ import argparse
 import json
 from pathlib import Path
 
-from chapter4_results import THRESHOLDS, ci, curve, variants
-from quick import add_quick, pick, scratch, tiny_control
-
 from abshape_cli.config import parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import reaching
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from chapter4_results import THRESHOLDS, ci, curve, variants
+from quick import add_quick, pick, scratch, tiny_control
 
 
 def main() -> None:
@@ -57,7 +56,7 @@ def reproduce(args: argparse.Namespace) -> None:
     for key in args.variants.split(","):
         name, config = table[key]
         numbers = []
-        for run in train_stage(store, "upsa", config, seeds, jobs=args.jobs):
+        for stage in train_stage(store, "upsa", config, seeds, jobs=args.jobs):
             c = curve(store, stage)
             numbers.append({**reaching(c["returns"], c["seconds"], c["env_steps"], threshold)._asdict(),
                             "coverage": c["coverage"]})

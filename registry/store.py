@@ -130,7 +130,8 @@ class RunStore:
         if (path is None) == (not memory):
             raise ValueError("Expect exactly one of path or memory=True")
         self.code_version = code_version
-        if memory:
+        self._tmp: str | None
+        if path is None:  # memory=True: checked above
             self._tmp = tempfile.mkdtemp(prefix="abshape-store-")
             self.root = Path(self._tmp)
             conn = sqlite3.connect(":memory:")
@@ -185,7 +186,7 @@ class RunStore:
         with self.db.conn:
             for table, column in (("artifacts", "stage_id"), ("metrics", "stage_id"), ("lineage", "child")):
                 self.db.execute(f"DELETE FROM {table} WHERE {column} = ?", [sid])
-            self.db["stages"].upsert(
+            self.db.table("stages").upsert(
                 {
                     "id": sid, "kind": kind, "config": canonical_json(config), "seed": seed,
                     "status": "running", "code_version": self.code_version, "host": socket.gethostname(),
@@ -194,7 +195,7 @@ class RunStore:
                 },
                 pk="id",
             )
-            self.db["lineage"].insert_all(({"child": sid, "parent": p} for p in parents), pk=("child", "parent"))
+            self.db.table("lineage").insert_all(({"child": sid, "parent": p} for p in parents), pk=("child", "parent"))
         for rel in old_paths:
             (self.root / rel).unlink(missing_ok=True)
         return sid
@@ -236,7 +237,7 @@ class RunStore:
         now = time.time()
         row = self.get(stage_id)
         duration = now - row["started"] if duration_s is None else duration_s
-        self.db["stages"].update(
+        self.db.table("stages").update(
             stage_id,
             {"status": "done", "finished": now, "heartbeat": now, "duration_s": duration,
              "summary": canonical_json(summary or {})},
@@ -244,7 +245,8 @@ class RunStore:
 
     def fail(self, stage_id: str, error: str) -> None:
         now = time.time()
-        self.db["stages"].update(stage_id, {"status": "failed", "finished": now, "heartbeat": now, "error": error})
+        self.db.table("stages").update(stage_id,
+                                       {"status": "failed", "finished": now, "heartbeat": now, "error": error})
 
     def _row(self, stage_id: str) -> dict | None:
         rows = list(self.db["stages"].rows_where("id = ?", [stage_id]))
@@ -293,7 +295,7 @@ class RunStore:
         _atomic_write(self.root / rel, data)
         record = {"stage_id": stage_id, "name": name, "path": rel,
                   "sha256": hashlib.sha256(data).hexdigest(), "size": len(data)}
-        self.db["artifacts"].upsert(record, pk=("stage_id", "name"))
+        self.db.table("artifacts").upsert(record, pk=("stage_id", "name"))
         return record
 
     def artifacts(self, stage_id: str) -> list[dict]:

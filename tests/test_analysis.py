@@ -39,7 +39,8 @@ def test_welch_degrees_of_freedom_on_unequal_variances():
     d = difference([1.0, 2.0, 3.0, 4.0, 5.0], [10.0, 20.0, 30.0])
     assert d.difference == pytest.approx(3.0 - 20.0)
     assert d.half_width == pytest.approx(stats.t.ppf(0.975, df) * np.sqrt(va + vb), abs=1e-3)
-    assert d.half_width == pytest.approx(24.3389, abs=1e-3)  # t(0.975, 2.0602) = 4.1844 (checked with mpmath), · √(203/6)
+    # t(0.975, 2.0602) = 4.1844 (checked with mpmath), · √(203/6)
+    assert d.half_width == pytest.approx(24.3389, abs=1e-3)
     # neither the pooled df (6) nor the smaller side's n − 1 (2) would give it
     for wrong_df in (6, 2):
         assert abs(d.half_width - stats.t.ppf(0.975, wrong_df) * np.sqrt(va + vb)) > 0.1

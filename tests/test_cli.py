@@ -10,9 +10,7 @@ import typer
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.cli import app
-from abshape_cli.results import run_label, select_runs
 from cli_helpers import SMALL, STORE, run_json, store_state
-from registry import RunStore
 
 
 @pytest.fixture
@@ -61,9 +59,10 @@ def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
     assert all(len(r["parents"]) == 1 for r in upsa) and all(r["parents"] == [] for r in dqn)
     # the upstream stages exist, and a second request reuses everything
     assert {s["kind"] for s in run_json(cli, "runs", "list")} == {"explore", "amdp", "solve", "train"}
-    assert all(r["reused"] for r in run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL))
+    again = run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL)
+    assert all(r["reused"] for r in again)
 
-    paths = run_json(cli, "plot", "--out", "figs/cmp", "--window", "2")
+    paths = run_json(cli, "plot", "--out", "figs/cmp", "--window", "2")["files"]
     assert sorted(Path(p).suffix for p in paths) == [".pdf", ".png"] and all(Path(p).stat().st_size for p in paths)
 
     shown = run_json(cli, "runs", "show", upsa[0]["id"][:8])
@@ -155,7 +154,8 @@ def test_corrupted_artifact_is_a_user_error(cli, tmp_path, pipeline):
     amdp_file = tmp_path / STORE / "artifacts" / amdp["id"] / "amdp.npz"
     amdp_file.write_bytes(b"not an npz")
     before = store_state(tmp_path / STORE)
-    code, _, err = cli("train", "--method", "upsa", "--episodes", "2", "--seeds", "1", "--explore-episodes", "3", *SMALL)
+    code, _, err = cli("train", "--method", "upsa", "--episodes", "2", "--seeds", "1", "--explore-episodes", "3",
+                       *SMALL)
     assert code == 2 and "checksum" in err
     assert store_state(tmp_path / STORE) == before
 
@@ -172,9 +172,8 @@ def test_an_omega_other_than_the_presets_is_a_curve_of_its_own(cli, tmp_path):
     common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2", *SMALL]
     run_json(cli, "train", *common)
     run_json(cli, "train", *common, "--omega", "0.1")
-    runs = select_runs(RunStore(tmp_path / STORE, code_version=CODE_VERSION), None, None)
-    assert sorted(run_label(run["config"]) for run in runs) == ["upsa", "upsa (ω = 0.1)"]
-    assert len(run_json(cli, "plot", "--out", "variants", "--window", "1")) == 2
+    drawn = run_json(cli, "plot", "--out", "variants", "--window", "1")
+    assert [g["label"] for g in drawn["groups"]] == ["upsa, ω = 0.1", "upsa, ω = 1"] and len(drawn["files"]) == 2
 
 
 def test_plot_draws_one_row_per_environment(cli, tmp_path):
@@ -182,8 +181,8 @@ def test_plot_draws_one_row_per_environment(cli, tmp_path):
 
     for env in ("MountainCar-v0", "abshape/PuddleWorld-v0"):
         run_json(cli, "train", "--method", "dqn", "--env", env, "--episodes", "2", "--seeds", "0-1")
-    one = run_json(cli, "plot", "--env", "MountainCar-v0", "--out", "one", "--window", "1")
-    both = run_json(cli, "plot", "--out", "both", "--window", "1")
+    one = run_json(cli, "plot", "--env", "MountainCar-v0", "--out", "one", "--window", "1")["files"]
+    both = run_json(cli, "plot", "--out", "both", "--window", "1")["files"]
     height = {name: matplotlib.image.imread(tmp_path / f"{name}.png").shape[0] for name in ("one", "both")}
     assert len(one) == len(both) == 2 and height["both"] > 1.8 * height["one"]
 

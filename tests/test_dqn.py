@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from abshape_cli.agents.dqn import DQNConfig, epsilon_at, q_learner, train_dqn, update
-from abshape_cli.errors import ConfigError
 from abshape_cli.agents.replay import Batch, ReplayBuffer
+from abshape_cli.errors import ConfigError
 
 
 def test_td_target_bootstraps_on_truncation_but_not_on_termination():

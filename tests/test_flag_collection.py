@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from abshape_cli.errors import AbshapeError
-from abshape_cli.envs.flag_collection import MAPS, FlagCollectionEnv, env_id, load_layout, parse_layout
 from abshape_cli.abstraction.knowledge_amdp import FLAG_REWARD, knowledge_amdp, room_partition, tile_partition
-from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
 from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
+from abshape_cli.envs.flag_collection import MAPS, FlagCollectionEnv, env_id, load_layout, parse_layout
+from abshape_cli.errors import AbshapeError
 from cli_helpers import STORE, assert_user_error, run_json
 
 TINY = """; a 5x3 corridor: S . F . G

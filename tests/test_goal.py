@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from abshape_cli.errors import AbshapeError
 from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.errors import AbshapeError
 
 CENTRES = np.array([[0.6, 0.01], [0.4, -0.02], [0.55, -0.05]])
 NAMES = ("position", "velocity")

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from abshape_cli import CODE_VERSION
-from abshape_cli.envs.car_racing import ACTIONS
-from abshape_cli.envs import make_env
 from abshape_cli.abstraction.rollouts import CHOICES, PUSH, RolloutConfig, collect
 from abshape_cli.abstraction.vae import ConvVAE, VAEConfig, train_vae, vae_loss
+from abshape_cli.envs import make_env
+from abshape_cli.envs.car_racing import ACTIONS
 from cli_helpers import SMALL, STORE, assert_user_error, run_json
 from registry import RunStore
 
@@ -63,7 +63,8 @@ def test_explore_and_train_vae_from_the_cli(cli, tmp_path):
     code, out, _ = cli("runs", "show", vae["id"])
     for name in ("vae.pt", "loss.png", "reconstructions-2.png", "reconstructions-3.png"):
         assert name in out
-    state = torch.load(io.BytesIO(RunStore(tmp_path / STORE, code_version=CODE_VERSION).read_artifact(vae["id"], "vae.pt")))
+    run_store = RunStore(tmp_path / STORE, code_version=CODE_VERSION)
+    state = torch.load(io.BytesIO(run_store.read_artifact(vae["id"], "vae.pt")))
     assert state["mu.weight"].shape == (8, 1024)
 
 

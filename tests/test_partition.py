@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from abshape_cli.errors import AbshapeError
 from abshape_cli.abstraction.partition import UniformPartition, parse_bins
+from abshape_cli.errors import AbshapeError
 
 
 def mountain_car(bins=(50, 50)):

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from abshape_cli.config import REWARD_MODES
 
+from abshape_cli.config import REWARD_MODES
 
 
 @dataclass(frozen=True)

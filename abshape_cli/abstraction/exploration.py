@@ -11,7 +11,7 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -55,7 +55,7 @@ def explore(
     # Plain Python counts and generator: the choice runs every ground step at action_repeat 1, and on
     # three-element rows list operations are several times faster than numpy's.
     rng = random.Random(seed)
-    n_actions = int(env.action_space.n)
+    n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
     src, dst, reward, steps = [], [], [], []
     starts, returns, lengths, times, terminated_flags = [], [], [], [], []
@@ -80,7 +80,7 @@ def explore(
             row[action] += 1
             for _ in range(action_repeat):
                 obs, r, terminated, truncated, _ = env.step(action)
-                acc_reward += r
+                acc_reward += float(r)
                 acc_steps += 1
                 z_next = z_of(obs)
                 if z_next != z:

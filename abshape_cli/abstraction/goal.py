@@ -57,8 +57,8 @@ def _evaluate(node: ast.AST, columns: dict, expression: str):
             # a < b < c means (a < b) and (b < c), as in Python
             values = [_evaluate(n, columns, expression) for n in [left, *comparators]]
             result = np.ones(len(next(iter(columns.values()))), dtype=bool)
-            for op, a, b in zip(ops, values, values[1:]):
-                result &= _COMPARE[type(op)](a, b)
+            for comparison, a, b in zip(ops, values, values[1:]):
+                result &= _COMPARE[type(comparison)](a, b)
             return result
         case ast.BoolOp(op=op, values=values):
             parts = [_as_condition(_evaluate(v, columns, expression), expression) for v in values]

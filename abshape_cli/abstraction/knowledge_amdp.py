@@ -60,7 +60,7 @@ class RegionPartition:
 
 def _compact(raw: np.ndarray, walls: np.ndarray, n_flags: int) -> RegionPartition:
     """Number the regions that hold an open cell 0, 1, … in reading order; walls get −1."""
-    labels = np.full(raw.shape, -1, dtype=np.int64)
+    labels: np.ndarray = np.full(raw.shape, -1, dtype=np.int64)  # raw's rank, not known statically
     order: dict = {}
     for y, x in zip(*np.nonzero(~walls)):
         labels[y, x] = order.setdefault(raw[y, x], len(order))
@@ -69,7 +69,7 @@ def _compact(raw: np.ndarray, walls: np.ndarray, n_flags: int) -> RegionPartitio
 
 def tile_partition(layout: Layout, k: int) -> RegionPartition:
     """k×k tiles from the origin; the leftover strip is one more tile per row and column (§3.2)."""
-    ys, xs = np.indices(layout.walls.shape)
+    ys, xs = np.indices((layout.height, layout.width))
     tiles_per_row = -(-layout.width // k)
     return _compact((ys // k) * tiles_per_row + xs // k, layout.walls, len(layout.flags))
 

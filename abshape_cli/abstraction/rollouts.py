@@ -17,8 +17,8 @@ from typing import NamedTuple
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.envs.car_racing import PEDALS, STEER, vae_frame
 from abshape_cli.config import RolloutConfig
+from abshape_cli.envs.car_racing import PEDALS, STEER, vae_frame
 
 
 def action_index(steer: float, pedals: tuple[float, float]) -> int:
@@ -59,7 +59,7 @@ def collect(env: gym.Env, cfg: RolloutConfig, *, seed: int,
                 action = rng.choice(CHOICES)
             frames.append(obs)
             obs, reward, terminated, truncated, _ = env.step(action)
-            total += reward
+            total += float(reward)
             steps += 1
             if terminated or truncated:
                 break

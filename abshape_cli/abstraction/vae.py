@@ -23,8 +23,6 @@ from abshape_cli.config import VAEConfig
 from abshape_cli.errors import check
 
 
-
-
 class ConvVAE(nn.Module):
     def __init__(self, latent: int = 128):
         super().__init__()

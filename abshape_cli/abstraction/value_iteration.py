@@ -29,7 +29,6 @@ from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.config import UNSEEN_RULES
 
 
-
 class VIResult(NamedTuple):
     values: np.ndarray
     """V over all abstract states, float64 (n_states,), after the rules above: every entry finite."""

@@ -1,8 +1,8 @@
 """Deep Q-Network (Mnih et al. 2015; thesis §2.4, the ground learner of Chapters 4 and 5).
 
 An MLP Q-network (or, with ``frames=True``, Chapter 5's convolutional one on frame stacks, replayed from
-a buffer that keeps each frame once), uniform replay, soft (Polyak) target updates with rate τ, an ε-greedy policy with ε
-annealed linearly over the episodes (thesis §4.3), the Huber loss, and bootstrapping masked on
+a buffer that keeps each frame once), uniform replay, soft (Polyak) target updates with rate τ, an ε-greedy
+policy with ε annealed linearly over the episodes (thesis §4.3), the Huber loss, and bootstrapping masked on
 termination only. Learning rate, γ, τ and the ε schedule come from thesis Table 4.1 through the
 presets; the network width, batch, replay size, warm-up and update frequency are ours (see
 :class:`DQNConfig`). One torch thread per process: a network this small gains nothing from more.
@@ -12,20 +12,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
-from abshape_cli.config import DQNConfig
-from abshape_cli.errors import check
 from abshape_cli.agents.frame_replay import FrameReplay
 from abshape_cli.agents.ground_network import ground_greedy_action, ground_network, ground_q_values
 from abshape_cli.agents.replay import Batch, ReplayBuffer
-
-
+from abshape_cli.config import DQNConfig
+from abshape_cli.errors import check
 
 
 class Episodes(NamedTuple):
@@ -149,9 +147,10 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    n_actions = int(env.action_space.n)
-    obs_shape = env.observation_space.shape
+    n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
+    obs_shape = cast(gym.spaces.Box, env.observation_space).shape
     learner = q_learner(int(np.prod(obs_shape)), n_actions, cfg, frames=frames, device=device)
+    buffer: FrameReplay | ReplayBuffer
     if frames:
         buffer = FrameReplay(cfg.buffer_size, obs_shape[1:], rng, stack=obs_shape[0])
 
@@ -172,6 +171,8 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             obs, _ = env.reset()
         buffer.start_episode(obs)
         epsilon = epsilon_at(episode, cfg)
+        losses: list[float]
+        info: dict[str, Any]
         learner_return, losses, done, info = 0.0, [], False, {}
         while not done:
             if rng.random() < epsilon:
@@ -179,6 +180,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             else:
                 action = act(obs)
             next_obs, reward, terminated, truncated, info = env.step(action)
+            reward = float(reward)
             buffer.add(obs, action, reward, next_obs, terminated)
             obs, done = next_obs, terminated or truncated
             learner_return += reward

@@ -62,4 +62,5 @@ class FrameReplay:
             keys = np.concatenate([keys, k[k > self.first[k % self.capacity]]])  # not an episode's first frame
         k = keys[:batch_size]
         slots = k % self.capacity
-        return Batch(self._stacks(k - 1), self.action[slots], self.reward[slots], self._stacks(k), self.terminated[slots])
+        return Batch(self._stacks(k - 1), self.action[slots], self.reward[slots], self._stacks(k),
+                     self.terminated[slots])

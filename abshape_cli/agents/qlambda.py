@@ -14,14 +14,12 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
 
 from abshape_cli.config import QLambdaConfig
-
-
 
 
 class QLambdaResult(NamedTuple):
@@ -40,8 +38,8 @@ def train_qlambda(env: gym.Env, cfg: QLambdaConfig, *, seed: int,
                   on_episode: Callable[[int], None] | None = None) -> QLambdaResult:
     """Run Watkins' Q(λ) for ``cfg.episodes`` episodes on ``env`` (MultiDiscrete observations)."""
     rng = random.Random(seed)
-    n_actions = int(env.action_space.n)
-    nvec = env.observation_space.nvec.tolist()
+    n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
+    nvec = cast(gym.spaces.MultiDiscrete, env.observation_space).nvec.tolist()
     strides = [int(np.prod(nvec[i + 1:])) for i in range(len(nvec))]
     q = [0.0] * (int(np.prod(nvec)) * n_actions)
     actions = range(n_actions)
@@ -67,9 +65,11 @@ def train_qlambda(env: gym.Env, cfg: QLambdaConfig, *, seed: int,
         s = state(obs)
         a = rng.randrange(n_actions) if rng.random() < epsilon else greedy(s)
         traces: dict[int, float] = {}
+        info: dict[str, Any]
         learner_return, steps, done, info = 0.0, 0, False, {}
         while not done:
             obs, reward, terminated, truncated, info = env.step(a)
+            reward = float(reward)
             done = terminated or truncated
             s_next = state(obs)
             a_star = greedy(s_next)

@@ -72,7 +72,8 @@ def env_spec(env: str, names: tuple[str, ...] | None = None) -> EnvSpec:
     if names is None:
         return spec
     if len(names) != len(spec.names) or len(set(names)) != len(names):
-        raise AbshapeError(f"--names needs {len(spec.names)} distinct names for {env}'s dimensions, got {','.join(names)}")
+        raise AbshapeError(f"--names needs {len(spec.names)} distinct names for {env}'s dimensions, "
+                           f"got {','.join(names)}")
     return EnvSpec(env, tuple(names), spec.low, spec.high)
 
 

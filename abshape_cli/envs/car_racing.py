@@ -12,11 +12,16 @@ pictures are gymnasium's own.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.box2d import car_racing as gym_car_racing
 
 from abshape_cli.envs.wrappers import ActionRepeat
+
+if TYPE_CHECKING:
+    import pygame
 
 WINDOW_W, WINDOW_H = gym_car_racing.WINDOW_W, gym_car_racing.WINDOW_H
 
@@ -31,10 +36,14 @@ class FastCarRacing(gym_car_racing.CarRacing):
         ((96, 96, 3), dtype('uint8'))
     """
 
+    # gymnasium's __init__ sets ``self.surf = None`` untyped, so mypy takes the attribute's type to be None;
+    # it holds the pygame canvas once rendering starts (our _render draws on it)
+    surf: pygame.Surface | None  # type: ignore[assignment]  # gymnasium's attribute is inferred as just None
+
     def __init__(self, *args, render_scale: float = 0.5, **kwargs):
         super().__init__(*args, **kwargs)
         self.render_scale = render_scale
-        self._road_for = None  # the road_poly list the cached arrays were built from
+        self._road_for: list | None = None  # the road_poly list the cached arrays were built from
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """``options={"start_tile": i}`` starts the car on track tile i instead of tile 0 (the random
@@ -42,9 +51,10 @@ class FastCarRacing(gym_car_racing.CarRacing):
         obs, info = super().reset(seed=seed, options=options)
         if options and "start_tile" in options:
             _, angle, x, y = self.track[options["start_tile"] % len(self.track)]
-            self.car.destroy()
+            cast(gym_car_racing.Car, self.car).destroy()  # built by super().reset()
             self.car = gym_car_racing.Car(self.world, angle, x, y)
-            obs = self.step(None)[0]
+            # gymnasium's step takes None (a step without input, as its own reset does) but its type omits it
+            obs = self.step(None)[0]  # type: ignore[arg-type]
         return obs, info
 
     def _cache_polygons(self) -> None:
@@ -69,11 +79,13 @@ class FastCarRacing(gym_car_racing.CarRacing):
         f = self.render_scale
         w, h = round(WINDOW_W * f), round(WINDOW_H * f)
         self.surf = pygame.Surface((w, h))
-        angle = -self.car.hull.angle
-        zoom = 0.1 * gym_car_racing.SCALE * max(1 - self.t, 0) + gym_car_racing.ZOOM * gym_car_racing.SCALE * min(self.t, 1)
+        car = cast(gym_car_racing.Car, self.car)  # built by reset(), which "t" in __dict__ shows has run
+        angle = -car.hull.angle
+        zoom = (0.1 * gym_car_racing.SCALE * max(1 - self.t, 0)
+                + gym_car_racing.ZOOM * gym_car_racing.SCALE * min(self.t, 1))
         cos, sin = np.cos(angle), np.sin(angle)
         rotation = np.array([[cos, sin], [-sin, cos]])  # row vectors: (x, y) → (x cos − y sin, x sin + y cos)
-        position = np.array(self.car.hull.position)
+        position = np.array(car.hull.position)
         tx, ty = (-position * zoom) @ rotation
         trans = ((WINDOW_W / 2 + tx) * f, (WINDOW_H / 4 + ty) * f)
 
@@ -90,13 +102,13 @@ class FastCarRacing(gym_car_racing.CarRacing):
             poly = screen[i].tolist()
             gfxdraw.aapolygon(self.surf, poly, self._colours[i])
             gfxdraw.filled_polygon(self.surf, poly, self._colours[i])
-        self.car.draw(self.surf, zoom * f, trans, angle, False)
+        car.draw(self.surf, zoom * f, trans, angle, False)
         self.surf = pygame.transform.flip(self.surf, False, True)
         self._render_indicators(w, h)
         font = pygame.font.Font(pygame.font.get_default_font(), max(round(42 * f), 1))
         text = font.render(f"{self.reward:04.0f}", True, (255, 255, 255), (0, 0, 0))
         rect = text.get_rect()
-        rect.center = (60 * f, h - h * 2.5 / 40.0)
+        rect.center = (60 * f, h - h * 2.5 / 40.0)  # type: ignore[assignment]  # pygame's stub: ints; Rect takes floats
         self.surf.blit(text, rect)
         return self._create_image_array(self.surf, (gym_car_racing.STATE_W, gym_car_racing.STATE_H))
 

@@ -20,14 +20,14 @@ from scipy import stats  # noqa: E402
 
 COLOURS = {"dqn": "tab:blue", "upsa": "tab:grey", "mrl": "tab:green"}
 VARIANT_COLOURS = ("tab:orange", "tab:red", "tab:purple", "tab:brown")
-"""For labels that are not a method (a variant such as ``upsa (ω = 0.1)``), in order."""
+"""For labels that are not a method alone (a variant such as ``upsa, ω = 0.1``), in order."""
 
 
 @dataclass(frozen=True)
 class RunCurve:
     env: str
     label: str
-    """The method, or a variant of it (``upsa (ω = 0.1)``): one curve per label."""
+    """The method, or a variant of it (``upsa, ω = 0.1``): one curve per label."""
     seed: int
     returns: np.ndarray
     """Unshaped return of each training episode."""
@@ -86,8 +86,8 @@ def _draw_row(axes, curves: list[RunCurve], window: int, points: int) -> float:
     for name, runs in by_label.items():
         colour = COLOURS[name] if name in COLOURS else next(variant_colours, None)
         seeds = ",".join(str(c.seed) for c in sorted(runs, key=lambda c: c.seed))
-        method, _, variant = name.partition(" ")
-        label = f"{method.upper()} {variant} (n={len(runs)}; seeds {seeds})".replace("  ", " ")
+        method, _, variant = name.partition(", ")
+        label = f"{method.upper()}{', ' + variant if variant else ''} (n={len(runs)}; seeds {seeds})"
         for ax, w in ((axes[0], None), (axes[1], window)):
             mean, half = mean_ci(np.stack([step_at(*time_series(c, w), grid) for c in runs]))
             ax.plot(grid, mean, color=colour, label=label)

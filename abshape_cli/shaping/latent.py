@@ -17,9 +17,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from abshape_cli.envs.car_racing import vae_frame
-from abshape_cli.agents.dqn import q_row
 from abshape_cli.abstraction.vae import ConvVAE, to_tensor
+from abshape_cli.agents.dqn import q_row
+from abshape_cli.envs.car_racing import vae_frame
 
 
 class LatentEncoder:
@@ -41,11 +41,12 @@ class LatentStack:
     """The latents of the last ``stack`` frames, the oldest first, padded with the first at a reset."""
 
     def __init__(self, encoder: LatentEncoder, stack: int = 4):
-        self.encoder, self.frames = encoder, deque(maxlen=stack)
+        self.encoder, self.stack = encoder, stack
+        self.frames: deque[np.ndarray] = deque(maxlen=stack)
 
     def reset(self, frame: np.ndarray) -> np.ndarray:
         z = self.encoder(frame)
-        self.frames.extend([z] * self.frames.maxlen)
+        self.frames.extend([z] * self.stack)
         return np.concatenate(self.frames)
 
     def push(self, frame: np.ndarray) -> np.ndarray:

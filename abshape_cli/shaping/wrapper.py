@@ -19,7 +19,6 @@ import gymnasium as gym
 from abshape_cli.config import SHAPE_ON
 
 
-
 class Potential(Protocol):
     def abstract_state(self, obs) -> int: ...
     def value(self, z: int) -> float: ...

@@ -1,0 +1,295 @@
+"""Seed-batched MLP DQN: S independent seeds trained in one process, their networks stacked (issue 14).
+
+Why: a 2x64 Q-network on a CPU spends most of an update in framework overhead (op dispatch, autograd
+bookkeeping, the optimiser's Python), not in arithmetic. Stacking S seeds' weights into [S, …] tensors
+and doing one batched matmul per layer (``torch.baddbmm``/``torch.bmm``) pays that overhead once for
+all S. The backward pass is written out by hand (the three matmuls and the ReLU masks of each layer,
+the Huber gradient by ``aten.smooth_l1_loss_backward``) into preallocated gradient stacks, so no autograd
+graph is built either. Measured on one core (``benchmarks/batched_dqn_speed.py``): see the table in
+that script's output; the headline is in the report of issue 14.
+
+The algorithm is :func:`~abshape_cli.agents.dqn.train_dqn`'s, seed by seed: each seed has its own
+environment, replay (uniform, same capacity), ε schedule by episode, warm-up ``learning_starts`` and
+``train_frequency`` on its own step count, Huber loss, bootstrap masked on termination only (truncation
+bootstraps), its own Adam (the fused kernel, called on per-seed views of the stacks with per-seed step
+counts, so bias correction is each seed's own even if seeds were to update at different times), its own
+gradient-norm clip, and a soft target update after each of its updates. Seeds never interact: each env
+steps on its own, a seed that has played all its episodes stops (its network leaves the stacks) while the
+others go on.
+
+Bit for bit: a batched seed *is* the single-seed ``train_dqn`` run with that seed — same initial
+weights (built by :func:`~abshape_cli.agents.dqn.q_network` after ``torch.manual_seed(seed)``, then
+stacked), same numpy stream for ε draws and replay sampling (``default_rng(seed)``, drawn in the same
+order), same ``env.reset(seed=seed)``, and every floating-point operation the same kernel on the same
+numbers: per-slice MKL gemm in ``bmm`` rounds exactly as ``mm`` does, the fused Adam kernel runs on
+each seed's own views, and the elementwise and reduction ops do not depend on the batch dimension. With
+torch 2.13 (MKL 2024.2, AVX-512) every returned weight and every per-episode metric except the
+wall-clock ``time`` is bitwise equal to ``train_dqn``'s (``tests/test_batched_dqn.py`` checks it on
+Mountain Car; so does seed 0 batched with [0, 1] against [0, 2, 3]). That identity rests on those
+kernels, not on a guarantee: another BLAS, CPU or torch version could round a batched gemm differently,
+which is why the test exists — if it fails, the batched and single engines still run the same algorithm
+but are no longer interchangeable run for run. MLP only (no ``frames``), CPU only, one torch thread.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from abshape_cli.agents.dqn import DQNResult, Episodes, epsilon_at, greedy_action, q_network
+from abshape_cli.config import DQNConfig
+from abshape_cli.errors import check
+
+BETAS = (0.9, 0.999)
+EPS = 1e-8
+"""torch.optim.Adam's defaults, which :func:`~abshape_cli.agents.dqn.q_learner` uses."""
+_MEAN, _NONE = 1, 0  # aten reduction codes
+
+
+class BatchedLearner:
+    """S MLP Q-learners stacked: online and target weights [S, out, in], biases [S, out], Adam moments
+    alike, and each seed's own Adam step count (``counts``; as a float32 tensor too, which the fused kernel
+    reads). ``keys``: the state_dict names of :func:`q_network`'s parameters, in order."""
+
+    def __init__(self, params: list[torch.Tensor], target: list[torch.Tensor], exp_avg: list[torch.Tensor],
+                 exp_avg_sq: list[torch.Tensor], counts: list[int], keys: list[str]):
+        self.params, self.target, self.exp_avg, self.exp_avg_sq = params, target, exp_avg, exp_avg_sq
+        self.counts, self.keys = list(counts), keys
+        self.step = torch.tensor(self.counts, dtype=torch.float32)
+        self.grads = [torch.zeros_like(p) for p in params]
+        self.seeds = params[0].shape[0]
+        self._stacks = (params, self.grads, exp_avg, exp_avg_sq)
+        # per-seed views of every stack, made once: the optimiser can work on these, seed by seed
+        self._views = [[[t[s] for t in stack] for s in range(self.seeds)] for stack in self._stacks]
+        self._target_views = [[t[s] for t in target] for s in range(self.seeds)]
+        self._step_views = [self.step[s] for s in range(self.seeds)]
+        self._lists: dict[tuple[int, ...] | None, tuple[list[torch.Tensor], ...]] = {}
+
+    @classmethod
+    def from_networks(cls, networks: list[list[torch.Tensor]], keys: list[str]) -> BatchedLearner:
+        """Stack S seeds' parameter lists (W1, b1, W2, b2, …); targets start as copies, Adam at zero."""
+        params = [torch.stack([net[i].detach() for net in networks]).contiguous() for i in range(len(keys))]
+        return cls(params, [p.clone() for p in params], [torch.zeros_like(p) for p in params],
+                   [torch.zeros_like(p) for p in params], [0] * len(networks), keys)
+
+    def select(self, keep: list[int]) -> BatchedLearner:
+        """The learner of the seeds at positions ``keep`` only (copies; values unchanged)."""
+        index = torch.tensor(keep)
+        pick = [[t.index_select(0, index).contiguous() for t in stack]
+                for stack in (self.params, self.target, self.exp_avg, self.exp_avg_sq)]
+        return BatchedLearner(*pick, [self.counts[s] for s in keep], self.keys)
+
+    def state_dict(self, s: int) -> dict:
+        """Seed ``s``'s online network as :func:`q_network`'s state_dict (what ``train_dqn`` returns)."""
+        return {key: p[s].clone() for key, p in zip(self.keys, self.params)}
+
+    def numpy_weights(self, s: int) -> list[np.ndarray]:
+        """Seed ``s``'s online weights as numpy arrays sharing the stacks' memory (for greedy_action)."""
+        return [p[s].numpy() for p in self.params]
+
+    def _adam_lists(self, seeds: tuple[int, ...] | None):
+        """(params, grads, m, v, steps) for ``_fused_adam_``: per-seed views of ``seeds``, or with None (every
+        seed, all at the same step count) the whole stacks of the parameters whose per-seed size is a
+        multiple of 64 elements and per-seed views of the rest. The fused kernel rounds a vectorised element
+        and a scalar-tail element differently, so a stack may stand in for its seeds only where each seed's
+        slice lies on vector boundaries, as the seed's own tensor does (checked bitwise by the tests)."""
+        if seeds not in self._lists:
+            if seeds is None:
+                whole = [i for i, p in enumerate(self.params) if p[0].numel() % 64 == 0]
+                rest = [i for i in range(len(self.params)) if i not in whole]
+                lists = [[stack[i] for i in whole] + [per_seed[s][i] for s in range(self.seeds) for i in rest]
+                         for stack, per_seed in zip(self._stacks, self._views)]
+                steps = [self._step_views[0]] * len(whole) + [self._step_views[s] for s in range(self.seeds)
+                                                              for _ in rest]
+            else:
+                lists = [[t for s in seeds for t in per_seed[s]] for per_seed in self._views]
+                steps = [self._step_views[s] for s in seeds for _ in self.params]
+            self._lists[seeds] = (*lists, steps)
+        return self._lists[seeds]
+
+    def forward(self, params: list[torch.Tensor], obs: torch.Tensor) -> list[torch.Tensor]:
+        """The MLP on [S, B, in]: the ReLU outputs of each hidden layer, then Q [S, B, actions]."""
+        out = []
+        for i in range(0, len(params) - 2, 2):
+            obs = torch.baddbmm(params[i + 1].unsqueeze(1), obs, params[i].transpose(1, 2)).relu_()
+            out.append(obs)
+        out.append(torch.baddbmm(params[-1].unsqueeze(1), obs, params[-2].transpose(1, 2)))
+        return out
+
+    def update(self, obs, action, reward, next_obs, terminated, cfg: DQNConfig,
+               seeds: tuple[int, ...] | None = None) -> torch.Tensor:
+        """One gradient step per seed in ``seeds`` (all when None) on its own batch (row s of each
+        [S, B, …] tensor); rows of other seeds are computed and discarded. Returns the S Huber losses.
+        Same arithmetic as :func:`~abshape_cli.agents.dqn.update` on each seed."""
+        with torch.no_grad():
+            # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a'), as in dqn.update
+            next_q = self.forward(self.target, next_obs)[-1].max(dim=2).values
+            td_target = reward + cfg.gamma * (1.0 - terminated) * next_q
+            acts = self.forward(self.params, obs)
+            q_taken = acts[-1].gather(2, action.unsqueeze(2)).squeeze(2)
+            batch = q_taken.shape[1]
+            losses = torch.nn.functional.smooth_l1_loss(q_taken, td_target, reduction="none").mean(dim=1)
+            # d mean-Huber / dQ(s, a) for each seed's own mean: grad_output 1 over a batch of B, as
+            # backward() of the per-seed mean loss gives it
+            grad_q_taken = torch.ops.aten.smooth_l1_loss_backward(
+                torch.full_like(q_taken, 1.0 / batch), q_taken, td_target, _NONE, 1.0)
+            grad = torch.zeros_like(acts[-1]).scatter_add_(2, action.unsqueeze(2), grad_q_taken.unsqueeze(2))
+            inputs = [obs, *acts[:-1]]
+            for layer in range(len(self.params) // 2 - 1, -1, -1):
+                w, x = 2 * layer, inputs[layer]
+                torch.bmm(grad.transpose(1, 2), x, out=self.grads[w])
+                torch.sum(grad, dim=1, out=self.grads[w + 1])
+                if layer:
+                    grad = torch.ops.aten.threshold_backward(torch.bmm(grad, self.params[w]), x, 0)
+            every = seeds is None or sorted(seeds) == list(range(self.seeds))
+            # None: every seed steps, all at the same count, so whole stacks may stand in for their seeds
+            seeds = None if every and len(set(self.counts)) == 1 else tuple(range(self.seeds) if every else seeds)
+            if seeds == ():
+                return losses
+            for s in range(self.seeds) if seeds is None else seeds:
+                if cfg.max_grad_norm is not None:
+                    _clip(self._views[1][s], cfg.max_grad_norm)
+                self.counts[s] += 1
+            if seeds is None:
+                self.step.add_(1)
+            else:
+                for s in seeds:
+                    self.step[s] += 1
+            params, grads, exp_avg, exp_avg_sq, steps = self._adam_lists(seeds)
+            torch._fused_adam_(params, grads, exp_avg, exp_avg_sq, [], steps, lr=cfg.learning_rate,
+                               beta1=BETAS[0], beta2=BETAS[1], weight_decay=0.0, eps=EPS, amsgrad=False,
+                               maximize=False)
+            # soft target update θ' ← θ' + τ(θ − θ'); lerp rounds alike in a stack and in a seed's own tensor
+            if seeds is None:
+                torch._foreach_lerp_(self.target, self.params, cfg.tau)
+            else:
+                torch._foreach_lerp_([t for s in seeds for t in self._target_views[s]],
+                                     [t for s in seeds for t in self._views[0][s]], cfg.tau)
+        return losses
+
+
+def _clip(grads: list[torch.Tensor], max_norm: float) -> None:
+    """``clip_grad_norm_(…, foreach=True)`` on one seed's gradients: the same norms, coefficient, scaling."""
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2)), 2)
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+
+
+def initial_network(n_inputs: int, n_actions: int, cfg: DQNConfig, seed: int) -> torch.nn.Sequential:
+    """The online network ``train_dqn`` starts from with ``seed`` (``q_learner`` builds it first, right
+    after ``torch.manual_seed(seed)``)."""
+    torch.manual_seed(seed)
+    return q_network(n_inputs, n_actions, cfg.hidden)
+
+
+class _Replay:
+    """S uniform replays in stacked arrays [S, capacity, …], each with its own size, position and
+    generator; the same contents and the same draws as one :class:`~abshape_cli.agents.replay.ReplayBuffer`
+    per seed, gathered for all seeds at once."""
+
+    def __init__(self, seeds: int, capacity: int, obs_shape: tuple[int, ...], rngs: list[np.random.Generator]):
+        self.capacity, self.rngs = capacity, rngs
+        self.obs = np.zeros((seeds, capacity, *obs_shape), dtype=np.float32)
+        self.next_obs = np.zeros((seeds, capacity, *obs_shape), dtype=np.float32)
+        self.action = np.zeros((seeds, capacity), dtype=np.int64)
+        self.reward = np.zeros((seeds, capacity), dtype=np.float32)
+        self.terminated = np.zeros((seeds, capacity), dtype=np.float32)
+        self.size = [0] * seeds
+        self.position = [0] * seeds
+
+    def add(self, s: int, obs, action: int, reward: float, next_obs, terminated: bool) -> None:
+        i = self.position[s]
+        self.obs[s, i], self.action[s, i], self.reward[s, i] = obs, action, reward
+        self.next_obs[s, i], self.terminated[s, i] = next_obs, terminated
+        self.position[s] = (i + 1) % self.capacity
+        self.size[s] = min(self.size[s] + 1, self.capacity)
+
+    def sample(self, seeds: list[int], batch_size: int) -> tuple[torch.Tensor, ...]:
+        """One batch per seed in ``seeds`` (replay rows), stacked [len(seeds), B, …] as tensors."""
+        flat = np.concatenate([self.rngs[s].integers(self.size[s], size=batch_size) + s * self.capacity
+                               for s in seeds])
+        return tuple(torch.from_numpy(a.reshape(-1, *a.shape[2:]).take(flat, axis=0).reshape(
+            len(seeds), batch_size, *a.shape[2:]))
+            for a in (self.obs, self.action, self.reward, self.next_obs, self.terminated))
+
+
+def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
+                      on_episode: Callable[[int, int], None] | None = None) -> list[DQNResult]:
+    """``train_dqn(envs[i], cfg, seed=seeds[i])`` for every i, in one process with one batched update
+    per step for all seeds that update. ``on_episode(i, episodes_done)`` after each of seed i's episodes.
+    Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is seconds since this call began."""
+    check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
+          (len(envs), len(seeds)))
+    n_seeds = len(seeds)
+    obs_shape = envs[0].observation_space.shape
+    n_actions = int(envs[0].action_space.n)
+    for env in envs:
+        check(env.observation_space.shape == obs_shape and int(env.action_space.n) == n_actions,
+              "the same observation shape and action count for every seed",
+              (env.observation_space.shape, env.action_space))
+    n_inputs = int(np.prod(obs_shape))
+    nets = [initial_network(n_inputs, n_actions, cfg, seed) for seed in seeds]
+    keys = list(nets[0].state_dict())
+    learner = BatchedLearner.from_networks([list(net.parameters()) for net in nets], keys)
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    replay = _Replay(n_seeds, cfg.buffer_size, obs_shape, rngs)
+    metrics = [{key: np.zeros(cfg.episodes) for key in Episodes._fields} for _ in seeds]
+    results: list[DQNResult | None] = [None] * n_seeds
+
+    active = list(range(n_seeds))  # seeds still playing, in the order of the learner's stacks
+    weights = [learner.numpy_weights(k) for k in range(n_seeds)]
+    t0 = time.perf_counter()
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
+    episode = [0] * n_seeds
+    epsilon = [epsilon_at(0, cfg) for _ in seeds]
+    learner_return = [0.0] * n_seeds
+    losses: list[list[float]] = [[] for _ in seeds]
+    steps = 0  # every seed still playing has taken this many steps: they step in lockstep
+    while active:
+        ended = []
+        for k, s in enumerate(active):
+            rng = rngs[s]
+            if rng.random() < epsilon[s]:
+                action = int(rng.integers(n_actions))
+            else:
+                action = greedy_action(weights[k], obs[s])
+            next_obs, reward, terminated, truncated, info = envs[s].step(action)
+            replay.add(s, obs[s], action, reward, next_obs, terminated)
+            obs[s] = next_obs
+            learner_return[s] += reward
+            if terminated or truncated:
+                ended.append((k, s, info))
+        steps += 1
+        # train_dqn's condition on its step count, the same for all: every active seed updates, or none
+        if steps >= cfg.learning_starts and steps % cfg.train_frequency == 0:
+            seed_losses = learner.update(*replay.sample(active, cfg.batch_size), cfg).tolist()
+            for k, s in enumerate(active):
+                losses[s].append(seed_losses[k])
+        finished = []
+        for k, s, info in ended:
+            stats = info.get("episode", {"r": learner_return[s], "l": 0})
+            row = (float(stats["r"]), learner_return[s], int(stats["l"]), time.perf_counter() - t0, epsilon[s],
+                   float(np.mean(losses[s])) if losses[s] else float("nan"))
+            for key, value in zip(Episodes._fields, row):
+                metrics[s][key][episode[s]] = value
+            episode[s] += 1
+            if on_episode:
+                on_episode(s, episode[s])
+            if episode[s] == cfg.episodes:
+                results[s] = DQNResult(q_network=learner.state_dict(k),
+                                       episodes=Episodes(**metrics[s]))
+                finished.append(k)
+            else:
+                obs[s], _ = envs[s].reset()
+                epsilon[s] = epsilon_at(episode[s], cfg)
+                learner_return[s], losses[s] = 0.0, []
+        if finished:  # the finished seeds leave the stacks; the others keep their values
+            keep = [k for k in range(len(active)) if k not in finished]
+            active = [active[k] for k in keep]
+            if active:
+                learner = learner.select(keep)
+                weights = [learner.numpy_weights(k) for k in range(len(active))]
+    return results  # type: ignore[return-value]
