@@ -9,6 +9,7 @@ every error about the options stay fast.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from collections.abc import Mapping
 from contextlib import contextmanager
@@ -22,6 +23,9 @@ from typer.core import TyperGroup
 
 from abshape_cli.errors import AbshapeError
 
+INTERRUPTED = 130
+"""The exit code of a command stopped by Ctrl-C (128 + SIGINT), as shells expect."""
+
 
 class OneLineErrors(TyperGroup):
     """Usage errors (an unknown option, a value of the wrong type) as one line and exit code 2."""
@@ -30,6 +34,8 @@ class OneLineErrors(TyperGroup):
         try:
             result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
             code = result if isinstance(result, int) else 0
+            if code == INTERRUPTED:  # typer turns Ctrl-C into exit code 130
+                raise KeyboardInterrupt
         except typer.TyperException as error:  # typer's (vendored) click usage errors
             if type(error).__name__ == "NoArgsIsHelpError":  # `abshape` alone: the help, not an error
                 typer.echo(error.format_message())
@@ -38,9 +44,14 @@ class OneLineErrors(TyperGroup):
                 where = f" (see '{error.ctx.command_path} --help')" if getattr(error, "ctx", None) else ""
                 typer.echo(f"error: {' '.join(error.format_message().split())}{where}", err=True)
                 code = error.exit_code
-        except typer.Abort:
-            typer.echo("aborted", err=True)
-            code = 1
+        except (typer.Abort, KeyboardInterrupt):
+            typer.echo("interrupted: every stage that finished is kept; run the same command again to continue",
+                       err=True)
+            if standalone_mode:  # the stages are recorded; torch's teardown after an interrupted run
+                sys.stdout.flush()  # takes seconds, and Ctrl-C must answer within two
+                sys.stderr.flush()
+                os._exit(INTERRUPTED)
+            code = INTERRUPTED
         if standalone_mode:
             sys.exit(code)
         return code
@@ -120,6 +131,9 @@ def progress_bars(quiet: bool):
 
 def show(result, as_json: bool, columns: tuple[str, ...] = ("id", "kind", "status", "seed", "duration_s", "reused")) -> None:
     records = result if isinstance(result, list) else [result]
+    for record in records:  # a stage whose result cannot help says so, also under --json (on stderr)
+        for warning in (record.get("summary") or {}).get("warnings", []):
+            typer.echo(f"warning: {record['id'][:8]}: {warning}", err=True)
     if as_json:
         typer.echo(json.dumps(result, default=str, indent=2))
         return
@@ -161,10 +175,10 @@ def _names(text: str | None) -> tuple[str, ...] | None:
 
 
 def configure(base, env: str, options: dict[str, Any], keys: Mapping[str, str | None], config_file: Path | None,
-              settings: list[str] | None):
+              settings: list[str] | None) -> tuple[Any, dict[str, str]]:
     """``base`` with the options the user gave (each mapped to its setting by ``keys``: ``None`` for an
-    option the caller uses itself), then the TOML file, then ``--set``. An option that has no meaning on
-    ``env`` is refused, not ignored."""
+    option the caller uses itself), then the TOML file, then ``--set``; and, for each setting changed,
+    where it came from. An option that has no meaning on ``env`` is refused, not ignored."""
     from abshape_cli.config import apply_settings, flatten, parse_settings
     from abshape_cli.envs import FAMILIES, env_family
 
@@ -174,16 +188,23 @@ def configure(base, env: str, options: dict[str, Any], keys: Mapping[str, str | 
             raise AbshapeError(f"{_option(name)} does not apply to {env} ({FAMILIES[env_family(env)]}); there "
                                f"the options are: {', '.join(map(_option, keys))}")
     changes: dict[str, Any] = {}
+    sources: dict[str, str] = {}
     if config_file is not None:
         import tomllib
 
         try:
-            changes |= flatten(tomllib.loads(config_file.read_text()))
+            from_file = flatten(tomllib.loads(config_file.read_text()))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
             raise AbshapeError(f"--config {config_file} is not a readable TOML file ({error})") from None
-    changes |= {key: given[name] for name, key in keys.items() if key is not None and name in given}
-    changes |= parse_settings(settings or [])
-    return apply_settings(base, changes)
+        changes |= from_file
+        sources |= dict.fromkeys(from_file, f"--config {config_file}")
+    for name, key in keys.items():
+        if key is not None and name in given:
+            changes[key], sources[key] = given[name], _option(name)
+    from_set = parse_settings(settings or [])
+    changes |= from_set
+    sources |= {key: f"--set {key}" for key in from_set}
+    return apply_settings(base, changes), sources
 
 
 def _option(name: str) -> str:
@@ -235,7 +256,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
         options = {"partitions": _bins(partitions), "explore_partitions": _bins(explore_partitions),
                    "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names}
         base = preset(env, names=_names(names), profile=profile)
-        cfg = configure(base, env, options, keys, config_file, settings)
+        cfg, _ = configure(base, env, options, keys, config_file, settings)
         with progress_bars(as_json) as report:
             result = _stages().run_stage(open_store(store), stage, cfg, seed or 0, force=force, report=report)
     show(result, as_json)
@@ -260,14 +281,14 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
                 raise AbshapeError("--explore builds a UPSA AMDP; --env/--tiling/--abstraction/--map are for Flag Collection")
             run_store = existing_store(store)
             base = stored_preset(run_store, explore_id, "explore")
-            cfg = configure(base, base.env, {"reward": reward, "goal": goal},
-                            {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
+            cfg, _ = configure(base, base.env, {"reward": reward, "goal": goal},
+                               {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
             result = _stages().run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
         elif env is not None and env_family(env) == "flag":
             if reward or goal:
                 raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
-            cfg = configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
-                            config_file, settings)
+            cfg, _ = configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
+                               config_file, settings)
             result = _stages().run_stage(open_store(store), "knowledge-amdp", cfg, force=force)
         else:
             raise AbshapeError("give --explore ID (UPSA) or --env abshape/FlagCollection-<map>-v0 with --tiling K or "
@@ -288,8 +309,8 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
 
         run_store = existing_store(store)
         base = stored_preset(run_store, amdp_id, "amdp")
-        cfg = configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
-                        {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"}, config_file, settings)
+        cfg, _ = configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
+                           {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"}, config_file, settings)
         result = _stages().run_stage(run_store, "solve", cfg, parent=amdp_id, force=force)
     show(result, as_json)
 
@@ -312,7 +333,7 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
         options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _bins(snapshots),
                    "device": device}
         keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
-        cfg = configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file, settings)
+        cfg, _ = configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file, settings)
         with progress_bars(as_json) as report:
             result = _stages().run_stage(run_store, "vae", cfg, seed or 0, parent=explore_id, force=force, report=report)
     show(result, as_json)
@@ -320,7 +341,7 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
 
 @app.command()
 def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Flag Collection); abstract or lpsa (CarRacing).")] = "upsa",
-          env: Env = "MountainCar-v0",
+          env: Annotated[str | None, typer.Option("--env", help="Environment id (default: MountainCar-v0, or the environment of the stage given with --explore/--amdp/--solve).")] = None,
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
@@ -339,6 +360,10 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           vae: Annotated[str | None, typer.Option("--vae", rich_help_panel="CarRacing", help="abstract / lpsa: id of a finished train-vae.")] = None,
           abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel="CarRacing", help="lpsa: the abstract agent's episodes (default: the profile's).")] = None,
           device: Annotated[str | None, typer.Option(rich_help_panel="CarRacing", help="dqn / lpsa: where the CNN ground agent learns: auto (a GPU when there is one; the default), cpu or cuda.")] = None,
+          explore_id: Annotated[str | None, typer.Option("--explore", rich_help_panel="Stages you built", help="upsa: train on this finished exploration (its AMDP and solve are built or reused).")] = None,
+          amdp_id: Annotated[str | None, typer.Option("--amdp", rich_help_panel="Stages you built", help="upsa, qlambda: train on this finished AMDP (solved or reused first).")] = None,
+          solve_id: Annotated[str | None, typer.Option("--solve", rich_help_panel="Stages you built", help="upsa, qlambda: shape with this finished solve.")] = None,
+          allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="Train even when the solved AMDP's values are all equal (the shaping then changes nothing).")] = False,
           profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train DQN (plain, UPSA, MRL) on a control task, Q(λ) on Flag Collection (plain, tiles, rooms), or on
@@ -351,7 +376,9 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         from abshape_cli.methods import method as find_method
         from abshape_cli.presets import preset
 
-        recipe = find_method(method).recipe(env)
+        built = [(kind, sid) for kind, sid in (("explore", explore_id), ("amdp", amdp_id), ("solve", solve_id)) if sid]
+        if len(built) > 1:
+            raise AbshapeError("give at most one of --explore, --amdp and --solve (each brings the stages before it)")
         chosen = parse_seeds(seed, seeds)
         if jobs < 1:
             raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
@@ -361,17 +388,39 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                    "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
                    "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
                    "device": device}
-        keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
-        base = preset(env, names=_names(names), map_file=map_file, abstraction=abstraction, tile=tiling,
-                      profile=profile)
-        config = configure(base, env, options, keys, config_file, settings)
-        from abshape_cli.store import existing_store, open_store
+        if built:  # the environment and the upstream configuration are the stored stage's
+            from abshape_cli.store import existing_store, stored_preset
 
-        # an input's id prefix is resolved in an existing store, before any store is created
-        run_store = existing_store(store) if vae is not None else open_store(store)
+            run_store = existing_store(store)
+            base = stored_preset(run_store, built[0][1], built[0][0])
+            if env is not None and env != base.env:
+                raise AbshapeError(f"--env {env} contradicts --{built[0][0]} {built[0][1]}, a stage on {base.env}")
+            env = base.env
+        else:
+            env = env or "MountainCar-v0"
+            base = preset(env, names=_names(names), map_file=map_file, abstraction=abstraction, tile=tiling,
+                          profile=profile)
+        recipe = find_method(method).recipe(env)
+        keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
+        config, sources = configure(base, env, options, keys, config_file, settings)
+        after = None
+        if built:
+            kind, sid = built[0]
+            fixed = _stages().fixed_sections(method, config, kind)
+            for key, source in sources.items():
+                if key.split(".")[0] in fixed:
+                    raise AbshapeError(f"{source} contradicts --{kind} {sid}: that stage (and those before it) fixed "
+                                       f"the {key.split('.')[0]} configuration; drop the option or build a new stage")
+            after = (kind, sid)
+        else:
+            from abshape_cli.store import existing_store, open_store
+
+            # an input's id prefix is resolved in an existing store, before any store is created
+            run_store = existing_store(store) if vae is not None else open_store(store)
         with progress_bars(as_json) as report:
-            result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, jobs=jobs,
-                                        force=force, report=report)
+            result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, after=after,
+                                           jobs=jobs, force=force, allow_flat_potential=allow_flat_potential,
+                                           report=report)
     show(result, as_json)
 
 

@@ -229,9 +229,14 @@ def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: R
     goal = goal_mask(cfg.goal, partition.names, partition.centres())
     amdp = build_amdp(partition.n_states, exploration.src, exploration.dst, exploration.reward,
                       exploration.starts, goal, cfg.reward_mode)
+    summary = coverage(amdp)
+    if not summary["goal_states_reached"]:
+        summary["warnings"] = ["the exploration never reached a goal abstract state: no seen state has a path to a "
+                               "goal, so the potential will be flat; explore longer, coarser, or with a larger "
+                               "--action-repeat, or check the goal"]
     out = StageResult(artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
                                  "partition.json": json.dumps(partition.to_dict()).encode()},
-                      summary=coverage(amdp), duration_s=time.perf_counter() - t0)
+                      summary=summary, duration_s=time.perf_counter() - t0)
     return out, dataclasses.replace(upstream, amdp=BuiltAMDP(stage_id, amdp, partition, cfg.reward_mode))
 
 
@@ -265,7 +270,11 @@ def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstr
         duration_s=result.seconds,
     )
     abstraction = Abstraction(stage_id, built.partition, built.amdp, result.values, cfg, built.reward_mode)
-    return out, dataclasses.replace(upstream, abstraction=abstraction)
+    upstream = dataclasses.replace(upstream, abstraction=abstraction)
+    if flat_potential(upstream):
+        out.summary["warnings"] = ["every abstract state has the same value: shaping with this potential changes "
+                                   "nothing (train refuses it unless --allow-flat-potential)"]
+    return out, upstream
 
 
 def compute_rollouts(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
@@ -347,10 +356,12 @@ def _no_check(preset: AnyPreset, upstream: Upstream) -> None:
 
 @dataclass(frozen=True)
 class Stage:
-    """An upstream stage: its stored kind, its configuration (from the preset and seed), its computation,
-    and the check that refuses an input it would fail on, before anything is written."""
+    """An upstream stage: its stored kind, the preset section it is configured by, its configuration
+    (from the preset and seed), its computation, and the check that refuses an input it would fail on,
+    before anything is written."""
 
     kind: str
+    section: str
     config: Callable[[AnyPreset, int], dict]
     compute: Callable[..., tuple[StageResult, Upstream]]
     check: Callable[..., None] = _no_check
@@ -365,16 +376,24 @@ def _unseeded(section: str) -> Callable[[AnyPreset, int], dict]:
 
 
 STAGES: dict[str, Stage] = {
-    "explore": Stage("explore", _seeded("explore"), compute_explore, check_explore),
-    "rollouts": Stage("explore", _seeded("rollouts"), compute_rollouts),
-    "amdp": Stage("amdp", _unseeded("amdp"), compute_amdp, check_amdp),
-    "knowledge-amdp": Stage("amdp", _unseeded("amdp"), compute_knowledge_amdp, check_knowledge_amdp),
-    "solve": Stage("solve", _unseeded("solve"), compute_solve),
-    "vae": Stage("vae", lambda preset, seed: {**section_value(preset, "vae"), "seed": seed,
-                                              "device": section_value(preset, "device")}, compute_vae, check_vae),
-    "abstract-agent": Stage("train", lambda preset, seed: train_config("abstract", preset, seed),
+    "explore": Stage("explore", "explore", _seeded("explore"), compute_explore, check_explore),
+    "rollouts": Stage("explore", "rollouts", _seeded("rollouts"), compute_rollouts),
+    "amdp": Stage("amdp", "amdp", _unseeded("amdp"), compute_amdp, check_amdp),
+    "knowledge-amdp": Stage("amdp", "amdp", _unseeded("amdp"), compute_knowledge_amdp, check_knowledge_amdp),
+    "solve": Stage("solve", "solve", _unseeded("solve"), compute_solve),
+    "vae": Stage("vae", "vae", lambda preset, seed: {**section_value(preset, "vae"), "seed": seed,
+                                                     "device": section_value(preset, "device")},
+                 compute_vae, check_vae),
+    "abstract-agent": Stage("train", "abstract", lambda preset, seed: train_config("abstract", preset, seed),
                             compute_abstract_agent),
 }
+
+
+def flat_potential(upstream: Upstream) -> bool:
+    """True when the solved AMDP's values are all equal: F = ω(γΦ(s') − Φ(s)) then only rescales the
+    step reward by a constant, and the "shaped" learner is the plain one under another name."""
+    a = upstream.abstraction
+    return a is not None and bool(np.ptp(a.values) == 0)
 
 
 # -- training: (preset, seed, upstream, report) -> StageResult ---------------------------------------
@@ -519,12 +538,16 @@ def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstre
 
 
 def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream,
-              report: Report | None = None,
+              report: Report | None = None, *,
+              before: Callable[[StageKey, Upstream], None] | None = None,
               on_result: Callable[[StageKey, StageResult], None] | None = None) -> list[tuple[StageKey, StageResult]]:
-    """Compute ``keys`` in order, each stage reading what the ones before it produced. ``on_result`` is
-    called as each stage finishes (the driver records it at once); the results are also returned."""
+    """Compute ``keys`` in order, each stage reading what the ones before it produced. ``before`` is
+    called as each stage is about to start (the driver checks it and records it running), ``on_result``
+    as it finishes (the driver records it done at once); the results are also returned."""
     results = []
     for key in keys:
+        if before:
+            before(key, upstream)
         result, upstream = compute(key, method_name, preset, upstream, report)
         if on_result:
             on_result(key, result)

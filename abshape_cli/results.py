@@ -110,7 +110,8 @@ def full_config(store: RunStore, train: dict) -> dict:
     return config
 
 
-def group_runs(runs: list[dict], *, label_keys: list[str] | None = None, merge_versions: bool = False) -> list[RunGroup]:
+def group_runs(runs: list[dict], *, label_keys: list[str] | None = None,
+               merge_versions: bool = False) -> list[RunGroup]:
     """Runs grouped by their whole configuration but the seed (and by code version unless
     ``merge_versions``). Each group's label is its method's, followed by the values in which it differs
     from the other groups of that method on that environment (or the values of ``label_keys``)."""
@@ -139,10 +140,13 @@ def group_runs(runs: list[dict], *, label_keys: list[str] | None = None, merge_v
 
 
 def _matches(config: dict, where: dict[str, str]) -> bool:
+    """Whether ``config`` has each ``where`` value, written as the legend shows it or as ``--set`` takes it."""
     values = flat(config)
-    return all(key in values and where[key] in (str(values[key]), _shown(values[key]),
-                                                 ",".join(map(str, values[key])) if isinstance(values[key], list) else None)
-               for key in where)
+
+    def spellings(value) -> set[str]:
+        return {str(value), _shown(value), ",".join(map(str, value)) if isinstance(value, list) else str(value)}
+
+    return all(key in values and where[key] in spellings(values[key]) for key in where)
 
 
 def run_curve(store: RunStore, train: dict, label: str) -> RunCurve:
@@ -165,12 +169,14 @@ def episode_curve(store: RunStore, train: dict, label: str | None = None) -> Epi
 def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, method: list[str] | None = None,
                 where: dict[str, str] | None = None) -> list[dict]:
     """The given training runs, or every finished one on ``env`` (all environments when None) whose
-    method is one of ``method`` (any when empty) and whose configuration has each ``where`` value (``dqn.learning_rate=3e-4``)."""
+    method is one of ``method`` (any when empty) and whose configuration has each ``where`` value
+    (``dqn.learning_rate=3e-4``)."""
     if run_ids:
         runs = [{**stage, "full_config": full_config(store, stage)}
                 for stage in (done_stage(store, rid, "train") for rid in run_ids)]
     else:
-        runs = [{**stage, "full_config": full_config(store, stage)} for stage in store.stages(kind="train", status="done")
+        runs = [{**stage, "full_config": full_config(store, stage)}
+                for stage in store.stages(kind="train", status="done")
                 if (env is None or stage["config"]["env"] == env)
                 and (not method or stage["config"]["method"] in method)]
         runs = [run for run in runs if _matches(run["full_config"], where or {})]

@@ -15,7 +15,9 @@ import io
 import json
 import multiprocessing
 import queue as queue_module
+import signal
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from multiprocessing.managers import SyncManager
 
 import torch
 
@@ -40,6 +42,7 @@ from abshape_cli.pipeline import (
     StageResult,
     Upstream,
     compute,
+    flat_potential,
     load_npz,
     run_chain,
 )
@@ -122,15 +125,6 @@ def load_abstraction(store: RunStore, solve_id: str) -> Abstraction:
 
 # -- checks before any write --------------------------------------------------------------------------
 
-def check_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream) -> None:
-    """Refuse, before anything is written, an input that one of ``keys`` would fail on."""
-    for key in keys:
-        if key.name == "train":
-            method(method_name).recipe(preset.env).check(preset)
-        else:
-            STAGES[key.name].check(preset, upstream)
-
-
 def resolve_device(preset: AnyPreset) -> AnyPreset:
     """``device=auto`` → the device this machine has, before it becomes part of a stage's identity."""
     if hasattr(preset, "device"):
@@ -174,23 +168,49 @@ def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = 
             result, _ = compute(key, "", preset, upstream, report)
         write_result(store, key, result)
     except BaseException as error:
-        store.fail(key.id, f"{type(error).__name__}: {error}")
+        _stopped(store, [key.id], error)
         raise
     return {**store.get(key.id), "reused": False}
 
 
+def _stopped(store: RunStore, stage_ids: list[str], error: BaseException) -> None:
+    """Mark the stages that had not finished: ``interrupted`` after Ctrl-C (a rerun continues), else ``failed``."""
+    interrupted = isinstance(error, KeyboardInterrupt)
+    started = {stage["id"]: stage["status"] for stage in store.stages() if stage["id"] in set(stage_ids)}
+    for sid, status in started.items():  # stages the chain never reached were never recorded
+        if status in ("running", "stale"):
+            store.fail(sid, "interrupted by the user" if interrupted else f"{type(error).__name__}: {error}",
+                       status="interrupted" if interrupted else "failed")
+
+
 # -- training: a method's whole chain per seed ---------------------------------------------------------
 
-def chain(method_name: str, preset: AnyPreset, seed: int, inputs: tuple[str, ...] = ()) -> list[StageKey]:
+def chain(method_name: str, preset: AnyPreset, seed: int, inputs: tuple[str, ...] = (),
+          after: str | None = None) -> list[StageKey]:
     """The stages one seed's training consists of, upstream first; ``inputs`` are the full ids of the
-    stored stages the method reads (its first stage's parents)."""
+    stored stages its first stage reads. ``after`` (a stage kind) starts the chain after the method's
+    upstream stage of that kind: the user gave that stage, and ``inputs`` holds its id."""
     recipe = method(method_name).recipe(preset.env)
+    names = list(recipe.upstream(preset))
+    if after is not None:
+        names = names[[STAGES[n].kind for n in names].index(after) + 1:]
     keys, parents = [], inputs
-    for name in recipe.upstream(preset):
+    for name in names:
         stage = STAGES[name]
         keys.append(StageKey(name, stage.kind, stage.config(preset, seed), parents, seed))
         parents = (keys[-1].id,)
     return [*keys, StageKey("train", "train", train_config(method_name, preset, seed), parents, seed)]
+
+
+def fixed_sections(method_name: str, preset: AnyPreset, kind: str) -> list[str]:
+    """The preset sections a stored stage of ``kind`` (and the stages before it) already fixed: a
+    setting of one of them contradicts the stage the user gave."""
+    names = list(method(method_name).recipe(preset.env).upstream(preset))
+    kinds = [STAGES[n].kind for n in names]
+    if kind not in kinds:
+        raise AbshapeError(f"--method {method_name} on {preset.env} reads no {kind} stage; "
+                           f"it reads: {', '.join(kinds) or 'none'}")
+    return [STAGES[n].section for n in names[:kinds.index(kind) + 1]]
 
 
 def _plan(store: RunStore, keys: list[StageKey], upstream: Upstream, force: bool) -> tuple[list[StageKey], Upstream]:
@@ -204,93 +224,137 @@ def _plan(store: RunStore, keys: list[StageKey], upstream: Upstream, force: bool
     return keys[last_done + 1:], upstream
 
 
+def check_before(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,
+                 allow_flat_potential: bool) -> None:
+    """Refuse a stage that would fail, or a training that could not be helped by its shaping."""
+    if key.name != "train":
+        STAGES[key.name].check(preset, upstream)
+        return
+    method(method_name).recipe(preset.env).check(preset)
+    if flat_potential(upstream) and not allow_flat_potential:
+        solved = upstream.need("abstraction").stage_id
+        raise AbshapeError(f"the solved AMDP {solved} has the same value in every abstract state, so shaping with "
+                           "it changes nothing; explore longer or check the goal (or pass --allow-flat-potential)")
+
+
 def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: list[int], *,
-                inputs: dict[str, str] | None = None, jobs: int = 1, force: bool = False,
-                report: Report | None = None) -> list[dict]:
+                inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None, jobs: int = 1,
+                force: bool = False, allow_flat_potential: bool = False, report: Report | None = None) -> list[dict]:
     """Train ``method_name`` for each seed, running (or reusing) the upstream stages it needs.
-    ``inputs`` names the stored stages the method reads (``{"vae": id}``)."""
+    ``inputs`` names the stored stages the method reads (``{"vae": id}``); ``after`` = ``(kind, id)``
+    starts every seed's chain after a stored stage the user built (``train --solve ID``).
+
+    Each stage is checked and recorded ``running`` as it starts and ``done`` the moment it finishes, so
+    an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``."""
     recipe = method(method_name).recipe(preset.env)
     preset = resolve_device(preset)
     given = inputs or {}
     upstream, input_ids = Upstream(), []
     for name in recipe.inputs:  # may raise, writes nothing
-        if given.get(name) is None:
+        given_id = given.get(name)
+        if given_id is None:
             raise AbshapeError(f"--method {method_name} needs --{name} ID ({INPUTS[name]})")
-        stage_id, upstream = load(store, given[name], name, upstream)
+        stage_id, upstream = load(store, given_id, name, upstream)
         input_ids.append(stage_id)
-    chains = {seed: chain(method_name, preset, seed, tuple(input_ids)) for seed in seeds}
+    if after is not None:
+        fixed_sections(method_name, preset, after[0])  # the method reads such a stage at all
+        stage_id, upstream = load(store, after[1], after[0], upstream)
+        input_ids.append(stage_id)
+    chains = {seed: chain(method_name, preset, seed, tuple(input_ids), after[0] if after else None) for seed in seeds}
     plans = {seed: _plan(store, chains[seed], upstream, force) for seed in seeds}  # loads: may raise, writes nothing
-    for keys, loaded in plans.values():
-        check_chain(keys, method_name, preset, loaded)
-    to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
-    for keys, _ in to_run.values():
+    for keys, loaded in plans.values():  # what can be checked before anything runs (again as each stage starts)
         for key in keys:
-            _start(store, key)
+            check_before(key, method_name, preset, loaded, allow_flat_potential)
+    to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
 
-    def failed(seed: int, error: BaseException) -> None:
-        for key in to_run[seed][0]:
-            if store.get(key.id)["status"] != "done":
-                store.fail(key.id, f"{type(error).__name__}: {error}")
+    def before(key: StageKey, loaded: Upstream) -> None:
+        check_before(key, method_name, preset, loaded, allow_flat_potential)
+        _start(store, key)
 
-    with store.beating([key.id for keys, _ in to_run.values() for key in keys]):
-        if jobs <= 1 or len(to_run) <= 1:
-            for seed, (keys, loaded) in to_run.items():
-                try:
-                    run_chain(keys, method_name, preset, loaded, report,
+    if jobs <= 1 or len(to_run) <= 1:
+        for keys, loaded in to_run.values():
+            started = [key.id for key in keys]
+            try:
+                with store.beating(started):
+                    run_chain(keys, method_name, preset, loaded, report, before=before,
                               on_result=lambda key, result: write_result(store, key, result))
-                except BaseException as error:
-                    failed(seed, error)
-                    raise
-        else:
-            _run_parallel(store, method_name, preset, to_run, jobs, report, failed)
-
+            except BaseException as error:
+                _stopped(store, started, error)
+                raise
+    else:
+        _run_parallel(store, method_name, preset, to_run, jobs, report, allow_flat_potential)
     return [{**store.get(chains[seed][-1].id), "reused": seed not in to_run} for seed in seeds]
 
 
-def seed_job(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream, progress,
-             code_version: str) -> list[tuple[StageKey, StageResult]]:
-    """A worker's share: one seed's remaining stages, computed without the store. ``progress`` is a
-    queue; ``code_version`` is the coordinator's: a worker started after abshape's source changed must
-    not store under old ids."""
+def seed_job(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream, messages,
+             code_version: str, allow_flat_potential: bool) -> None:
+    """A worker's share: one seed's remaining stages, computed without the store. Progress and each
+    finished stage's result go to the coordinator through ``messages`` as they happen; ``code_version``
+    is the coordinator's: a worker started after abshape's source changed must not store under old ids."""
     if code_version != CODE_VERSION:
         raise AbshapeError("abshape's source changed while this command was running; run it again")
 
     def report(label: str, done: int, total: int) -> None:
-        progress.put_nowait((label, done, total))
+        messages.put_nowait(("progress", label, done, total))
 
-    return run_chain(keys, method_name, preset, upstream, report)
+    run_chain(keys, method_name, preset, upstream, report,
+              before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
+              on_result=lambda key, result: messages.put(("result", key, result)))
 
 
 def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset, to_run: dict, jobs: int,
-                  report: Report | None, failed) -> None:
+                  report: Report | None, allow_flat_potential: bool) -> None:
+    """Seeds in worker processes; this process writes each stage as its result arrives."""
+    started = [key.id for keys, _ in to_run.values() for key in keys]
+    for keys, _ in to_run.values():
+        for key in keys:
+            _start(store, key)
     context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
-    with context.Manager() as manager, ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
-        progress = manager.Queue()
-        futures = {pool.submit(seed_job, keys, method_name, preset, loaded, progress, CODE_VERSION): seed
-                   for seed, (keys, loaded) in to_run.items()}
-        error: BaseException | None = None
-        pending = set(futures)
-        while pending:
-            completed, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            _drain(progress, report)
-            for future in completed:
-                seed = futures[future]
-                if future.exception() is not None:
-                    failed(seed, future.exception())
-                    error = error or future.exception()
-                else:
-                    for key, result in future.result():
-                        write_result(store, key, result)
-        _drain(progress, report)
-        if error is not None:
-            raise error
+    manager = SyncManager(ctx=context)
+    manager.start(_ignore_interrupts)  # Ctrl-C is this process's to handle: it stops the workers itself
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_ignore_interrupts)
+    messages = manager.Queue()
+    error: BaseException | None = None
+    try:
+        with store.beating(started):
+            futures = {pool.submit(seed_job, keys, method_name, preset, loaded, messages, CODE_VERSION,
+                                   allow_flat_potential): seed for seed, (keys, loaded) in to_run.items()}
+            pending = set(futures)
+            while pending:
+                completed, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(messages, store, report)
+                for future in completed:
+                    raised = future.exception()
+                    if raised is not None:
+                        _stopped(store, [key.id for key in to_run[futures[future]][0]], raised)
+                        error = error or raised
+            _drain(messages, store, report)
+    except BaseException as stop:  # Ctrl-C: stop the workers now, keep what finished
+        _drain(messages, store, report)
+        for process in list(getattr(pool, "_processes", {}).values()):  # no public API stops a busy worker
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        manager.shutdown()
+        _stopped(store, started, stop)
+        raise
+    pool.shutdown()
+    manager.shutdown()
+    if error is not None:
+        raise error
 
 
-def _drain(progress, report: Report | None) -> None:
+def _ignore_interrupts() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _drain(messages, store: RunStore, report: Report | None) -> None:
+    """Handle what the workers sent: progress for the bars, finished stages for the store."""
     while True:
         try:
-            message = progress.get_nowait()
-        except queue_module.Empty:
+            message = messages.get_nowait()
+        except (queue_module.Empty, OSError, EOFError):  # empty, or the manager gone after Ctrl-C
             return
-        if report:
-            report(*message)
+        if message[0] == "result":
+            write_result(store, message[1], message[2])
+        elif report:
+            report(*message[1:])

@@ -12,9 +12,9 @@ import time
 
 import numpy as np
 from gymnasium.envs.box2d.car_racing import CarRacing
-from machine import describe
 
 from abshape_cli.envs.car_racing import FastCarRacing
+from machine import describe
 
 
 def rate(make, seed: int, steps: int = 300, repeats: int = 3) -> float:

@@ -3,7 +3,8 @@
 Both learn MountainCar-v0 for the same number of environment steps with the same network (2x64),
 learning rate, batch, replay size, warm-up, one gradient step per environment step, soft target
 updates with the same τ after every step, Huber loss, no gradient clipping (SB3's clip set to infinity)
-and one torch thread. Each is warmed up first, so one-time imports stay out of the timing. Run: `make benchmarks` (installs SB3) or `python benchmarks/dqn_speed.py`.
+and one torch thread. Each is warmed up first, so one-time imports stay out of the timing.
+Run: `make benchmarks` (installs SB3) or `python benchmarks/dqn_speed.py`.
 `--quick` (CI): 600 steps once, updates from step 200, and SB3 skipped when it is not installed.
 """
 
@@ -17,9 +18,8 @@ import time
 import gymnasium as gym
 import torch
 
-from machine import describe
-
 from abshape_cli.agents.dqn import DQNConfig, train_dqn
+from machine import describe
 
 
 def ours(steps: int, cfg: DQNConfig, seed: int) -> float:

@@ -12,9 +12,9 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from machine import describe
 
 import abshape_cli  # noqa: F401  (registers abshape/…)
+from machine import describe
 
 
 def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:

@@ -14,13 +14,13 @@ import time
 
 import numpy as np
 import torch
-from machine import describe
 
+from abshape_cli.abstraction.vae import ConvVAE, to_tensor, vae_loss
 from abshape_cli.agents.dqn import DQNConfig, q_learner, update
 from abshape_cli.agents.frame_replay import FrameReplay
-from abshape_cli.shaping.latent import LatentEncoder
 from abshape_cli.agents.replay import Batch
-from abshape_cli.abstraction.vae import ConvVAE, to_tensor, vae_loss
+from abshape_cli.shaping.latent import LatentEncoder
+from machine import describe
 
 
 def best_rate(step, calls: int, repeats: int = 3) -> float:

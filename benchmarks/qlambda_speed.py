@@ -15,14 +15,13 @@ import argparse
 import statistics
 import time
 
-from machine import describe
-
+from abshape_cli.abstraction.knowledge_amdp import knowledge_amdp, room_partition, tile_partition
+from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
 from abshape_cli.envs import make_env
 from abshape_cli.envs.flag_collection import env_id, load_layout
-from abshape_cli.abstraction.knowledge_amdp import knowledge_amdp, room_partition, tile_partition
-from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
-from abshape_cli.abstraction.value_iteration import value_iteration
+from machine import describe
 
 ENV = env_id("Standard")
 

@@ -17,14 +17,13 @@ import time
 
 import numpy as np
 
-from machine import describe
-
 from abshape_cli.abstraction.amdp import AMDP, build_amdp
-from abshape_cli.envs import make_env
 from abshape_cli.abstraction.exploration import explore
 from abshape_cli.abstraction.goal import goal_mask
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.envs import make_env
+from machine import describe
 
 GAMMA = 0.995
 
@@ -102,7 +101,8 @@ def main() -> None:
         seconds, iterations, reaching = timed(amdp, repeats)
         print(f"| {name} | {amdp.n_states:,} | {len(amdp.src):,} | {iterations} | {reaching:,} | "
               f"{seconds * 1e3:.2f} ms |")
-    print(f"plain Python Gauss-Seidel sweeps from V = 0 on the 50x50 AMDP: {plain_sweeps(cases[0][1], GAMMA) * 1e3:.0f} ms")
+    plain_ms = plain_sweeps(cases[0][1], GAMMA) * 1e3
+    print(f"plain Python Gauss-Seidel sweeps from V = 0 on the 50x50 AMDP: {plain_ms:.0f} ms")
 
 
 if __name__ == "__main__":

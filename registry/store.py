@@ -243,10 +243,13 @@ class RunStore:
              "summary": canonical_json(summary or {})},
         )
 
-    def fail(self, stage_id: str, error: str) -> None:
+    def fail(self, stage_id: str, error: str, *, status: str = "failed") -> None:
+        """Mark a stage ``failed`` (or ``interrupted``: stopped by the user, to be continued by a rerun)."""
+        if status not in ("failed", "interrupted"):
+            raise ValueError(f"Expect status failed or interrupted, actually: {status!r}")
         now = time.time()
         self.db.table("stages").update(stage_id,
-                                       {"status": "failed", "finished": now, "heartbeat": now, "error": error})
+                                       {"status": status, "finished": now, "heartbeat": now, "error": error})
 
     def _row(self, stage_id: str) -> dict | None:
         rows = list(self.db["stages"].rows_where("id = ?", [stage_id]))

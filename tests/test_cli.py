@@ -53,13 +53,14 @@ def test_goal_and_reward_options_make_a_new_amdp(cli, pipeline):
 
 def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
     common = ["--env", "MountainCar-v0", "--episodes", "2", "--seeds", "0-1"]
-    upsa = run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL)
+    tiny = ["--explore-episodes", "2", *SMALL, "--allow-flat-potential"]  # 2 episodes never reach the goal
+    upsa = run_json(cli, "train", "--method", "upsa", *common, *tiny)
     dqn = run_json(cli, "train", "--method", "dqn", *common)
     assert [r["seed"] for r in upsa] == [0, 1] and all(r["status"] == "done" for r in upsa + dqn)
     assert all(len(r["parents"]) == 1 for r in upsa) and all(r["parents"] == [] for r in dqn)
     # the upstream stages exist, and a second request reuses everything
     assert {s["kind"] for s in run_json(cli, "runs", "list")} == {"explore", "amdp", "solve", "train"}
-    again = run_json(cli, "train", "--method", "upsa", *common, "--explore-episodes", "2", *SMALL)
+    again = run_json(cli, "train", "--method", "upsa", *common, *tiny)
     assert all(r["reused"] for r in again)
 
     paths = run_json(cli, "plot", "--out", "figs/cmp", "--window", "2")["files"]
@@ -80,7 +81,9 @@ def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
 @pytest.mark.parametrize("env", ["abshape/PuddleWorld-v0", "abshape/Catcher-v0", "MountainCar-v0"])
 def test_every_method_runs_on_every_environment(cli, env):
     for method in ("dqn", "mrl", "upsa"):
-        [run] = run_json(cli, "train", "--method", method, "--env", env, "--episodes", "1", "--explore-episodes", "2")
+        flat = ["--allow-flat-potential"] if method == "upsa" else []  # 2 exploration episodes may reach no goal
+        [run] = run_json(cli, "train", "--method", method, "--env", env, "--episodes", "1", "--explore-episodes", "2",
+                         *flat)
         assert run["status"] == "done" and run["config"]["method"] == method and run["summary"]["episodes"] == 1
 
 
@@ -155,6 +158,7 @@ def test_corrupted_artifact_is_a_user_error(cli, tmp_path, pipeline):
     amdp_file.write_bytes(b"not an npz")
     before = store_state(tmp_path / STORE)
     code, _, err = cli("train", "--method", "upsa", "--episodes", "2", "--seeds", "1", "--explore-episodes", "3",
+                       "--allow-flat-potential",
                        *SMALL)
     assert code == 2 and "checksum" in err
     assert store_state(tmp_path / STORE) == before
@@ -169,7 +173,8 @@ def test_store_option_and_environment_variable(cli, tmp_path, monkeypatch):
 
 
 def test_an_omega_other_than_the_presets_is_a_curve_of_its_own(cli, tmp_path):
-    common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2", *SMALL]
+    common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2", *SMALL,
+              "--allow-flat-potential"]
     run_json(cli, "train", *common)
     run_json(cli, "train", *common, "--omega", "0.1")
     drawn = run_json(cli, "plot", "--out", "variants", "--window", "1")

@@ -32,7 +32,8 @@ def test_tilings_and_omegas_of_q_lambda_are_apart():
     def q(tile, omega):
         return {"method": "qlambda", "env": "abshape/FlagCollection-Standard-v0",
                 "amdp": {"abstraction": "tiling", "tile": tile, "layout": "x" * 100}, "omega": omega}
-    runs = [_run(q(5, 20.0), 100), _run(q(5, 1.0), 100), _run(q(5, 20.0), 101), _run(q(5, 1.0), 101), _run(q(7, 1.0), 0)]
+    runs = [_run(q(5, 20.0), 100), _run(q(5, 1.0), 100), _run(q(5, 20.0), 101), _run(q(5, 1.0), 101),
+            _run(q(7, 1.0), 0)]
     labels = {g.label: g.seeds for g in group_runs(runs)}
     assert labels == {"5×5 tiles, ω = 1": [100, 101], "5×5 tiles, ω = 20": [100, 101], "7×7 tiles": [0]}
 
@@ -49,7 +50,7 @@ def test_code_versions_are_apart_unless_merged_and_a_seed_is_never_counted_twice
 
 def test_plot_json_lists_the_groups_and_filters_pick_runs(cli):
     common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2",
-              "--seeds", "0-1", "--explore-partitions", "3,3"]
+              "--seeds", "0-1", "--explore-partitions", "3,3", "--allow-flat-potential"]
     run_json(cli, "train", *common, "--partitions", "10,10")
     run_json(cli, "train", *common, "--partitions", "6,6")
     run_json(cli, "train", "--method", "dqn", "--episodes", "1")
@@ -58,4 +59,5 @@ def test_plot_json_lists_the_groups_and_filters_pick_runs(cli):
         ("upsa, partitions 10×10", (0, 1)), ("upsa, partitions 6×6", (0, 1)), ("dqn", (0,))}
     only = run_json(cli, "plot", "--where", "explore.partitions=6,6", "--out", "only", "--window", "1")
     assert [(g["label"], len(g["runs"])) for g in only["groups"]] == [("upsa", 2)]
-    assert [g["method"] for g in run_json(cli, "plot", "--method", "dqn", "--out", "d", "--window", "1")["groups"]] == ["dqn"]
+    dqn_only = run_json(cli, "plot", "--method", "dqn", "--out", "d", "--window", "1")["groups"]
+    assert [g["method"] for g in dqn_only] == ["dqn"]

@@ -14,7 +14,8 @@ from abshape_cli.presets import PRESETS, lpsa_preset, preset
 from cli_helpers import STORE, assert_user_error, run_json
 
 ACROBOT = ["--env", "Acrobot-v1", "--partitions", "3,3,3,3,3,3", "--explore-partitions", "2,2,2,2,2,2",
-           "--goal", "-x0 - (x0*x2 - x1*x3) > 1", "--episodes", "1", "--explore-episodes", "2"]
+           "--goal", "-x0 - (x0*x2 - x1*x3) > 1", "--episodes", "1", "--explore-episodes", "2",
+           "--allow-flat-potential"]
 
 
 def test_import_registers_every_abshape_environment():
@@ -127,9 +128,11 @@ def test_set_and_config_file_reach_the_stored_configuration(cli, tmp_path):
 
 def test_two_jobs_train_seeds_in_worker_processes(cli):
     runs = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "2", "--seeds", "0-1",
+                    "--allow-flat-potential",
                     "--jobs", "2", "--partitions", "10,10", "--explore-partitions", "3,3")
     assert [r["seed"] for r in runs] == [0, 1] and all(r["status"] == "done" and not r["reused"] for r in runs)
     serial = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "2",
+                      "--allow-flat-potential",
                       "--seeds", "0-1", "--partitions", "10,10", "--explore-partitions", "3,3")
     assert [r["id"] for r in serial] == [r["id"] for r in runs] and all(r["reused"] for r in serial)
 
@@ -149,3 +152,89 @@ def test_two_jobs_train_seeds_in_worker_processes(cli):
 def test_bad_task_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     run_json(cli, "train", "--method", "dqn", "--episodes", "1")
     assert_user_error(cli, tmp_path / STORE, args, message)
+
+
+def test_train_on_the_stages_a_user_built(cli, tmp_path):
+    """Issue 17: explore → build-amdp → solve by hand, then `train --solve`; contradicting options refused."""
+    explored = run_json(cli, "explore", "--partitions", "10,10", "--explore-partitions", "5,5", "--episodes", "200",
+                        "--action-repeat", "16")
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "position > 0.4", "--reward",
+                    "step-penalty")
+    solved = run_json(cli, "solve", "--amdp", amdp["id"])
+    assert amdp["summary"]["goal_states_reached"] > 0 and "warnings" not in solved["summary"]
+    [run] = run_json(cli, "train", "--method", "upsa", "--solve", solved["id"][:8], "--episodes", "1")
+    assert run["parents"] == [solved["id"]] and run["config"]["env"] == "MountainCar-v0"
+    [from_amdp] = run_json(cli, "train", "--method", "upsa", "--amdp", amdp["id"], "--episodes", "1")
+    assert from_amdp["id"] == run["id"] and from_amdp["reused"]  # the same solve, found again
+    [other_solve] = run_json(cli, "train", "--method", "upsa", "--amdp", amdp["id"], "--episodes", "1",
+                             "--set", "solve.tol=1e-3")
+    assert other_solve["parents"] != [solved["id"]]
+    for args, message in [
+        (["--solve", solved["id"], "--partitions", "20,20"], "--partitions contradicts --solve"),
+        (["--solve", solved["id"], "--goal", "position > 0"], "--goal contradicts --solve"),
+        (["--amdp", amdp["id"], "--set", "amdp.goal=position>0"], "contradicts --amdp"),
+        (["--solve", solved["id"], "--env", "abshape/Catcher-v0"], "contradicts --solve"),
+        (["--solve", amdp["id"]], "not a solve stage"),
+        (["--solve", solved["id"], "--amdp", amdp["id"]], "at most one of"),
+        (["--method", "mrl", "--solve", solved["id"]], "reads no solve stage"),
+    ]:
+        method = [] if "--method" in args else ["--method", "upsa"]
+        assert_user_error(cli, tmp_path / STORE, ["train", *method, *args], message)
+
+
+def test_a_flat_potential_is_reported_and_refused(cli, tmp_path):
+    explored = run_json(cli, "explore", "--partitions", "10,10", "--explore-partitions", "3,3", "--episodes", "2")
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"])
+    solved = run_json(cli, "solve", "--amdp", amdp["id"])
+    assert "never reached a goal" in amdp["summary"]["warnings"][0]
+    assert "same value" in solved["summary"]["warnings"][0]
+    code, _, err = cli("solve", "--amdp", amdp["id"], "--force")
+    assert code == 0 and err.count("warning:") == 1
+    assert_user_error(cli, tmp_path / STORE, ["train", "--solve", solved["id"], "--episodes", "1"], "same value")
+    [run] = run_json(cli, "train", "--solve", solved["id"], "--episodes", "1", "--allow-flat-potential")
+    assert run["status"] == "done"
+
+
+def _interrupt_during_training(tmp_path, extra: list[str]) -> tuple[int, float, str, dict]:
+    """Start a UPSA run, press Ctrl-C once training is under way; (exit code, seconds to exit, stderr,
+    status of every stage by kind)."""
+    import os
+    import signal
+    import sqlite3
+    import time
+
+    store = tmp_path / "interrupt-store"
+    process = subprocess.Popen([os.path.join(os.path.dirname(sys.executable), "abshape"), "train", "--method", "upsa",
+                                "--store", str(store), "--episodes", "500", "--explore-episodes", "3",
+                                "--partitions", "10,10", "--explore-partitions", "3,3", "--allow-flat-potential",
+                                "--json", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        time.sleep(0.5)
+        try:
+            with sqlite3.connect(store / "index.db") as conn:
+                rows = conn.execute("SELECT kind, status FROM stages").fetchall()
+        except sqlite3.OperationalError:  # the store is not made yet
+            continue
+        if {kind for kind, status in rows if status == "done"} == {"explore", "amdp", "solve"} and all(
+                status == "running" for kind, status in rows if kind == "train"):
+            break
+    time.sleep(1.5)  # well inside training's first episodes
+    process.send_signal(signal.SIGINT)
+    t0 = time.time()
+    _, err = process.communicate(timeout=60)
+    seconds = time.time() - t0
+    with sqlite3.connect(store / "index.db") as conn:
+        statuses = {}
+        for kind, status in conn.execute("SELECT kind, status FROM stages"):
+            statuses.setdefault(kind, set()).add(status)
+    return process.returncode, seconds, err, statuses
+
+
+@pytest.mark.parametrize("extra", [["--seed", "0"], ["--seeds", "0-1", "--jobs", "2"]], ids=["serial", "two-jobs"])
+def test_ctrl_c_keeps_finished_stages_and_marks_the_running_ones_interrupted(tmp_path, extra):
+    """Issue 18: exit 130 within 2 s; exploration, AMDP and solve stay done; training is `interrupted`."""
+    code, seconds, err, statuses = _interrupt_during_training(tmp_path, extra)
+    assert code == 130 and seconds < 2.0, (code, seconds, err)
+    assert "run the same command again" in err and "Traceback" not in err, err
+    assert statuses == {"explore": {"done"}, "amdp": {"done"}, "solve": {"done"}, "train": {"interrupted"}}, statuses
