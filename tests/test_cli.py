@@ -36,7 +36,9 @@ def test_stages_chain_and_are_reused(cli, pipeline):
     assert explored["status"] == amdp["status"] == solved["status"] == "done"
     assert amdp["parents"] == [explored["id"]] and solved["parents"] == [amdp["id"]]
     assert amdp["summary"]["abstract_states"] == 100
-    assert solved["summary"]["iterations"] >= 0 and solved["summary"]["seconds"] < 1.0
+    # 3 exploration episodes never reach Mountain Car's goal: nothing to iterate, and the solve says so
+    assert solved["summary"]["iterations"] == 0 and solved["summary"]["seen_states_reaching_goal"] == 0
+    assert "same value" in solved["summary"]["warnings"][0]
     again = run_json(cli, "explore", *SMALL, "--episodes", "3", "--seed", "1")
     assert again["id"] == explored["id"] and again["reused"]
     forced = run_json(cli, "explore", *SMALL, "--episodes", "3", "--seed", "1", "--force")

@@ -87,9 +87,9 @@ def test_ground_network_learns_from_frame_replay(device):
         next_obs = np.concatenate([obs[1:], np.full((1, 96, 96), k, np.uint8)])
         replay.add(obs, k % 20, 1.0, next_obs, k == 19)
         obs = next_obs
-    before = [p.detach().clone() for p in learner.online_params]
-    loss = update(replay.sample(8), learner, DQNConfig(batch_size=8))
-    assert np.isfinite(loss) and any(not torch.equal(a, b) for a, b in zip(before, learner.online_params))
+    cfg = DQNConfig(batch_size=8, learning_rate=1e-3)
+    losses = [update(replay.sample(8), learner, cfg) for _ in range(60)]
+    assert np.isfinite(losses).all() and np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])  # it fits the replay
     assert 0 <= ground_greedy_action(learner.online_params, obs) < 20
 
 
