@@ -25,3 +25,16 @@ a report, a plot, a docstring. The new stages then record that version too; use 
 # Gymnasium's convention (as `import ale_py`): importing the package registers its environments, so
 # `import abshape_cli; gym.make("abshape/Catcher-v0")` works.
 from abshape_cli import envs as envs  # noqa: E402
+
+
+def __getattr__(name: str):
+    """The Python API (:mod:`abshape_cli.api`), loaded on first use: ``abshape.upsa_potential(...)``
+    costs nothing to ``abshape --help``."""
+    if name in __all__:
+        from abshape_cli import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'abshape_cli' has no attribute {name!r}")
+
+
+__all__ = ["upsa_potential", "load_potential", "mrl_potential", "shaped", "lpsa_shaped", "FunctionAbstraction"]

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -181,13 +182,15 @@ def configured_bounds(cfg: ExploreConfig) -> tuple[tuple[float, ...], tuple[floa
     return tuple(b for b in cfg.low if b is not None), tuple(b for b in cfg.high if b is not None)
 
 
-def resolved_bounds(cfg: ExploreConfig, seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+def resolved_bounds(cfg: ExploreConfig, seed: int,
+                    env: gym.Env | None = None) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """The configured bounds, with each unbounded dimension's replaced by the range that
-    ``cfg.range_episodes`` random episodes observe (widened by 1 where a dimension never moved)."""
+    ``cfg.range_episodes`` random episodes of ``env`` (default: ``cfg.env`` made anew) observe,
+    widened by 1 where a dimension never moved."""
     bounds = configured_bounds(cfg)
     if bounds is not None:
         return bounds
-    seen_low, seen_high = observed_range(make_env(cfg.env), episodes=cfg.range_episodes, seed=seed)
+    seen_low, seen_high = observed_range(env or make_env(cfg.env), episodes=cfg.range_episodes, seed=seed)
     low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
     high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
     return low, tuple(h if h > lo else lo + 1.0 for lo, h in zip(low, high))

@@ -76,11 +76,11 @@ def _thesis_presets() -> dict[str, ControlPreset]:
 PRESETS = _thesis_presets()
 
 
-def task_preset(env: str, names: tuple[str, ...] | None = None) -> ControlPreset:
-    """A Gymnasium task the thesis never used: every value ours, chosen before any run on such a task.
-    The partitions and the goal are the user's (they depend on the task); the rest are the usual small-
-    control defaults."""
-    spec = env_spec(env, names)
+def task_preset(env: str | EnvSpec, names: tuple[str, ...] | None = None) -> ControlPreset:
+    """A Gymnasium task the thesis never used (an id, or the spec of an environment object): every value
+    ours, chosen before any run on such a task. The partitions and the goal are the user's (they depend
+    on the task); the rest are the usual small-control defaults."""
+    spec = env_spec(env, names) if isinstance(env, str) else env
     return ControlPreset(
         # ours: 200 exploration episodes, each action held for 4 steps — Mountain Car showed that
         # least-count exploration without a repeat dithers in place (docs/readings.md)

@@ -16,7 +16,7 @@ from typing import NamedTuple, cast
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.abstraction.partition import StateAbstraction
 
 
 class Exploration(NamedTuple):
@@ -42,8 +42,8 @@ class Exploration(NamedTuple):
 
 def explore(
     env: gym.Env,
-    partition: UniformPartition,
-    explore_partition: UniformPartition,
+    partition: StateAbstraction,
+    explore_partition: StateAbstraction,
     *,
     episodes: int,
     epsilon: float,

@@ -15,10 +15,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from abshape_cli.errors import AbshapeError
+
+
+class StateAbstraction(Protocol):
+    """What exploration and the AMDP potential need of an abstraction: Z(s) as ``index(obs)`` in
+    ``range(n_states)``. :class:`UniformPartition` is one; a researcher's own function can be another."""
+
+    @property
+    def n_states(self) -> int: ...
+
+    def index(self, obs) -> int: ...
 
 
 @dataclass(frozen=True)

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from abshape_cli.abstraction.amdp import AMDP, extend
-from abshape_cli.abstraction.knowledge_amdp import RegionPartition
-from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.abstraction.partition import StateAbstraction
 from abshape_cli.abstraction.value_iteration import value_iteration
 
 
@@ -19,7 +18,7 @@ class AMDPPotential:
     reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
     """
 
-    def __init__(self, partition: UniformPartition | RegionPartition, amdp: AMDP, values: np.ndarray, *, gamma: float,
+    def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
                  reward_mode: str, unseen: str, tol: float, revise: bool):
         self.partition, self.amdp = partition, amdp
         self.values = values.tolist()  # list indexing is faster than numpy scalar indexing

@@ -1,0 +1,199 @@
+"""abshape's Python API: automatic shaping for a researcher's own environment and agent, in three lines.
+
+    >>> import gymnasium as gym
+    >>> import abshape_cli as abshape
+    >>> potential = abshape.upsa_potential("MountainCar-v0", goal="position > 0.5", partitions=(10, 10),
+    ...                                    explore_partitions=(5, 5), explore_episodes=30, action_repeat=16,
+    ...                                    store=None)
+    >>> env = abshape.shaped(gym.make("MountainCar-v0"), potential)   # any agent trains on env
+    >>> _ = env.reset(seed=0); _, reward, *_ , info = env.step(2)
+    >>> info["raw_reward"], potential.gamma            # γ from the preset (Table 4.1)
+    (-1.0, 0.995)
+
+A potential carries its own γ, reward mode and rules (:class:`~abshape_cli.shaping.AMDPPotential`), so
+:func:`shaped` needs nothing repeated by hand. With a registered environment id and a store (the
+default, ``./abshape-runs`` or ``ABSHAPE_STORE``), the explore → AMDP → solve stages are the CLI's own:
+run or reused under the same ids. With ``store=None``, an environment object, or an abstraction
+function of your own, they are computed in memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from abshape_cli.abstraction.amdp import build_amdp
+from abshape_cli.abstraction.exploration import explore
+from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.abstraction.partition import StateAbstraction, UniformPartition
+from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.config import ControlPreset, apply_settings, override
+from abshape_cli.envs import EnvSpec, env_spec
+from abshape_cli.errors import AbshapeError
+from abshape_cli.presets import preset, task_preset
+from abshape_cli.shaping import AMDPPotential, MRLPotential, Potential, PotentialShaping
+
+STORE_DEFAULT = "default"
+"""``store=STORE_DEFAULT``: the CLI's store (``./abshape-runs`` or ``$ABSHAPE_STORE``)."""
+
+
+@dataclass(frozen=True)
+class FunctionAbstraction:
+    """An abstraction of your own: ``abstract_state(obs) -> int`` in ``range(n_states)``."""
+
+    abstract_state: Callable[[np.ndarray], int]
+    n_states: int
+
+    def index(self, obs) -> int:
+        return int(self.abstract_state(obs))
+
+
+def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool], partitions: tuple[int, ...] | None = None,
+                   explore_partitions: tuple[int, ...] | None = None, names: tuple[str, ...] | None = None,
+                   explore_episodes: int | None = None, action_repeat: int | None = None, gamma: float | None = None,
+                   reward_mode: str | None = None, seed: int = 0, settings: dict | None = None,
+                   abstract_state: Callable[[np.ndarray], int] | None = None, n_states: int | None = None,
+                   store: str | Path | None = STORE_DEFAULT, revise: bool = True) -> AMDPPotential:
+    """UPSA's potential for ``env`` (thesis Chapter 4): explore, build the AMDP, solve it.
+
+    ``env`` is a registered id (its preset, Table 4.1 for the thesis's domains, gives every value not
+    given here) or an environment object (an id's defaults are then used where it has a spec). ``goal``
+    is a goal expression on abstract-state centres (``"position > 0.5"``), or, with ``abstract_state``,
+    a predicate on abstract-state indices. ``settings`` are ``--set``-style keys (``{"solve.tol": 1e-8}``).
+    """
+    cfg = _preset(env, names)
+    cfg = override(cfg, explore=override(cfg.explore, partitions=partitions, explore_partitions=explore_partitions,
+                                         episodes=explore_episodes, action_repeat=action_repeat),
+                   amdp=override(cfg.amdp, goal=goal if isinstance(goal, str) else None, reward_mode=reward_mode),
+                   solve=override(cfg.solve, gamma=gamma), shaping=override(cfg.shaping, revise=revise))
+    cfg = apply_settings(cfg, settings or {})
+    if isinstance(env, str) and store is not None and abstract_state is None and isinstance(goal, str):
+        return load_potential(_stored_solve(env, cfg, seed, store), store=store, revise=revise)
+    return _in_memory(env, cfg, seed, goal, abstract_state, n_states)
+
+
+def load_potential(solve_id: str, *, store: str | Path | None = STORE_DEFAULT, revise: bool = True) -> AMDPPotential:
+    """The potential of a finished solve stage (``abshape solve`` or ``train --method upsa`` made it),
+    with the γ, reward mode and unseen rule it was solved under. Reading never creates a store."""
+    from abshape_cli.stages import load_abstraction
+    from abshape_cli.store import existing_store
+
+    a = load_abstraction(existing_store(None if store in (None, STORE_DEFAULT) else store), solve_id)
+    return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
+                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise)
+
+
+def mrl_potential(env: str | gym.Env, *, partitions: tuple[int, ...], gamma: float = 0.99, alpha: float = 0.1,
+                  low: tuple[float, ...] | None = None, high: tuple[float, ...] | None = None) -> MRLPotential:
+    """MultiGrid RL's potential (thesis §2.6.4, §4.4): V over uniform tiles, learned online by TD as the
+    shaped learner moves. Bounds default to the observation space's."""
+    space = _spec_of(env)
+    low = low or space.low
+    high = high or space.high
+    if None in low or None in high:
+        raise AbshapeError("MRL's tiles need bounds on every dimension; give low= and high=")
+    return MRLPotential(UniformPartition(low, high, partitions, space.names), gamma=gamma, alpha=alpha)
+
+
+def shaped(env: gym.Env, potential: Potential, *, omega: float = 1.0, gamma: float | None = None,
+           shape_on: str = "every-step") -> PotentialShaping:
+    """``env`` whose reward is r + ω(γΦ(s') − Φ(s)), γ the potential's own unless given; the raw reward
+    stays in ``info["raw_reward"]``."""
+    discount = gamma if gamma is not None else getattr(potential, "gamma", None)
+    if discount is None:
+        raise AbshapeError("this potential has no γ of its own; give shaped(..., gamma=...)")
+    return PotentialShaping(env, potential, gamma=discount, omega=omega, shape_on=shape_on)
+
+
+def lpsa_shaped(env: gym.Env, abstract_agent_id: str, *, omega: float = 2.5e-3,
+                store: str | Path | None = STORE_DEFAULT) -> gym.Env:
+    """CarRacing shaped by LPSA (thesis §5.12): V(z) = max_a Q_abstract(z, a) over the VAE's latents of
+    the last 4 frames, from a finished abstract-agent training stage and its VAE. A wrapper, not a
+    potential: the latent stack is state the wrapper keeps."""
+    from abshape_cli.shaping.latent import LatentEncoder, LatentShaping
+    from abshape_cli.stages import load
+    from abshape_cli.store import existing_store
+
+    run_store = existing_store(None if store in (None, STORE_DEFAULT) else store)
+    agent_id, upstream = load(run_store, abstract_agent_id, "train")
+    vae_id = run_store.get(agent_id)["parents"][0]
+    _, upstream = load(run_store, vae_id, "vae", upstream)
+    vae, agent = upstream.need("vae"), upstream.need("abstract_agent")
+    gamma = run_store.get(agent_id)["config"]["abstract"]["gamma"]
+    return LatentShaping(env, LatentEncoder(vae.weights, vae.latent), [w.numpy() for w in agent.weights.values()],
+                         gamma=gamma, omega=omega)
+
+
+# -- helpers ------------------------------------------------------------------------------------------
+
+def _preset(env: str | gym.Env, names: tuple[str, ...] | None) -> ControlPreset:
+    if isinstance(env, str):
+        chosen = preset(env, names=names)
+        if not isinstance(chosen, ControlPreset):
+            raise AbshapeError(f"{env} is not a control task; UPSA's potential needs a Box observation")
+        return chosen
+    spec = _spec_of(env)
+    return task_preset(EnvSpec(spec.env_id, names or spec.names, spec.low, spec.high))
+
+
+def _spec_of(env: str | gym.Env):
+    if isinstance(env, str):
+        return env_spec(env)
+    space = env.observation_space
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise AbshapeError(f"UPSA needs a flat Box observation, got {space}")
+
+    def bound(v):
+        return float(v) if np.isfinite(v) else None
+
+    return EnvSpec(env.spec.id if env.spec else "custom", tuple(f"x{i}" for i in range(space.shape[0])),
+                   tuple(bound(v) for v in space.low), tuple(bound(v) for v in space.high))
+
+
+def _stored_solve(env: str, cfg: ControlPreset, seed: int, store: str | Path) -> str:
+    """Run or reuse the CLI's explore → amdp → solve stages; the solve stage's id."""
+    from abshape_cli.stages import run_stage
+    from abshape_cli.store import open_store
+
+    run_store = open_store(None if store == STORE_DEFAULT else store)
+    explored = run_stage(run_store, "explore", cfg, seed)
+    built = run_stage(run_store, "amdp", cfg, parent=explored["id"])
+    return run_stage(run_store, "solve", cfg, parent=built["id"])["id"]
+
+
+def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Callable[[int], bool],
+               abstract_state: Callable[[np.ndarray], int] | None, n_states: int | None) -> AMDPPotential:
+    """The same three stages without a store, on an environment object or with your own abstraction."""
+    from abshape_cli.pipeline import partitions, resolved_bounds
+
+    made = gym.make(env) if isinstance(env, str) else env
+    if abstract_state is not None:
+        if n_states is None:
+            raise AbshapeError("an abstract_state function needs n_states (its values are 0 .. n_states - 1)")
+        abstraction = FunctionAbstraction(abstract_state, n_states)
+        fine: StateAbstraction = abstraction
+        coarse: StateAbstraction = abstraction
+        if callable(goal):
+            goals = np.array([bool(goal(z)) for z in range(n_states)])
+        else:
+            raise AbshapeError("with an abstract_state function, give goal as a predicate on abstract states")
+    else:
+        cfg.explore.require_partitions()
+        low, high = resolved_bounds(cfg.explore, seed, made)
+        uniform, coarse = partitions(cfg.explore, low, high)
+        if not isinstance(goal, str):
+            raise AbshapeError("a goal predicate on abstract states needs abstract_state=; on a partition give "
+                               "a goal expression, e.g. goal=\"x0 > 0.5\"")
+        goals, fine = goal_mask(goal, uniform.names, uniform.centres()), uniform
+    result = explore(made, fine, coarse, episodes=cfg.explore.episodes, epsilon=cfg.explore.epsilon,
+                     action_repeat=cfg.explore.action_repeat, seed=seed)
+    amdp = build_amdp(fine.n_states, result.src, result.dst, result.reward, result.starts, goals,
+                      cfg.amdp.reward_mode)
+    solved = value_iteration(amdp, cfg.solve.gamma, tol=cfg.solve.tol, unseen=cfg.solve.unseen)
+    return AMDPPotential(fine, amdp, solved.values, gamma=cfg.solve.gamma,
+                         reward_mode=cfg.amdp.reward_mode, unseen=cfg.solve.unseen, tol=cfg.solve.tol,
+                         revise=cfg.shaping.revise)
