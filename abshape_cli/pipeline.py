@@ -29,6 +29,7 @@ from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.rollouts import collect
 from abshape_cli.abstraction.vae import train_vae
 from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.dqn import DQNResult, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda
 from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, ExploreConfig, FlagPreset, LPSAPreset, SolveConfig
@@ -417,18 +418,6 @@ def _dqn_result(result: DQNResult, extra: dict | None = None) -> StageResult:
     )
 
 
-def _control_dqn(preset: ControlPreset, seed: int, label: str, report: Report | None,
-                 potential: AMDPPotential | MRLPotential | None = None) -> DQNResult:
-    """The MLP DQN on a control task, shaped by ``potential`` when one is given."""
-    torch.set_num_threads(1)
-    env = make_env(preset.env, action_repeat=preset.shaping.action_repeat)
-    if potential is not None:
-        env = PotentialShaping(env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega,
-                               shape_on=preset.shaping.shape_on)
-    on_episode = _progress(report, f"{label} seed {seed}", preset.dqn.episodes)
-    return train_dqn(env, preset.dqn, seed=seed, on_episode=on_episode)
-
-
 def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
     def timed(*args) -> StageResult:
         t0 = time.perf_counter()
@@ -439,33 +428,69 @@ def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
     return timed
 
 
-@_timed
-def train_dqn_stage(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
-    """Plain DQN on a control task (the baseline of Chapter 4)."""
-    return _dqn_result(_control_dqn(preset, seed, "dqn", report))
-
-
-@_timed
-def train_upsa(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
-    """DQN shaped by the solved AMDP's values, revised with the learner's new transitions (§4.3)."""
+def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:
+    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3)."""
     a = upstream.need("abstraction")
-    potential = AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
-                              unseen=a.solve.unseen, tol=a.solve.tol, revise=preset.shaping.revise)
-    result = _control_dqn(preset, seed, "upsa", report, potential)
-    return _dqn_result(result, {"revisions": potential.revisions,
-                                "abstract_transitions_after": int(len(potential.amdp.src))})
+    return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
+                         unseen=a.solve.unseen, tol=a.solve.tol, revise=preset.shaping.revise)
 
 
-@_timed
-def train_mrl(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
-    """DQN shaped by MultiGrid RL's coarse-tile values, learned online by TD (§2.6.4, §4.4)."""
+def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
+    """MultiGrid RL's potential: coarse-tile values learned online by TD (§2.6.4, §4.4)."""
     cfg = preset.explore
     bounds = configured_bounds(cfg)
     if bounds is None:  # a chain built wrongly: the method's check refuses such a preset before any stage runs
         raise RuntimeError(f"MRL's tiles need bounds on every dimension of {cfg.env}")
-    tiles = UniformPartition(*bounds, cfg.partitions, cfg.names)
-    potential = MRLPotential(tiles, gamma=preset.dqn.gamma, alpha=preset.mrl.alpha)
-    return _dqn_result(_control_dqn(preset, seed, "mrl", report, potential), {"td_updates": potential.updates})
+    return MRLPotential(UniformPartition(*bounds, cfg.partitions, cfg.names), gamma=preset.dqn.gamma,
+                        alpha=preset.mrl.alpha)
+
+
+Shaper = Callable[[ControlPreset, Upstream], AMDPPotential | MRLPotential]
+
+
+def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream], report: Report | None,
+                  label: str, potential_of: Shaper | None = None) -> list[StageResult]:
+    """The MLP DQN on a control task for each seed, shaped by its own ``potential_of(preset, upstream)``
+    when given. One seed trains alone (:func:`train_dqn`); several train together, one batched update
+    for all (:func:`train_dqn_batched`: bit for bit the same runs, at a fraction of the cost)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    potentials = [potential_of(preset, upstream) if potential_of else None for upstream in upstreams]
+    envs: list[gym.Env] = []
+    for potential in potentials:
+        env = make_env(preset.env, action_repeat=preset.shaping.action_repeat)
+        envs.append(env if potential is None else PotentialShaping(
+            env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega, shape_on=preset.shaping.shape_on))
+    progress = [_progress(report, f"{label} seed {seed}", preset.dqn.episodes) for seed in seeds]
+    if len(seeds) == 1:
+        results = [train_dqn(envs[0], preset.dqn, seed=seeds[0], on_episode=progress[0])]
+    else:
+        def on_episode(i: int, done: int) -> None:
+            tick = progress[i]
+            if tick is not None:
+                tick(done)
+
+        results = train_dqn_batched(envs, preset.dqn, seeds=seeds, on_episode=on_episode)
+    share = (time.perf_counter() - t0) / len(seeds)  # a batched seed's duration: its share of the batch
+    batch = {"batch_seeds": len(seeds)} if len(seeds) > 1 else {}
+    outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)
+            for result, potential in zip(results, potentials)]
+    for out in outs:
+        out.duration_s = share
+    return outs
+
+
+def _one_seed(label: str, potential_of: Shaper | None) -> Callable[..., StageResult]:
+    def train(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+        return train_control(preset, [seed], [upstream], report, label, potential_of)[0]
+    return train
+
+
+def _seeds(label: str, potential_of: Shaper | None) -> Callable[..., list[StageResult]]:
+    def train(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream],
+              report: Report | None) -> list[StageResult]:
+        return train_control(preset, seeds, upstreams, report, label, potential_of)
+    return train
 
 
 @_timed
@@ -524,10 +549,14 @@ def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report
     return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, frames=True, device=preset.device)
 
 
-TRAIN = {"train_dqn": train_dqn_stage, "train_upsa": train_upsa, "train_mrl": train_mrl,
-         "train_qlambda": train_qlambda_stage, "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn,
-         "train_lpsa": train_lpsa}
-"""The train functions :data:`abshape_cli.methods.METHODS` names."""
+TRAIN = {"train_dqn": _one_seed("dqn", None), "train_upsa": _one_seed("upsa", upsa_potential),
+         "train_mrl": _one_seed("mrl", mrl_potential), "train_qlambda": train_qlambda_stage,
+         "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn, "train_lpsa": train_lpsa}
+"""The train functions :data:`abshape_cli.methods.METHODS` names: ``(preset, seed, upstream, report)``."""
+BATCH_TRAIN = {"train_dqn": _seeds("dqn", None), "train_upsa": _seeds("upsa", upsa_potential),
+               "train_mrl": _seeds("mrl", mrl_potential)}
+"""Those that also train several seeds in one process, bit for bit as one by one:
+``(preset, seeds, upstreams, report) -> results``."""
 
 
 def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,
@@ -543,16 +572,38 @@ def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstre
 def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream,
               report: Report | None = None, *,
               before: Callable[[StageKey, Upstream], None] | None = None,
-              on_result: Callable[[StageKey, StageResult], None] | None = None) -> list[tuple[StageKey, StageResult]]:
-    """Compute ``keys`` in order, each stage reading what the ones before it produced. ``before`` is
-    called as each stage is about to start (the driver checks it and records it running), ``on_result``
-    as it finishes (the driver records it done at once); the results are also returned."""
-    results = []
+              on_result: Callable[[StageKey, StageResult], None] | None = None) -> Upstream:
+    """Compute ``keys`` in order, each stage reading what the ones before it produced, and return what
+    the last one produced. ``before`` is called as each stage is about to start (the driver checks it and
+    records it running), ``on_result`` as it finishes (the driver records it done at once)."""
     for key in keys:
         if before:
             before(key, upstream)
         result, upstream = compute(key, method_name, preset, upstream, report)
         if on_result:
             on_result(key, result)
-        results.append((key, result))
-    return results
+    return upstream
+
+
+def run_seeds(chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
+              report: Report | None, *, batch: bool,
+              before: Callable[[StageKey, Upstream], None] | None = None,
+              on_result: Callable[[StageKey, StageResult], None] | None = None) -> None:
+    """Several seeds' remaining stages. With ``batch`` (and a method that has a seed-batched form), each
+    seed's upstream stages run first, then one batched training for all of them; else chain by chain."""
+    train = BATCH_TRAIN.get(method(method_name).recipe(preset.env).train) if batch else None
+    batched = [(keys, upstream) for keys, upstream in chains if keys and keys[-1].name == "train"]
+    if train is None or len(batched) < 2:
+        for keys, upstream in chains:
+            run_chain(keys, method_name, preset, upstream, report, before=before, on_result=on_result)
+        return
+    ready = [(keys[-1], run_chain(keys[:-1], method_name, preset, upstream, report, before=before,
+                                  on_result=on_result)) for keys, upstream in batched]
+    for key, upstream in ready:
+        if before:
+            before(key, upstream)
+    results = train(preset, [key.seed if key.seed is not None else 0 for key, _ in ready],
+                    [upstream for _, upstream in ready], report)
+    for (key, _), result in zip(ready, results):
+        if on_result:
+            on_result(key, result)

@@ -44,7 +44,7 @@ from abshape_cli.pipeline import (
     compute,
     flat_potential,
     load_npz,
-    run_chain,
+    run_seeds,
 )
 from abshape_cli.store import done_stage
 from registry import RunStore
@@ -239,13 +239,16 @@ def check_before(key: StageKey, method_name: str, preset: AnyPreset, upstream: U
 
 def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: list[int], *,
                 inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None, jobs: int = 1,
-                force: bool = False, allow_flat_potential: bool = False, report: Report | None = None) -> list[dict]:
+                batch_seeds: bool = True, force: bool = False, allow_flat_potential: bool = False,
+                report: Report | None = None) -> list[dict]:
     """Train ``method_name`` for each seed, running (or reusing) the upstream stages it needs.
     ``inputs`` names the stored stages the method reads (``{"vae": id}``); ``after`` = ``(kind, id)``
     starts every seed's chain after a stored stage the user built (``train --solve ID``).
 
     Each stage is checked and recorded ``running`` as it starts and ``done`` the moment it finishes, so
-    an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``."""
+    an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``.
+    With ``batch_seeds`` a method that has a seed-batched form trains its seeds together (in ``jobs``
+    batches, one per worker), bit for bit as one by one."""
     recipe = method(method_name).recipe(preset.env)
     preset = resolve_device(preset)
     given = inputs or {}
@@ -260,8 +263,8 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         fixed_sections(method_name, preset, after[0])  # the method reads such a stage at all
         stage_id, upstream = load(store, after[1], after[0], upstream)
         input_ids.append(stage_id)
-    chains = {seed: chain(method_name, preset, seed, tuple(input_ids), after[0] if after else None) for seed in seeds}
-    plans = {seed: _plan(store, chains[seed], upstream, force) for seed in seeds}  # loads: may raise, writes nothing
+    keys_of = {seed: chain(method_name, preset, seed, tuple(input_ids), after[0] if after else None) for seed in seeds}
+    plans = {seed: _plan(store, keys_of[seed], upstream, force) for seed in seeds}  # loads: may raise, writes nothing
     for keys, loaded in plans.values():  # what can be checked before anything runs (again as each stage starts)
         for key in keys:
             check_before(key, method_name, preset, loaded, allow_flat_potential)
@@ -271,44 +274,49 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         check_before(key, method_name, preset, loaded, allow_flat_potential)
         _start(store, key)
 
-    if jobs <= 1 or len(to_run) <= 1:
-        for keys, loaded in to_run.values():
-            started = [key.id for key in keys]
-            try:
-                with store.beating(started):
-                    run_chain(keys, method_name, preset, loaded, report, before=before,
-                              on_result=lambda key, result: write_result(store, key, result))
-            except BaseException as error:
-                _stopped(store, started, error)
-                raise
+    chains = list(to_run.values())
+    if jobs <= 1 or len(chains) <= 1:
+        started = [key.id for keys, _ in chains for key in keys]
+        try:
+            with store.beating(started):
+                run_seeds(chains, method_name, preset, report, batch=batch_seeds, before=before,
+                          on_result=lambda key, result: write_result(store, key, result))
+        except BaseException as error:
+            _stopped(store, started, error)
+            raise
     else:
-        _run_parallel(store, method_name, preset, to_run, jobs, report, allow_flat_potential)
-    return [{**store.get(chains[seed][-1].id), "reused": seed not in to_run} for seed in seeds]
+        groups = [chains[i::jobs] for i in range(jobs)] if batch_seeds else [[c] for c in chains]
+        _run_parallel(store, method_name, preset, [g for g in groups if g], jobs, report, batch_seeds,
+                      allow_flat_potential)
+    return [{**store.get(keys_of[seed][-1].id), "reused": seed not in to_run} for seed in seeds]
 
 
-def seed_job(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream, messages,
-             code_version: str, allow_flat_potential: bool) -> None:
-    """A worker's share: one seed's remaining stages, computed without the store. Progress and each
-    finished stage's result go to the coordinator through ``messages`` as they happen; ``code_version``
-    is the coordinator's: a worker started after abshape's source changed must not store under old ids."""
+def seed_job(chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset, messages,
+             code_version: str, batch: bool, allow_flat_potential: bool) -> None:
+    """A worker's share: some seeds' remaining stages (batched together when ``batch``), computed
+    without the store. Progress and each finished stage's result go to the coordinator through
+    ``messages`` as they happen; ``code_version`` is the coordinator's: a worker started after abshape's
+    source changed must not store under old ids."""
     if code_version != CODE_VERSION:
         raise AbshapeError("abshape's source changed while this command was running; run it again")
 
     def report(label: str, done: int, total: int) -> None:
         messages.put_nowait(("progress", label, done, total))
 
-    run_chain(keys, method_name, preset, upstream, report,
+    run_seeds(chains, method_name, preset, report, batch=batch,
               before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
               on_result=lambda key, result: messages.put(("result", key, result)))
 
 
-def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset, to_run: dict, jobs: int,
-                  report: Report | None, allow_flat_potential: bool) -> None:
-    """Seeds in worker processes; this process writes each stage as its result arrives."""
-    started = [key.id for keys, _ in to_run.values() for key in keys]
-    for keys, _ in to_run.values():
-        for key in keys:
-            _start(store, key)
+def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset,
+                  groups: list[list[tuple[list[StageKey], Upstream]]], jobs: int, report: Report | None,
+                  batch: bool, allow_flat_potential: bool) -> None:
+    """Groups of seeds in worker processes; this process writes each stage as its result arrives."""
+    started = [key.id for group in groups for keys, _ in group for key in keys]
+    for group in groups:
+        for keys, _ in group:
+            for key in keys:
+                _start(store, key)
     context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
     manager = SyncManager(ctx=context)
     manager.start(_ignore_interrupts)  # Ctrl-C is this process's to handle: it stops the workers itself
@@ -317,8 +325,8 @@ def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset, to_run: 
     error: BaseException | None = None
     try:
         with store.beating(started):
-            futures = {pool.submit(seed_job, keys, method_name, preset, loaded, messages, CODE_VERSION,
-                                   allow_flat_potential): seed for seed, (keys, loaded) in to_run.items()}
+            futures = {pool.submit(seed_job, group, method_name, preset, messages, CODE_VERSION, batch,
+                                   allow_flat_potential): group for group in groups}
             pending = set(futures)
             while pending:
                 completed, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -326,7 +334,8 @@ def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset, to_run: 
                 for future in completed:
                     raised = future.exception()
                     if raised is not None:
-                        _stopped(store, [key.id for key in to_run[futures[future]][0]], raised)
+                        _drain(messages, store, report)  # what the worker finished before it failed
+                        _stopped(store, [key.id for keys, _ in futures[future] for key in keys], raised)
                         error = error or raised
             _drain(messages, store, report)
     except BaseException as stop:  # Ctrl-C: stop the workers now, keep what finished

@@ -16,8 +16,9 @@ def test_preset_exploration_reaches_the_goal_and_upsa_learns_early():
     shaped DQN beats the −200 of a car that never gets out (docs/readings.md: action repeat)."""
     config = preset("MountainCar-v0")
     config = override(config, dqn=override(config.dqn, episodes=150))
-    explored, built, solved, trained = (result for _, result in run_chain(chain("upsa", config, 0), "upsa", config,
-                                                                          Upstream()))
+    results: list = []
+    run_chain(chain("upsa", config, 0), "upsa", config, Upstream(), on_result=lambda key, result: results.append(result))
+    explored, built, solved, trained = results
     assert explored.summary["goal_episodes"] >= 1
     assert built.summary["goal_states_reached"] >= 1
     assert solved.summary["seen_states_reaching_goal"] > 100

@@ -1,40 +1,40 @@
-"""Seed-batched MLP DQN: S independent seeds trained in one process, their networks stacked (issue 14).
+"""Seed-batched MLP DQN: S independent seeds of :func:`~abshape_cli.agents.dqn.train_dqn` in one process.
 
-Why: a 2x64 Q-network on a CPU spends most of an update in framework overhead (op dispatch, autograd
-bookkeeping, the optimiser's Python), not in arithmetic. Stacking S seeds' weights into [S, …] tensors
-and doing one batched matmul per layer (``torch.baddbmm``/``torch.bmm``) pays that overhead once for
-all S. The backward pass is written out by hand (the three matmuls and the ReLU masks of each layer,
-the Huber gradient by ``aten.smooth_l1_loss_backward``) into preallocated gradient stacks, so no autograd
-graph is built either. Measured on one core (``benchmarks/batched_dqn_speed.py``): see the table in
-that script's output; the headline is in the report of issue 14.
+Why: a 2x64 Q-network on a CPU spends most of an update in framework overhead (op dispatch, autograd,
+the optimiser's Python), not in arithmetic. Stacking S seeds' weights into [S, …] tensors, one batched
+matmul per layer (``torch.baddbmm``/``torch.bmm``), pays that overhead once for all S; the backward pass
+is written out (per layer: two matmuls, a bias sum, a ReLU mask) into preallocated stacks, so no autograd
+graph is built. One update, one torch thread, batch 64: 0.45-0.6 ms for ``train_dqn``'s, 0.8-1.0 ms here
+for 10 seeds and 2.0-2.4 ms for 30. Training Mountain Car (20 000 steps per seed, updates from step
+1 000; ``benchmarks/batched_dqn_speed.py``, a shared 2-core Xeon): 1 410 env steps/s for 10 single-seed
+runs one after another, 6 100 for 10 seeds batched (4.3x), 7 600 for 30 (5.4x); SB3's DQN 610.
 
-The algorithm is :func:`~abshape_cli.agents.dqn.train_dqn`'s, seed by seed: each seed has its own
-environment, replay (uniform, same capacity), ε schedule by episode, warm-up ``learning_starts`` and
-``train_frequency`` on its own step count, Huber loss, bootstrap masked on termination only (truncation
-bootstraps), its own Adam (the fused kernel, called on per-seed views of the stacks with per-seed step
-counts, so bias correction is each seed's own even if seeds were to update at different times), its own
-gradient-norm clip, and a soft target update after each of its updates. Seeds never interact: each env
-steps on its own, a seed that has played all its episodes stops (its network leaves the stacks) while the
-others go on.
+The algorithm is ``train_dqn``'s, seed by seed: its own environment (wrapped by the caller: each may shape
+with its own potential), replay, ε schedule by episode, warm-up and update frequency, Huber loss, bootstrap
+masked on termination only (a truncation bootstraps), gradient-norm clip, soft target update after each
+update, and Adam: the fused kernel ``torch.optim.Adam(fused=True)`` runs, on per-seed views of the stacks
+with per-seed step counts (:class:`BatchedLearner` also updates any subset of seeds, each at its own
+count). Each env steps on its own; all seeds still playing step in lockstep, so they share the step count
+that decides when to update; a seed that has played its episodes leaves the stacks, the others go on.
 
-Bit for bit: a batched seed *is* the single-seed ``train_dqn`` run with that seed — same initial
-weights (built by :func:`~abshape_cli.agents.dqn.q_network` after ``torch.manual_seed(seed)``, then
-stacked), same numpy stream for ε draws and replay sampling (``default_rng(seed)``, drawn in the same
-order), same ``env.reset(seed=seed)``, and every floating-point operation the same kernel on the same
-numbers: per-slice MKL gemm in ``bmm`` rounds exactly as ``mm`` does, the fused Adam kernel runs on
-each seed's own views, and the elementwise and reduction ops do not depend on the batch dimension. With
-torch 2.13 (MKL 2024.2, AVX-512) every returned weight and every per-episode metric except the
-wall-clock ``time`` is bitwise equal to ``train_dqn``'s (``tests/test_batched_dqn.py`` checks it on
-Mountain Car; so does seed 0 batched with [0, 1] against [0, 2, 3]). That identity rests on those
-kernels, not on a guarantee: another BLAS, CPU or torch version could round a batched gemm differently,
-which is why the test exists — if it fails, the batched and single engines still run the same algorithm
-but are no longer interchangeable run for run. MLP only (no ``frames``), CPU only, one torch thread.
+Bit for bit: a batched seed *is* the ``train_dqn`` run with that seed. Same initial weights (q_network
+after ``torch.manual_seed(seed)``), the same ``default_rng(seed)`` drawn in the same order for ε and
+replay, ``env.reset(seed=seed)``, and every float operation the same kernel on the same numbers: MKL
+rounds each slice of a ``bmm`` as ``mm`` rounds the matrix; elementwise ops and the reductions over the
+batch do not depend on the seed dimension; fused Adam does (a vectorised element and a scalar-tail one
+round differently), so it runs on whole stacks only where every seed's slice starts on a 64-element
+boundary, on per-seed views elsewhere. Torch 2.13 / MKL 2024.2 / AVX-512: every weight and every
+per-episode metric but ``time`` equal ``train_dqn``'s — on Mountain Car at the default settings, 3 seeds
+over 100 episodes (``test_batched_dqn.py``, slow) and 30 seeds over 800 updates; seed 0 does not change
+with its batch mates. That rests on those kernels, not on a guarantee: the fast tests check it on every
+run. ``time`` is wall-clock since the call began, so it counts the other seeds' work. MLP only, on the CPU.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -47,7 +47,7 @@ from abshape_cli.errors import check
 BETAS = (0.9, 0.999)
 EPS = 1e-8
 """torch.optim.Adam's defaults, which :func:`~abshape_cli.agents.dqn.q_learner` uses."""
-_MEAN, _NONE = 1, 0  # aten reduction codes
+_NONE = 0  # aten's code for reduction='none'
 
 
 class BatchedLearner:
@@ -68,6 +68,7 @@ class BatchedLearner:
         self._target_views = [[t[s] for t in target] for s in range(self.seeds)]
         self._step_views = [self.step[s] for s in range(self.seeds)]
         self._lists: dict[tuple[int, ...] | None, tuple[list[torch.Tensor], ...]] = {}
+        self._scratch: dict[int, dict[str, Any]] = {}
 
     @classmethod
     def from_networks(cls, networks: list[list[torch.Tensor]], keys: list[str]) -> BatchedLearner:
@@ -81,9 +82,10 @@ class BatchedLearner:
         index = torch.tensor(keep)
         pick = [[t.index_select(0, index).contiguous() for t in stack]
                 for stack in (self.params, self.target, self.exp_avg, self.exp_avg_sq)]
-        return BatchedLearner(*pick, [self.counts[s] for s in keep], self.keys)
+        params, target, exp_avg, exp_avg_sq = pick
+        return BatchedLearner(params, target, exp_avg, exp_avg_sq, [self.counts[s] for s in keep], self.keys)
 
-    def state_dict(self, s: int) -> dict:
+    def state_dict(self, s: int) -> dict[str, torch.Tensor]:
         """Seed ``s``'s online network as :func:`q_network`'s state_dict (what ``train_dqn`` returns)."""
         return {key: p[s].clone() for key, p in zip(self.keys, self.params)}
 
@@ -91,7 +93,7 @@ class BatchedLearner:
         """Seed ``s``'s online weights as numpy arrays sharing the stacks' memory (for greedy_action)."""
         return [p[s].numpy() for p in self.params]
 
-    def _adam_lists(self, seeds: tuple[int, ...] | None):
+    def _adam_lists(self, seeds: tuple[int, ...] | None) -> tuple[list[torch.Tensor], ...]:
         """(params, grads, m, v, steps) for ``_fused_adam_``: per-seed views of ``seeds``, or with None (every
         seed, all at the same step count) the whole stacks of the parameters whose per-seed size is a
         multiple of 64 elements and per-seed views of the rest. The fused kernel rounds a vectorised element
@@ -111,43 +113,66 @@ class BatchedLearner:
             self._lists[seeds] = (*lists, steps)
         return self._lists[seeds]
 
-    def forward(self, params: list[torch.Tensor], obs: torch.Tensor) -> list[torch.Tensor]:
-        """The MLP on [S, B, in]: the ReLU outputs of each hidden layer, then Q [S, B, actions]."""
-        out = []
-        for i in range(0, len(params) - 2, 2):
-            obs = torch.baddbmm(params[i + 1].unsqueeze(1), obs, params[i].transpose(1, 2)).relu_()
-            out.append(obs)
-        out.append(torch.baddbmm(params[-1].unsqueeze(1), obs, params[-2].transpose(1, 2)))
-        return out
+    def forward(self, params: list[torch.Tensor], obs: torch.Tensor,
+                out: list[torch.Tensor] | None = None) -> list[torch.Tensor]:
+        """The MLP on [S, B, in]: the ReLU outputs of each hidden layer, then Q [S, B, actions]; into
+        ``out`` (such a list of tensors) when given."""
+        layers: list[torch.Tensor] = []
+        for k, i in enumerate(range(0, len(params), 2)):
+            obs = torch.baddbmm(params[i + 1].unsqueeze(1), obs, params[i].transpose(1, 2),
+                                out=out[k] if out else None)
+            if i < len(params) - 2:
+                obs.relu_()
+            if out:
+                out[k] = obs
+            layers.append(obs)
+        return out if out else layers
 
-    def update(self, obs, action, reward, next_obs, terminated, cfg: DQNConfig,
-               seeds: tuple[int, ...] | None = None) -> torch.Tensor:
+    def _buffers(self, batch: int) -> dict[str, Any]:
+        """Every intermediate of an update, allocated once per batch size: a fresh [S, B, 64] tensor per
+        op would cost more than the op (glibc maps and unmaps blocks this large on each allocation)."""
+        if batch not in self._scratch:
+            widths = [p.shape[1] for p in self.params[::2]]
+            def stack(*shape: int) -> torch.Tensor:
+                return torch.empty((self.seeds, batch, *shape))
+            self._scratch[batch] = {"target": [stack(w) for w in widths], "online": [stack(w) for w in widths],
+                                    "grad_h": [stack(w) for w in widths[:-1]], "grad_q": stack(widths[-1]),
+                                    "grad_out": torch.full((self.seeds, batch), 1.0 / batch)}
+        return self._scratch[batch]
+
+    def update(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor, next_obs: torch.Tensor,
+               terminated: torch.Tensor, cfg: DQNConfig, seeds: tuple[int, ...] | None = None) -> torch.Tensor:
         """One gradient step per seed in ``seeds`` (all when None) on its own batch (row s of each
         [S, B, …] tensor); rows of other seeds are computed and discarded. Returns the S Huber losses.
         Same arithmetic as :func:`~abshape_cli.agents.dqn.update` on each seed."""
+        buf = self._buffers(obs.shape[1])
         with torch.no_grad():
             # TD target y = r + γ·(1 − terminated)·max_a' Q_target(s', a'), as in dqn.update
-            next_q = self.forward(self.target, next_obs)[-1].max(dim=2).values
+            next_q = self.forward(self.target, next_obs, buf["target"])[-1].max(dim=2).values
             td_target = reward + cfg.gamma * (1.0 - terminated) * next_q
-            acts = self.forward(self.params, obs)
-            q_taken = acts[-1].gather(2, action.unsqueeze(2)).squeeze(2)
-            batch = q_taken.shape[1]
+            acts = self.forward(self.params, obs, buf["online"])
+            action = action.unsqueeze(2)
+            q_taken = acts[-1].gather(2, action).squeeze(2)
             losses = torch.nn.functional.smooth_l1_loss(q_taken, td_target, reduction="none").mean(dim=1)
             # d mean-Huber / dQ(s, a) for each seed's own mean: grad_output 1 over a batch of B, as
             # backward() of the per-seed mean loss gives it
-            grad_q_taken = torch.ops.aten.smooth_l1_loss_backward(
-                torch.full_like(q_taken, 1.0 / batch), q_taken, td_target, _NONE, 1.0)
-            grad = torch.zeros_like(acts[-1]).scatter_add_(2, action.unsqueeze(2), grad_q_taken.unsqueeze(2))
+            grad_q_taken = torch.ops.aten.smooth_l1_loss_backward(buf["grad_out"], q_taken, td_target, _NONE, 1.0)
+            grad = buf["grad_q"].zero_().scatter_add_(2, action, grad_q_taken.unsqueeze(2))
             inputs = [obs, *acts[:-1]]
             for layer in range(len(self.params) // 2 - 1, -1, -1):
                 w, x = 2 * layer, inputs[layer]
                 torch.bmm(grad.transpose(1, 2), x, out=self.grads[w])
                 torch.sum(grad, dim=1, out=self.grads[w + 1])
                 if layer:
-                    grad = torch.ops.aten.threshold_backward(torch.bmm(grad, self.params[w]), x, 0)
-            every = seeds is None or sorted(seeds) == list(range(self.seeds))
+                    grad_x = torch.bmm(grad, self.params[w], out=buf["grad_h"][layer - 1])
+                    grad = torch.ops.aten.threshold_backward.grad_input(grad_x, x, 0, grad_input=grad_x)
             # None: every seed steps, all at the same count, so whole stacks may stand in for their seeds
-            seeds = None if every and len(set(self.counts)) == 1 else tuple(range(self.seeds) if every else seeds)
+            if seeds is not None and sorted(seeds) != list(range(self.seeds)):
+                seeds = tuple(seeds)
+            elif len(set(self.counts)) == 1:
+                seeds = None
+            else:
+                seeds = tuple(range(self.seeds))
             if seeds == ():
                 return losses
             for s in range(self.seeds) if seeds is None else seeds:
@@ -220,14 +245,17 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       on_episode: Callable[[int, int], None] | None = None) -> list[DQNResult]:
     """``train_dqn(envs[i], cfg, seed=seeds[i])`` for every i, in one process with one batched update
     per step for all seeds that update. ``on_episode(i, episodes_done)`` after each of seed i's episodes.
-    Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is seconds since this call began."""
+    Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the seed's share of the wall
+    clock since this call began: each step's seconds split evenly among the seeds playing it, so a
+    batched seed's time is what it cost, comparable with a single-seed run's."""
     check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
           (len(envs), len(seeds)))
     n_seeds = len(seeds)
-    obs_shape = envs[0].observation_space.shape
-    n_actions = int(envs[0].action_space.n)
+    obs_shape = cast(gym.spaces.Box, envs[0].observation_space).shape
+    n_actions = int(cast(gym.spaces.Discrete, envs[0].action_space).n)
     for env in envs:
-        check(env.observation_space.shape == obs_shape and int(env.action_space.n) == n_actions,
+        check(cast(gym.spaces.Box, env.observation_space).shape == obs_shape
+              and int(cast(gym.spaces.Discrete, env.action_space).n) == n_actions,
               "the same observation shape and action count for every seed",
               (env.observation_space.shape, env.action_space))
     n_inputs = int(np.prod(obs_shape))
@@ -237,17 +265,17 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     rngs = [np.random.default_rng(seed) for seed in seeds]
     replay = _Replay(n_seeds, cfg.buffer_size, obs_shape, rngs)
     metrics = [{key: np.zeros(cfg.episodes) for key in Episodes._fields} for _ in seeds]
-    results: list[DQNResult | None] = [None] * n_seeds
+    results: dict[int, DQNResult] = {}  # by seed position, filled as each seed plays its last episode
 
     active = list(range(n_seeds))  # seeds still playing, in the order of the learner's stacks
     weights = [learner.numpy_weights(k) for k in range(n_seeds)]
-    t0 = time.perf_counter()
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
     episode = [0] * n_seeds
     epsilon = [epsilon_at(0, cfg) for _ in seeds]
     learner_return = [0.0] * n_seeds
     losses: list[list[float]] = [[] for _ in seeds]
     steps = 0  # every seed still playing has taken this many steps: they step in lockstep
+    seconds, last = [0.0] * n_seeds, time.perf_counter()  # each seed's share of the wall clock
     while active:
         ended = []
         for k, s in enumerate(active):
@@ -257,6 +285,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             else:
                 action = greedy_action(weights[k], obs[s])
             next_obs, reward, terminated, truncated, info = envs[s].step(action)
+            reward = float(reward)
             replay.add(s, obs[s], action, reward, next_obs, terminated)
             obs[s] = next_obs
             learner_return[s] += reward
@@ -265,13 +294,18 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
         steps += 1
         # train_dqn's condition on its step count, the same for all: every active seed updates, or none
         if steps >= cfg.learning_starts and steps % cfg.train_frequency == 0:
-            seed_losses = learner.update(*replay.sample(active, cfg.batch_size), cfg).tolist()
+            b_obs, b_action, b_reward, b_next_obs, b_terminated = replay.sample(active, cfg.batch_size)
+            seed_losses = learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg).tolist()
             for k, s in enumerate(active):
                 losses[s].append(seed_losses[k])
+        now = time.perf_counter()
+        for s in active:
+            seconds[s] += (now - last) / len(active)
+        last = now
         finished = []
         for k, s, info in ended:
             stats = info.get("episode", {"r": learner_return[s], "l": 0})
-            row = (float(stats["r"]), learner_return[s], int(stats["l"]), time.perf_counter() - t0, epsilon[s],
+            row = (float(stats["r"]), learner_return[s], int(stats["l"]), seconds[s], epsilon[s],
                    float(np.mean(losses[s])) if losses[s] else float("nan"))
             for key, value in zip(Episodes._fields, row):
                 metrics[s][key][episode[s]] = value
@@ -292,4 +326,4 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             if active:
                 learner = learner.select(keep)
                 weights = [learner.numpy_weights(k) for k in range(len(active))]
-    return results  # type: ignore[return-value]
+    return [results[s] for s in range(n_seeds)]

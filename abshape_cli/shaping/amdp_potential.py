@@ -30,6 +30,10 @@ class AMDPPotential:
     def abstract_state(self, obs) -> int:
         return self.partition.index(obs)
 
+    def summary(self) -> dict:
+        """What the revision did over a training run, for the stage's summary."""
+        return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src))}
+
     def value(self, z: int) -> float:
         return self.values[z]
 

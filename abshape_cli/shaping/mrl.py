@@ -28,6 +28,10 @@ class MRLPotential:
     def abstract_state(self, obs) -> int:
         return self.partition.index(obs)
 
+    def summary(self) -> dict:
+        """How much the online values learned over a training run, for the stage's summary."""
+        return {"td_updates": self.updates}
+
     def value(self, z: int) -> float:
         return self.values[z]
 

@@ -1,0 +1,193 @@
+"""The seed-batched DQN (issue 14): each batched seed is the single-seed train_dqn run, bit for bit."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from abshape_cli.agents.batched_dqn import BatchedLearner, initial_network, train_dqn_batched
+from abshape_cli.agents.dqn import q_learner, q_network, q_row, train_dqn, update
+from abshape_cli.agents.replay import Batch
+from abshape_cli.config import DQNConfig
+from abshape_cli.errors import ConfigError
+
+METRICS = ("episode_return", "learner_return", "length", "epsilon", "td_loss")
+"""Every per-episode metric but the wall-clock time."""
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make(env_id: str, scale: float = 1.0) -> gym.Env:
+    """As abshape_cli.envs.make_env wraps a task; ``scale`` stands in for a per-seed shaping wrapper."""
+    env = gym.wrappers.RecordEpisodeStatistics(gym.make(env_id))
+    return env if scale == 1.0 else gym.wrappers.TransformReward(env, lambda r: scale * r)
+
+
+def assert_same(a, b) -> None:
+    """Two DQNResults are bitwise equal (weights and every metric but the wall-clock time)."""
+    assert list(a.q_network) == list(b.q_network)
+    for key in a.q_network:
+        assert a.q_network[key].shape == b.q_network[key].shape
+        assert torch.equal(a.q_network[key], b.q_network[key]), key
+    for field in METRICS:
+        np.testing.assert_array_equal(getattr(a.episodes, field), getattr(b.episodes, field), err_msg=field)
+
+
+def test_matches_train_dqn_on_mountain_car():
+    """Each batched seed (each with its own env, here seed 1 with its rewards scaled as a shaping wrapper
+    would) equals train_dqn with that seed: weights and metrics, bitwise."""
+    cfg = DQNConfig(episodes=3, learning_starts=100)
+    scales = [1.0, 2.0]
+    batched = train_dqn_batched([make("MountainCar-v0", k) for k in scales], cfg, seeds=[0, 1])
+    for seed, scale, result in zip([0, 1], scales, batched):
+        assert_same(result, train_dqn(make("MountainCar-v0", scale), cfg, seed=seed))
+    assert batched[1].episodes.learner_return[0] == 2 * batched[1].episodes.episode_return[0]
+    # the returned state_dict is q_network's: it loads, and greedy evaluation (q_row) reads it
+    net = q_network(2, 3, cfg.hidden)
+    net.load_state_dict(batched[0].q_network)
+    obs = np.array([-0.5, 0.01], dtype=np.float32)
+    q = q_row([w.numpy() for w in batched[0].q_network.values()], obs)
+    np.testing.assert_allclose(q, net(torch.from_numpy(obs)).detach().numpy(), rtol=1e-6)
+
+
+def test_seed_independent_of_batch_mates():
+    """Seed 0 batched with [1] and with [2, …, 9] is the same run, bitwise, though its batch mates'
+    episodes (CartPole: of varying length) end at other times and they leave the stacks at other times.
+    Nine seeds of 3 actions make the last bias stack 27 numbers long, so part of it is vectorised where a
+    seed's own 3 are not (the fused Adam kernel rounds those two paths differently)."""
+    cfg = DQNConfig(episodes=12, learning_starts=50, max_grad_norm=1.0)
+    pair = train_dqn_batched([make("CartPole-v1") for _ in range(2)], cfg, seeds=[0, 1])
+    crowd = train_dqn_batched([make("CartPole-v1") for _ in range(9)], cfg, seeds=[0, *range(2, 10)])
+    assert_same(pair[0], crowd[0])
+    assert_same(pair[0], train_dqn(make("CartPole-v1"), cfg, seed=0))
+    assert_same(crowd[5], train_dqn(make("CartPole-v1"), cfg, seed=6))
+    assert len({r.episodes.length.sum() for r in crowd}) > 1
+
+
+class Counted(gym.Wrapper):
+    """Counts steps and resets; refuses to step once ``limit`` episodes have ended."""
+
+    def __init__(self, env, limit: int):
+        super().__init__(env)
+        self.limit, self.steps, self.resets, self.ended = limit, 0, 0, 0
+
+    def reset(self, **kwargs):
+        self.resets += 1
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        assert self.ended < self.limit, "stepped after its last episode"
+        self.steps += 1
+        out = self.env.step(action)
+        self.ended += out[2] or out[3]
+        return out
+
+
+def test_finished_seed_stops_while_others_go_on():
+    cfg = DQNConfig(episodes=8, learning_starts=30)
+    envs = [Counted(make("CartPole-v1"), cfg.episodes) for _ in range(3)]
+    calls: list[tuple[int, int]] = []
+    results = train_dqn_batched(envs, cfg, seeds=[4, 5, 6], on_episode=lambda i, n: calls.append((i, n)))
+    for i, (env, result) in enumerate(zip(envs, results)):
+        assert env.steps == result.episodes.length.sum() and env.resets == cfg.episodes
+        assert [n for j, n in calls if j == i] == list(range(1, cfg.episodes + 1))
+    first = int(np.argmin([env.steps for env in envs]))
+    last_call = calls.index((first, cfg.episodes))
+    assert any(j != first for j, _ in calls[last_call + 1:]), "the others went on after the first finished"
+    for seed, result in zip([4, 5, 6], results):
+        assert_same(result, train_dqn(make("CartPole-v1"), cfg, seed=seed))
+
+
+def test_per_seed_adam_and_clipping_when_seeds_start_apart():
+    """Seed 1 starts updating 5 updates after seed 0 (and skips some): each seed's Adam step count, bias
+    correction and gradient clip are its own, bitwise as a single q_learner fed the same batches, and a
+    seed that does not update keeps its weights, target and moments."""
+    cfg = DQNConfig(max_grad_norm=0.3)
+    seeds, batch = [0, 1], 32
+    singles = []
+    for seed in seeds:
+        torch.manual_seed(seed)
+        singles.append(q_learner(2, 3, cfg))
+    nets = [initial_network(2, 3, cfg, seed) for seed in seeds]
+    stacked = BatchedLearner.from_networks([list(net.parameters()) for net in nets], list(nets[0].state_dict()))
+    rng = np.random.default_rng(7)
+    clipped = 0
+    for t in range(40):
+        batches = [Batch(rng.normal(size=(batch, 2)).astype(np.float32), rng.integers(3, size=batch),
+                         rng.normal(size=batch).astype(np.float32) * 5, rng.normal(size=(batch, 2)).astype(np.float32),
+                         (rng.random(batch) < 0.2).astype(np.float32)) for _ in seeds]
+        updating = tuple(s for s in (0, 1) if s == 0 or (t >= 5 and t % 3 != 0))
+        before = [[p[1].clone() for p in stack] for stack in (stacked.params, stacked.target, stacked.exp_avg)]
+        stacked_losses = stacked.update(*(torch.from_numpy(np.stack(x)) for x in zip(*batches)), cfg,
+                                        seeds=updating).tolist()
+        for s in updating:
+            assert update(batches[s], singles[s], cfg) == stacked_losses[s]
+            grad_norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in singles[s].online_params]))
+            clipped += abs(float(grad_norm) - cfg.max_grad_norm) < 1e-4  # clipped to the bound
+        if 1 not in updating:
+            for old, stack in zip(before, (stacked.params, stacked.target, stacked.exp_avg)):
+                assert all(torch.equal(o, p[1]) for o, p in zip(old, stack))
+        for s in seeds:
+            for i, p in enumerate(singles[s].online_params):
+                assert torch.equal(p, stacked.params[i][s]) and torch.equal(singles[s].target_params[i],
+                                                                            stacked.target[i][s])
+                state = singles[s].optimizer.state[p]
+                if state:
+                    assert torch.equal(state["exp_avg"], stacked.exp_avg[i][s])
+                    assert float(state["step"]) == stacked.counts[s] == float(stacked.step[s])
+    assert stacked.counts[0] == 40 and 0 < stacked.counts[1] < 35
+    assert clipped, "the clip was active"
+
+
+def test_checks_envs():
+    with pytest.raises(ConfigError, match="one env per seed"):
+        train_dqn_batched([make("CartPole-v1")], DQNConfig(episodes=1), seeds=[0, 1])
+
+
+@pytest.mark.slow
+def test_batched_equals_single_seeds_over_a_mountain_car_run():
+    """100 episodes (20 000 steps) at the default settings: three batched seeds are the three single runs."""
+    cfg = DQNConfig(episodes=100)
+    seeds = [0, 1, 2]
+    batched = train_dqn_batched([make("MountainCar-v0") for _ in seeds], cfg, seeds=seeds)
+    for seed, result in zip(seeds, batched):
+        assert_same(result, train_dqn(make("MountainCar-v0"), cfg, seed=seed))
+
+
+def test_train_batches_seeds_by_default_and_the_runs_are_those_of_one_by_one(cli, tmp_path):
+    """Issue 14 through the CLI: `train --seeds` batches dqn/upsa/mrl; each seed is still its own stage,
+    with the same metrics (but the clock) and weights as `--no-batch-seeds`; with --jobs, one batch per worker."""
+    import json
+
+    from abshape_cli.results import metrics_frame
+    from abshape_cli.store import open_store
+
+    def train(store: str, *extra: str) -> list[dict]:
+        code, out, err = cli("train", "--method", "upsa", "--seeds", "0-2", "--episodes", "3", "--explore-episodes",
+                             "200", "--partitions", "10,10", "--explore-partitions", "5,5", "--explore-action-repeat",
+                             "16", "--set", "dqn.learning_starts=100", "--store", store, "--json", *extra)
+        assert code == 0, err
+        return json.loads(out)
+
+    batched, alone, workers = train("a"), train("b", "--no-batch-seeds"), train("c", "--jobs", "2")
+    assert [r["id"] for r in batched] == [r["id"] for r in alone] == [r["id"] for r in workers]
+    assert [r["summary"].get("batch_seeds") for r in batched] == [3, 3, 3]
+    assert [r["summary"].get("batch_seeds") for r in alone] == [None] * 3
+    assert [r["summary"].get("batch_seeds") for r in workers] == [2, None, 2]  # seeds 0, 2 | 1
+    for name in ("b", "c"):
+        for x, y in zip(batched, {"b": alone, "c": workers}[name]):
+            fx = metrics_frame(open_store(tmp_path / "a"), x["id"]).drop(columns="time_s")
+            fy = metrics_frame(open_store(tmp_path / name), y["id"]).drop(columns="time_s")
+            assert fx.equals(fy)
+            for key in ("best_mean_return_100", "env_steps", "revisions", "abstract_transitions_after"):
+                assert x["summary"][key] == y["summary"][key]
+        assert (tmp_path / "a" / "artifacts" / batched[0]["id"] / "q_network.pt").read_bytes() == \
+            (tmp_path / name / "artifacts" / batched[0]["id"] / "q_network.pt").read_bytes()
