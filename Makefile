@@ -31,7 +31,7 @@ test: $(STAMP)  ## lint (ruff), type-check (mypy), then run the fast test suite 
 test-slow: $(STAMP)  ## run only the slow tests
 	$(BIN)/python -m pytest -q -m slow tests
 
-demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (~6 min on 2 cores)
+demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (2-3 min on 2 cores after the set-up)
 	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
 	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
 	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --method dqn --method upsa --out $(STORE)/figures/demo-mountaincar
@@ -42,6 +42,7 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/exploration_speed.py
 	$(BIN)/python benchmarks/env_speed.py
 	$(BIN)/python benchmarks/dqn_speed.py
+	$(BIN)/python benchmarks/batched_dqn_speed.py
 	$(BIN)/python benchmarks/qlambda_speed.py --long
 	$(BIN)/python benchmarks/car_racing_speed.py
 	$(BIN)/python benchmarks/lpsa_speed.py
@@ -52,6 +53,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/exploration_speed.py --quick
 	$(BIN)/python benchmarks/env_speed.py --quick
 	$(BIN)/python benchmarks/dqn_speed.py --quick
+	$(BIN)/python benchmarks/batched_dqn_speed.py --quick
 	$(BIN)/python benchmarks/qlambda_speed.py --quick
 	$(BIN)/python benchmarks/car_racing_speed.py --quick
 	$(BIN)/python benchmarks/lpsa_speed.py --quick

@@ -11,8 +11,10 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Mapping
+import time
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -21,14 +23,37 @@ from rich.console import Console
 from rich.table import Table
 from typer.core import TyperGroup
 
+from abshape_cli.config import FlagPreset, QLambdaConfig
 from abshape_cli.errors import AbshapeError
+from abshape_cli.presets import FLAG_SOLVE, LPSA_PROFILES, PRESETS, task_preset
 
 INTERRUPTED = 130
 """The exit code of a command stopped by Ctrl-C (128 + SIGINT), as shells expect."""
 
 
+def _plain_flags(command, ctx) -> None:
+    """Show a boolean flag as ``--force``, not ``--force <bool>``: it takes no value."""
+    for param in command.get_params(ctx):
+        if getattr(param, "is_flag", False) and not getattr(param, "count", False):
+            param.metavar = ""
+
+
 class OneLineErrors(TyperGroup):
-    """Usage errors (an unknown option, a value of the wrong type) as one line and exit code 2."""
+    """Usage errors (an unknown option, a value of the wrong type) as one line and exit code 2; boolean
+    flags shown without a value in every command's help."""
+
+    def get_command(self, ctx, cmd_name):
+        command = super().get_command(ctx, cmd_name)
+        if command is not None:
+            _plain_flags(command, ctx)
+        return command
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)
+        for param in params:
+            if getattr(param, "is_flag", False) and not getattr(param, "count", False):
+                param.metavar = ""
+        return params
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         try:
@@ -62,22 +87,89 @@ app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
 runs_app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, help="List, show and export stages in the run store.")
 app.add_typer(runs_app, name="runs")
 
-Store = Annotated[Path | None, typer.Option("--store", help="Run store folder (env: ABSHAPE_STORE; default: ./abshape-runs).")]
+# -- the defaults the help shows, read from the presets (torch-free), so the help cannot drift from them.
+# Help texts never contain a bare "[": typer's rich help reads "[...]" as markup and drops it ("\\[" shows one).
+
+_DOMAINS = {"MountainCar-v0": "Mountain Car", "abshape/PuddleWorld-v0": "Puddle World", "abshape/Catcher-v0": "Catcher"}
+_TASK = task_preset("MountainCar-v0")
+"""What a Gymnasium task without a preset gets (ours; presets.task_preset): the same on every task."""
+FLAG_OMEGA = FlagPreset.omega
+
+
+def _text(value) -> str:
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))  # as --partitions takes them
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _control(get: Callable[[Any], Any], other: str | None = None) -> str:
+    """A control preset's value in each thesis domain (Table 4.1) and on any other task (ours, or ``other``)."""
+    values = [_text(get(p)) for p in PRESETS.values()]
+    rest = other or _text(get(_TASK))
+    if len(set(values)) == 1 and values[0] == rest:
+        return f"{rest} on every control task"
+    return ", ".join([*(f"{_DOMAINS.get(env, env)} {v}" for env, v in zip(PRESETS, values)), f"other tasks {rest}"])
+
+
+def _profiles(get: Callable[[Any], Any]) -> str:
+    """A CarRacing value per profile: ``small 60 / paper 8000`` (or ``128 in both profiles``)."""
+    values = {name: _text(get(LPSA_PROFILES[name])) for name in ("small", "paper")}
+    if len(set(values.values())) == 1:
+        return f"{values['small']} in both profiles"
+    return " / ".join(f"{name} {value}" for name, value in values.items())
+
+
+STORE_HELP = "Run store folder (default: $ABSHAPE_STORE if set, else ./abshape-runs)."
+EPISODES_HELP = (f"Training episodes (default: {_control(lambda p: p.dqn.episodes)}; Flag Collection "
+                 f"{QLambdaConfig().episodes}; CarRacing, by profile: {_profiles(lambda p: p.ground.episodes)}, "
+                 f"--method abstract {_profiles(lambda p: p.abstract.episodes)}).")
+PARTITIONS_HELP = (f"Abstract-state bins per dimension (default, Table 4.1 \"Abs. Size\": "
+                   f"{_control(lambda p: p.explore.partitions, 'required')}).")
+EXPLORE_PARTITIONS_HELP = (f"Exploration-state bins per dimension, coarser (default, Table 4.1 \"Exp. Size\": "
+                           f"{_control(lambda p: p.explore.explore_partitions, 'required')}).")
+GOAL_HELP = ("Goal expression on abstract-state centres (default, §4.6: "
+             f"{_control(lambda p: json.dumps(p.amdp.goal), 'required')}).")
+REWARD_HELP = f"AMDP reward: step-penalty or mean-return (default, §4.6.4: {_control(lambda p: p.amdp.reward_mode)})."
+EXPLORE_REPEAT_HELP = ("Ground steps per exploratory action (default, Table 4.1 \"Action Rep.\": "
+                       f"{_control(lambda p: p.explore.action_repeat)}).")
+UNSEEN_HELP = f"Value of unexplored abstract states: worst or zero (the thesis's, §4.3) (default: {_TASK.solve.unseen})."
+OMEGA_HELP = (f"Shaping scale ω of the shaped methods (default: {_control(lambda p: p.shaping.omega)}; Flag Collection "
+              f"{_text(FLAG_OMEGA)} (§3.4); CarRacing {_text(LPSA_PROFILES['small'].omega)} (Table 5.2)).")
+GAMMA_HELP = (f"Discount γ, the learner's (default: {_control(lambda p: p.solve.gamma)}; Flag Collection "
+              f"{_text(FLAG_SOLVE.gamma)}).")
+DEVICE_HELP = "auto (a GPU when there is one), cpu or cuda (default: auto)."
+
+Store = Annotated[Path | None, typer.Option("--store", help=STORE_HELP)]
 Json = Annotated[bool, typer.Option("--json", help="Print a machine-readable JSON answer.")]
 Force = Annotated[bool, typer.Option("--force", help="Rerun the stage even if a finished one exists.")]
 Env = Annotated[str, typer.Option("--env", help="Environment id: a thesis domain, a Flag Collection map, CarRacing, "
                                                 "or any Gymnasium task with a Box observation and discrete actions.")]
-Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default 0).")]
-Partitions = Annotated[str | None, typer.Option("--partitions", help="Abstract-state bins per dimension, e.g. 50,50 (default: the preset's, Table 4.1).")]
-ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help="Exploration-state bins, e.g. 5,5 (default: the preset's).")]
-Names = Annotated[str | None, typer.Option("--names", help="Names of the state's dimensions for goal expressions, e.g. x,v (default: the preset's, or x0,x1,…).")]
+Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default: 0).")]
+Partitions = Annotated[str | None, typer.Option("--partitions", help=PARTITIONS_HELP)]
+ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help=EXPLORE_PARTITIONS_HELP)]
+NAMES_HELP = "Names of the state's dimensions for goal expressions, e.g. x,v (default: the thesis domain's, or x0,x1,…)."
+Names = Annotated[str | None, typer.Option("--names", help=NAMES_HELP)]
 Settings = Annotated[list[str] | None, typer.Option("--set", help="Change any configuration value, e.g. --set dqn.learning_rate=3e-4 --set dqn.hidden=128,128 (repeatable; a bad key lists the valid ones).")]
-ConfigFile = Annotated[Path | None, typer.Option("--config", help="A TOML file of settings, e.g. [dqn] learning_rate = 3e-4 (applied before --set).")]
+ConfigFile = Annotated[Path | None, typer.Option("--config", help="A TOML file of settings, e.g. \\[dqn] learning_rate = 3e-4 (applied before --set).")]
 
-Tiling = Annotated[int | None, typer.Option("--tiling", help="Flag Collection: k×k tiles as the abstraction (thesis §3.2).")]
-Abstraction = Annotated[str | None, typer.Option("--abstraction", help="Flag Collection: tiling or rooms (the map's hand labels).")]
-Profile = Annotated[str, typer.Option("--profile", help="CarRacing: small (a 2-core CPU, < 30 min) or paper (Table 5.2).")]
-MapFile = Annotated[str | None, typer.Option("--map", help="A map file of your own (with --env abshape/FlagCollection-v0).")]
+TILING_HELP = "Flag Collection: k×k tiles as the abstraction (thesis §3.2)."
+ABSTRACTION_HELP = "Flag Collection: tiling or rooms (the map's hand labels); default: none (unshaped), or tiling with --tiling."
+PROFILE_HELP = "CarRacing: small (a 2-core CPU, < 30 min) or paper (Table 5.2)."
+MAP_HELP = "A map file of your own (with --env abshape/FlagCollection-v0); the format: docs/environments.md."
+Tiling = Annotated[int | None, typer.Option("--tiling", help=TILING_HELP)]
+Abstraction = Annotated[str | None, typer.Option("--abstraction", help=ABSTRACTION_HELP)]
+Profile = Annotated[str, typer.Option("--profile", help=PROFILE_HELP)]
+MapFile = Annotated[str | None, typer.Option("--map", help=MAP_HELP)]
+
+
+# train's help panels, by method (options in none apply to every method)
+CONTROL = "UPSA and MRL (control tasks)"
+UPSA = "UPSA"
+FLAG = "Q(λ) on Flag Collection"
+CAR = "CarRacing: abstract, dqn, lpsa"
+BUILT = "Stages you built: upsa, qlambda"
 
 console = Console(stderr=True)
 
@@ -237,10 +329,13 @@ EXPLORE_OPTIONS: dict[str, tuple[str, dict[str, str | None]]] = {
 
 @app.command()
 def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_partitions: ExplorePartitions = None,
-            episodes: Annotated[int | None, typer.Option(help="Exploration episodes (default: the preset's).")] = None,
-            epsilon: Annotated[float | None, typer.Option(help="ε of the least-count policy (default: 0.1, ours).")] = None,
-            action_repeat: Annotated[int | None, typer.Option(help="Ground steps per exploratory action (default: the preset's, Table 4.1 \"Action Rep.\").")] = None,
-            names: Names = None, profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
+            episodes: Annotated[int | None, typer.Option(help=f"Exploration episodes (default, Table 4.1: {_control(lambda p: p.explore.episodes)}; CarRacing rollouts, by profile: {_profiles(lambda p: p.rollouts.episodes)}).")] = None,
+            epsilon: Annotated[float | None, typer.Option(help=f"ε of the least-count policy (default: {_text(_TASK.explore.epsilon)}, ours).")] = None,
+            action_repeat: Annotated[int | None, typer.Option(help=EXPLORE_REPEAT_HELP)] = None,
+            names: Names = None,
+            profile: Annotated[str, typer.Option("--profile", rich_help_panel="CarRacing", help=PROFILE_HELP)] = "small",
+            settings: Settings = None,
+            config_file: ConfigFile = None,
             seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Explore without learning and record every abstract transition (thesis §4.2.2); on CarRacing,
     random rollouts for the VAE (§5.10)."""
@@ -264,8 +359,8 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
 
 @app.command("build-amdp")
 def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help="Id of a finished explore stage (UPSA).")] = None,
-               reward: Annotated[str | None, typer.Option(help="step-penalty or mean-return (default: the preset's).")] = None,
-               goal: Annotated[str | None, typer.Option(help="Goal expression on state centres, e.g. \"position > 0.5\" (default: the preset's).")] = None,
+               reward: Annotated[str | None, typer.Option(help=REWARD_HELP)] = None,
+               goal: Annotated[str | None, typer.Option(help=GOAL_HELP)] = None,
                env: Annotated[str | None, typer.Option("--env", help="Flag Collection map to build a domain-knowledge AMDP for.")] = None,
                tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
                settings: Settings = None, config_file: ConfigFile = None,
@@ -281,6 +376,9 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
                 raise AbshapeError("--explore builds a UPSA AMDP; --env/--tiling/--abstraction/--map are for Flag Collection")
             run_store = existing_store(store)
             base = stored_preset(run_store, explore_id, "explore")
+            if getattr(base, "amdp", None) is None:  # CarRacing's rollouts: frames for the VAE, no abstract states
+                raise AbshapeError(f"run {run_store.get(explore_id)['id']} is a CarRacing exploration (random rollouts, the "
+                                   f"VAE's frames): it feeds train-vae, not build-amdp: abshape train-vae --explore {explore_id}")
             cfg, _ = configure(base, base.env, {"reward": reward, "goal": goal},
                                {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
             result = _stages().run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
@@ -298,9 +396,9 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
 
 @app.command()
 def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished build-amdp stage.")],
-          gamma: Annotated[float | None, typer.Option(help="Discount γ (default: the preset's, the learner's γ).")] = None,
-          tol: Annotated[float | None, typer.Option(help="Stop when no value changes by more than this (default: 1e-6).")] = None,
-          unseen: Annotated[str | None, typer.Option(help="Value of unexplored states: worst (default) or zero (thesis §4.3).")] = None,
+          gamma: Annotated[float | None, typer.Option(help=GAMMA_HELP)] = None,
+          tol: Annotated[float | None, typer.Option(help=f"Stop when no value changes by more than this (default: {_text(_TASK.solve.tol)}).")] = None,
+          unseen: Annotated[str | None, typer.Option(help=UNSEEN_HELP)] = None,
           settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Solve the AMDP by value iteration: V over abstract states (thesis §4.3)."""
@@ -317,14 +415,15 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
 
 @app.command("train-vae")
 def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a finished CarRacing exploration (its frames).")],
-              batches: Annotated[int | None, typer.Option(help="Training batches (thesis §5.10: 5 000; profile small: 300).")] = None,
-              batch_size: Annotated[int | None, typer.Option(help="Frames per batch (default 128, §5.10).")] = None,
-              latent: Annotated[int | None, typer.Option(help="Latent dimensions (default 128, §5.10).")] = None,
-              snapshots: Annotated[str | None, typer.Option(help="Batches after which to keep reconstructions (profile small: 50,150,300; paper: 50,500,5000).")] = None,
-              device: Annotated[str | None, typer.Option(help="auto (a GPU when there is one; the default), cpu or cuda.")] = None,
+              batches: Annotated[int | None, typer.Option(help=f"Training batches (default, by profile: {_profiles(lambda p: p.vae.batches)}; §5.10: 5000).")] = None,
+              batch_size: Annotated[int | None, typer.Option(help=f"Frames per batch (default: {_profiles(lambda p: p.vae.batch_size)}; §5.10).")] = None,
+              latent: Annotated[int | None, typer.Option(help=f"Latent dimensions (default: {_profiles(lambda p: p.vae.latent)}; §5.10).")] = None,
+              snapshots: Annotated[str | None, typer.Option(help=f"Batches after which to keep reconstructions (default: {_profiles(lambda p: p.vae.snapshots)}).")] = None,
+              device: Annotated[str | None, typer.Option(help=f"Where the VAE learns: {DEVICE_HELP}")] = None,
               profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
               seed: Seed = None, force: Force = False, store: Store = None, as_json: Json = False) -> None:
-    """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as artifacts."""
+    """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as
+    artifacts (Figs 5.5-5.7: see them with abshape runs export <vae-id>)."""
     with user_errors():
         from abshape_cli.presets import lpsa_preset
         from abshape_cli.store import existing_store
@@ -343,28 +442,34 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
 def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Flag Collection); abstract or lpsa (CarRacing).")] = "upsa",
           env: Annotated[str | None, typer.Option("--env", help="Environment id (default: MountainCar-v0, or the environment of the stage given with --explore/--amdp/--solve).")] = None,
           seed: Seed = None,
-          seeds: Annotated[str | None, typer.Option(help="Several seeds: 0-9 or 1,4,7.")] = None,
+          seeds: Annotated[str | None, typer.Option(help="Several seeds, instead of --seed: 0-9 or 1,4,7.")] = None,
           jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
-          episodes: Annotated[int | None, typer.Option(help="Training episodes (default: the preset's).")] = None,
-          explore_episodes: Annotated[int | None, typer.Option(rich_help_panel="UPSA", help="Exploration episodes (default: the preset's).")] = None,
-          partitions: Partitions = None, explore_partitions: ExplorePartitions = None, names: Names = None,
-          goal: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="Goal expression on abstract-state centres (default: the preset's; required on a task without one).")] = None,
-          reward: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="AMDP reward: step-penalty or mean-return (default: the preset's).")] = None,
-          explore_action_repeat: Annotated[int | None, typer.Option(rich_help_panel="UPSA", help="Ground steps per exploratory action (default: the preset's).")] = None,
-          action_repeat: Annotated[int | None, typer.Option(rich_help_panel="UPSA and MRL", help="Ground steps per learner action (default 1).")] = None,
-          unseen: Annotated[str | None, typer.Option(rich_help_panel="UPSA", help="Value of unexplored states: worst (default) or zero.")] = None,
-          revise: Annotated[bool | None, typer.Option("--revise/--no-revise", rich_help_panel="UPSA", help="Extend and re-solve the AMDP with the learner's transitions (default: revise).")] = None,
-          shape_on: Annotated[str | None, typer.Option(rich_help_panel="UPSA and MRL", help="every-step (default) or abstract-change.")] = None,
-          omega: Annotated[float | None, typer.Option(help="Shaping scale ω (default: the preset's).")] = None,
-          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
-          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel="CarRacing", help="abstract / lpsa: id of a finished train-vae.")] = None,
-          abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel="CarRacing", help="lpsa: the abstract agent's episodes (default: the profile's).")] = None,
-          device: Annotated[str | None, typer.Option(rich_help_panel="CarRacing", help="dqn / lpsa: where the CNN ground agent learns: auto (a GPU when there is one; the default), cpu or cuda.")] = None,
-          explore_id: Annotated[str | None, typer.Option("--explore", rich_help_panel="Stages you built", help="upsa: train on this finished exploration (its AMDP and solve are built or reused).")] = None,
-          amdp_id: Annotated[str | None, typer.Option("--amdp", rich_help_panel="Stages you built", help="upsa, qlambda: train on this finished AMDP (solved or reused first).")] = None,
-          solve_id: Annotated[str | None, typer.Option("--solve", rich_help_panel="Stages you built", help="upsa, qlambda: shape with this finished solve.")] = None,
-          allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="Train even when the solved AMDP's values are all equal (the shaping then changes nothing).")] = False,
-          profile: Profile = "small", settings: Settings = None, config_file: ConfigFile = None,
+          batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train several seeds in one process, one batched update for all (bit for bit the same runs, several times faster); with --jobs, one batch per worker.")] = True,
+          episodes: Annotated[int | None, typer.Option(help=EPISODES_HELP)] = None,
+          omega: Annotated[float | None, typer.Option(help=OMEGA_HELP)] = None,
+          partitions: Annotated[str | None, typer.Option("--partitions", rich_help_panel=CONTROL, help=PARTITIONS_HELP)] = None,
+          names: Annotated[str | None, typer.Option("--names", rich_help_panel=CONTROL, help=NAMES_HELP)] = None,
+          action_repeat: Annotated[int | None, typer.Option(rich_help_panel=CONTROL, help=f"Ground steps per learner action (default: {_TASK.shaping.action_repeat}).")] = None,
+          shape_on: Annotated[str | None, typer.Option(rich_help_panel=CONTROL, help=f"When the shaping is paid: every-step or abstract-change (default: {_TASK.shaping.shape_on}).")] = None,
+          explore_episodes: Annotated[int | None, typer.Option(rich_help_panel=UPSA, help=f"Exploration episodes (default, Table 4.1: {_control(lambda p: p.explore.episodes)}).")] = None,
+          explore_partitions: Annotated[str | None, typer.Option("--explore-partitions", rich_help_panel=UPSA, help=EXPLORE_PARTITIONS_HELP)] = None,
+          explore_action_repeat: Annotated[int | None, typer.Option(rich_help_panel=UPSA, help=EXPLORE_REPEAT_HELP)] = None,
+          goal: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=GOAL_HELP)] = None,
+          reward: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=REWARD_HELP)] = None,
+          unseen: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=UNSEEN_HELP)] = None,
+          revise: Annotated[bool | None, typer.Option("--revise/--no-revise", rich_help_panel=UPSA, help="Extend and re-solve the AMDP with the learner's transitions (default: --revise).")] = None,
+          allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", rich_help_panel=UPSA, help="upsa, qlambda: train even when the solved AMDP's values are all equal (the shaping then changes nothing).")] = False,
+          tiling: Annotated[int | None, typer.Option("--tiling", rich_help_panel=FLAG, help=TILING_HELP)] = None,
+          abstraction: Annotated[str | None, typer.Option("--abstraction", rich_help_panel=FLAG, help=ABSTRACTION_HELP)] = None,
+          map_file: Annotated[str | None, typer.Option("--map", rich_help_panel=FLAG, help=MAP_HELP)] = None,
+          profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
+          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
+          abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"lpsa: the abstract agent's episodes (default, by profile: {_profiles(lambda p: p.abstract.episodes)}).")] = None,
+          device: Annotated[str | None, typer.Option(rich_help_panel=CAR, help=f"dqn / lpsa: where the CNN ground agent learns: {DEVICE_HELP}")] = None,
+          explore_id: Annotated[str | None, typer.Option("--explore", rich_help_panel=BUILT, help="upsa: train on this finished exploration (its AMDP and solve are built or reused).")] = None,
+          amdp_id: Annotated[str | None, typer.Option("--amdp", rich_help_panel=BUILT, help="upsa, qlambda: train on this finished AMDP (solved or reused first).")] = None,
+          solve_id: Annotated[str | None, typer.Option("--solve", rich_help_panel=BUILT, help="upsa, qlambda: shape with this finished solve.")] = None,
+          settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train DQN (plain, UPSA, MRL) on a control task, Q(λ) on Flag Collection (plain, tiles, rooms), or on
     CarRacing the abstract agent, the CNN DQN and LPSA.
@@ -379,6 +484,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         built = [(kind, sid) for kind, sid in (("explore", explore_id), ("amdp", amdp_id), ("solve", solve_id)) if sid]
         if len(built) > 1:
             raise AbshapeError("give at most one of --explore, --amdp and --solve (each brings the stages before it)")
+        if seed is not None and seeds is not None:
+            raise AbshapeError(f"give --seed {seed} or --seeds {seeds}, not both")
         chosen = parse_seeds(seed, seeds)
         if jobs < 1:
             raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
@@ -419,7 +526,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
             run_store = existing_store(store) if vae is not None else open_store(store)
         with progress_bars(as_json) as report:
             result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, after=after,
-                                           jobs=jobs, force=force, allow_flat_potential=allow_flat_potential,
+                                           jobs=jobs, batch_seeds=batch_seeds, force=force,
+                                           allow_flat_potential=allow_flat_potential,
                                            report=report)
     show(result, as_json)
 
@@ -431,7 +539,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
          where: Annotated[list[str] | None, typer.Option("--where", help="Only runs whose configuration has KEY=VALUE, e.g. --where dqn.learning_rate=3e-4 or --where explore.partitions=20,20 (repeatable).")] = None,
          label: Annotated[list[str] | None, typer.Option("--label", help="Configuration keys the legend shows, e.g. --label shaping.omega (default: the keys in which the curves differ).")] = None,
          merge_versions: Annotated[bool, typer.Option("--merge-versions", help="Draw runs of one configuration made by different code versions as one curve.")] = False,
-         out: Annotated[Path, typer.Option(help="Output path without suffix: writes .png and .pdf.")] = Path("figures/comparison"),
+         out: Annotated[Path | None, typer.Option(help="Output path without suffix: writes .png and .pdf (default: figures/<env>-<figure>, e.g. figures/mountaincar-curves, figures/maps, figures/flagcollection-standard-partition-7).")] = None,
          window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
          figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
@@ -451,7 +559,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
         if figure == "maps":
             from abshape_cli import results
 
-            paths = results.plot_maps_stage(out)
+            paths = results.plot_maps_stage(out or Path("figures/maps"))
         elif figure == "partition":
             if env is None or env_family(env) != "flag":
                 raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
@@ -459,7 +567,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
             from abshape_cli.presets import flag_preset
 
             cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
-            paths = results.plot_partition_stage(cfg, out)
+            paths = results.plot_partition_stage(cfg, out or results.default_figure(env, f"partition-{cfg.tile or cfg.abstraction}"))
         else:
             filters = parse_settings(where or [], option="--where")
             from abshape_cli import results
@@ -474,37 +582,128 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                               *(f"wrote {p}" for p in paths)]))
 
 
+KINDS = ("explore", "amdp", "solve", "vae", "train")
+"""The stored stage kinds (CarRacing's rollouts are explore stages, its abstract agent a train stage)."""
+TIMES = ("created", "started", "finished", "heartbeat")
+"""A stage's times: epoch seconds in the store and under --json, local ISO 8601 in tables."""
+
+
+def local_time(epoch: float | None, spec: str | None = None) -> str:
+    """Epoch seconds as local time: ISO 8601 with its UTC offset (``2026-12-13T20:35:02+00:00``), or ``spec``."""
+    if epoch is None:
+        return ""
+    moment = datetime.fromtimestamp(epoch).astimezone()
+    return moment.strftime(spec) if spec else moment.isoformat(timespec="seconds")
+
+
+def shown_seed(record: dict) -> int | None:
+    """The seed a stage's id depends on: its configuration's. An amdp or solve stage has none (a seed does
+    not change it, and one such stage can serve several seeds), wherever it was built."""
+    return record["config"].get("seed") if isinstance(record.get("config"), dict) else record.get("seed")
+
+
+def short_ids(ids: list[str], least: int = 8) -> dict[str, str]:
+    """Each id's shortest prefix, of at least ``least`` characters, that no other id shares: every command
+    takes it in place of the id."""
+    ordered = sorted(set(ids))
+    shortest = {}
+    for i, sid in enumerate(ordered):
+        neighbours = ordered[max(i - 1, 0):i] + ordered[i + 1:i + 2]
+        common = max((len(os.path.commonprefix([sid, other])) for other in neighbours), default=0)
+        shortest[sid] = sid[:max(least, common + 1)]
+    return shortest
+
+
+def short_envs(envs: list[str]) -> dict[str, str]:
+    """Each environment's short name (``MountainCar``, ``FlagCollection-Standard``), with its version where
+    two listed environments would otherwise look the same."""
+    from abshape_cli.store import env_name
+
+    names = {env: env_name(env) for env in set(envs)}
+    clashes = {name for name in names.values() if list(names.values()).count(name) > 1}
+    return {env: env.removeprefix("abshape/") if name in clashes else name for env, name in names.items()}
+
+
 @runs_app.command("list")
-def runs_list(kind: Annotated[str | None, typer.Option(help="Only stages of this kind (explore, amdp, solve, vae, train).")] = None,
-              status: Annotated[str | None, typer.Option(help="Only stages with this status (running, done, failed, stale).")] = None,
+def runs_list(kind: Annotated[str | None, typer.Option(help=f"Only stages of this kind ({', '.join(KINDS)}).")] = None,
+              status: Annotated[str | None, typer.Option(help="Only stages with this status (running, done, failed, interrupted, stale).")] = None,
               store: Store = None, as_json: Json = False) -> None:
-    """List the stages, newest first."""
+    """List the stages, newest first: a unique id prefix (any command takes it), when each was created
+    (local time), its kind, method, environment, seed, status, computation seconds and parents."""
     with user_errors():
         from abshape_cli.store import existing_store
 
-        records = existing_store(store).stages(kind=kind, status=status)
+        if kind is not None and kind not in KINDS:
+            raise AbshapeError(f"unknown kind '{kind}'; choose one of: {', '.join(KINDS)}")
+        run_store = existing_store(store)
+        everything = {r["id"]: r for r in run_store.stages()}  # newest first
+        records = [dict(r) for r in everything.values()
+                   if (kind is None or r["kind"] == kind) and (status is None or r["status"] == status)]
     for record in records:
         record["method"] = record["config"].get("method", "")
-        record["env"] = record["config"].get("env", "")
+        record["env"] = chain_env(record, everything)
+        record["seed"] = shown_seed(record)
     if as_json:
         typer.echo(json.dumps(records, default=str, indent=2))
         return
-    table = Table("id", "kind", "method", "env", "seed", "status", "duration_s", "parents")
-    for r in records:
-        table.add_row(r["id"], r["kind"], r["method"], r["env"], _cell(r["seed"]), r["status"], _cell(r["duration_s"]),
-                      ",".join(r["parents"]))
-    Console().print(table)
+    prefix = short_ids(list(everything))
+    envs = short_envs([r["env"] for r in records if r["env"]])
+    rows = [(prefix[r["id"]], local_time(r["created"], "%m-%d %H:%M"), r["kind"], r["method"], envs.get(r["env"], ""),
+             _cell(r["seed"]), r["status"], _seconds(r["duration_s"]), "\n".join(prefix.get(p, p) for p in r["parents"]))
+            for r in records]
+    out = Console()
+    if _width(rows) <= out.width:
+        out.print(_list_table(rows, parents=True))
+    else:  # a narrow terminal: the lineage is in `runs show`
+        out.print(_list_table([row[:-1] for row in rows], parents=False))
+        out.print("parents: abshape runs show ID, or a wider terminal")
+
+
+def chain_env(record: dict, stages: dict[str, dict]) -> str:
+    """The environment a stage ran on: its configuration's, or (amdp, solve) its chain root's."""
+    while "env" not in record["config"] and record["parents"] and record["parents"][0] in stages:
+        record = stages[record["parents"][0]]
+    return record["config"].get("env", "")
+
+
+def _width(rows: Sequence[Sequence[str]]) -> int:
+    """The characters a ``runs list`` row needs, unwrapped: each column's widest cell, one space between."""
+    columns = list(zip(LIST_COLUMNS, *rows))
+    return sum(max(len(line) for cell in column for line in cell.split("\n")) for column in columns) + len(columns) - 1
+
+
+LIST_COLUMNS = ("id", "created", "kind", "method", "env", "seed", "status", "secs", "parents")
+
+
+def _list_table(rows: Sequence[Sequence[str]], parents: bool) -> Table:
+    table = Table(*(LIST_COLUMNS if parents else LIST_COLUMNS[:-1]), box=None, pad_edge=False, collapse_padding=True, header_style="bold")
+    for column in table.columns:  # ids and times whole, never cut to "…"; a long name folds
+        column.no_wrap = column.header != "env"
+        column.overflow = "fold"
+    for row in rows:
+        table.add_row(*row)
+    return table
+
+
+def _seconds(value: float | None) -> str:
+    if value is None:
+        return ""
+    return "<0.01" if value < 0.01 else f"{value:.2f}" if value < 100 else f"{value:.0f}"
 
 
 @runs_app.command("show")
 def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique prefix is enough).")],
               store: Store = None, as_json: Json = False) -> None:
-    """Show one stage: configuration, lineage, status, timings, summary and artifacts."""
+    """Show one stage: configuration, lineage, status, times (local; epoch seconds with --json), summary
+    and artifacts.
+
+    duration_s is the stage's own computation, as it measured it (a seed trained in one batch with others, by train --seeds: its share of the batch's time). finished − started is the wall time from being recorded running to done: it also counts writing the results (milliseconds), a batch's whole time, and any wait: train --jobs N records every stage of its chains running when it begins, so a stage there also waits for a worker process and for the stages before it."""
     with user_errors():
         from abshape_cli.store import existing_store
 
         run_store = existing_store(store)
         record = run_store.get(run_id)
+        record["seed"] = shown_seed(record)
         record["artifacts"] = run_store.artifacts(record["id"])
         record["children"] = run_store.children(record["id"])
     if as_json:
@@ -514,6 +713,16 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
     for key, value in record.items():
         if key == "artifacts":
             value = "\n".join(f"{a['name']}  {a['size']} B  sha256 {a['sha256'][:12]}…" for a in value)
+        elif key in TIMES:
+            value = local_time(value)
+            if key == "heartbeat" and record["status"] in ("running", "stale"):
+                value += f"  ({time.time() - record['heartbeat']:.0f} s ago)"
+        elif key == "duration_s" and value is not None:
+            value = f"{value:.4g}  (the computation, as the stage measured it; a batched seed: its share)"
+            if record["finished"] is not None:
+                value += (f"\nfinished − started: {record['finished'] - record['started']:.4g}  (also writing the "
+                          "results, a batch's whole time, and any wait: under train --jobs, for a worker and the "
+                          "stages before it)")
         elif isinstance(value, (dict, list)):
             value = json.dumps(value, indent=1)
         table.add_row(key, _cell(value))

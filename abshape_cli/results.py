@@ -23,7 +23,7 @@ from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.store import done_stage
+from abshape_cli.store import done_stage, env_name
 from registry import RunStore
 
 
@@ -216,15 +216,25 @@ FAMILY_FIGURES: dict[str, tuple[Callable[..., list[Path]], tuple[str, ...]]] = {
 FIGURES = ("curves", "timing", "maps", "partition")
 
 
-def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path, window: int,
+def default_figure(env: str | None, figure: str) -> Path:
+    """Where a figure goes without ``--out``: ``figures/<env>-<figure>`` (``figures/mountaincar-curves``,
+    ``figures/flagcollection-standard-partition-7``), or ``figures/<figure>`` for several environments."""
+    return Path("figures") / (f"{env_name(env).lower()}-{figure}" if env else figure)
+
+
+def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path | None, window: int,
                figure: str = "curves", *, method: list[str] | None = None, where: dict[str, str] | None = None,
                label_keys: list[str] | None = None, merge_versions: bool = False) -> tuple[list[Path], list[RunGroup]]:
     """``curves``: Fig 4.4 for control runs, Fig 3.3 for Q(λ) runs, Fig 5.10 for CarRacing; ``timing``:
     Fig 3.4. One curve per :class:`RunGroup`; runs of different families have different axes, so one
-    figure holds one family. Returns the files written and the groups drawn."""
+    figure holds one family. ``out`` None: :func:`default_figure`. Returns the files written and the
+    groups drawn."""
     if figure not in ("curves", "timing"):
         raise AbshapeError(f"unknown figure '{figure}'; choose one of: {', '.join(FIGURES)}")
     runs = select_runs(store, run_ids, env, method=method, where=where)
+    if out is None:
+        envs = sorted({run["config"]["env"] for run in runs})
+        out = default_figure(envs[0] if len(envs) == 1 else None, figure)
     families = sorted({env_family(run["config"]["env"]) for run in runs})
     if len(families) > 1:
         raise AbshapeError(f"these runs are of different kinds ({', '.join(families)}) with different axes; "
@@ -264,6 +274,18 @@ def plot_partition_stage(cfg: KnowledgeAMDPConfig, out: Path) -> list[Path]:
     raise AbshapeError("--figure partition needs --tiling K or --abstraction rooms")
 
 
+def integral(frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` with each column whose every value is a whole number as integers (``200``, not ``200.0``;
+    a missing value stays empty); the store keeps every metric as a float."""
+    out = frame.copy()
+    for column in out.columns:
+        values = out[column].dropna()
+        if len(values) and pd.api.types.is_float_dtype(values) and bool(np.isfinite(values).all()) \
+                and bool((values == values.round()).all()):
+            out[column] = out[column].astype("Int64")
+    return out
+
+
 def export_stage(store: RunStore, run_id: str, out_dir: Path) -> list[Path]:
     """Write a stage's metrics (CSV), record (JSON) and artifacts (.npz, .json, .pt) into ``out_dir``."""
     stage = store.get(run_id)
@@ -275,7 +297,7 @@ def export_stage(store: RunStore, run_id: str, out_dir: Path) -> list[Path]:
     frame = metrics_frame(store, stage["id"])
     if not frame.empty:
         paths.append(out_dir / "metrics.csv")
-        frame.to_csv(paths[-1], index_label="episode")
+        integral(frame).to_csv(paths[-1], index_label="episode")
     for name, data in contents.items():
         paths.append(out_dir / name)
         paths[-1].write_bytes(data)

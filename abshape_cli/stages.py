@@ -10,24 +10,22 @@ and exports is :mod:`abshape_cli.results`.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import dataclasses
 import io
+import itertools
 import json
-import multiprocessing
-import queue as queue_module
-import signal
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing.managers import SyncManager
 
 import torch
 
-from abshape_cli import CODE_VERSION
+from abshape_cli import CODE_VERSION, executors
 from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.abstraction.exploration import Exploration
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.vae import pick_device
-from abshape_cli.config import AnyPreset, SolveConfig, override
+from abshape_cli.config import AnyPreset, SolveConfig, apply_settings, override
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import method, train_config
 from abshape_cli.pipeline import (
@@ -119,7 +117,8 @@ def load(store: RunStore, stage_id: str, kind: str, upstream: Upstream | None = 
 
 def load_abstraction(store: RunStore, solve_id: str) -> Abstraction:
     """A finished solve stage as a shaped learner needs it: partition, AMDP, values and the rules they
-    were solved under (``abstraction.solve``, ``abstraction.reward_mode``)."""
+    were solved under (``abstraction.solve``, ``abstraction.reward_mode``). Open the store for reading
+    with :func:`abshape_cli.store.existing_store`, which never creates one."""
     return load(store, solve_id, "solve")[1].need("abstraction")
 
 
@@ -158,7 +157,8 @@ def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = 
         parents = (parent_id,)
     stage = STAGES[name]
     stage.check(preset, upstream)
-    key = StageKey(name, stage.kind, stage.config(preset, 0 if seed is None else seed), parents, seed)
+    config = stage.config(preset, 0 if seed is None else seed)
+    key = StageKey(name, stage.kind, config, parents, config.get("seed"))
     found = store.find_done(key.kind, key.config, key.parents)
     if found and not force:
         return {**store.get(found), "reused": True}
@@ -197,7 +197,8 @@ def chain(method_name: str, preset: AnyPreset, seed: int, inputs: tuple[str, ...
     keys, parents = [], inputs
     for name in names:
         stage = STAGES[name]
-        keys.append(StageKey(name, stage.kind, stage.config(preset, seed), parents, seed))
+        config = stage.config(preset, seed)  # a stage shared by the seeds (amdp, solve) records none
+        keys.append(StageKey(name, stage.kind, config, parents, config.get("seed")))
         parents = (keys[-1].id,)
     return [*keys, StageKey("train", "train", train_config(method_name, preset, seed), parents, seed)]
 
@@ -237,18 +238,42 @@ def check_before(key: StageKey, method_name: str, preset: AnyPreset, upstream: U
                            "it changes nothing; explore longer or check the goal (or pass --allow-flat-potential)")
 
 
-def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: list[int], *,
-                inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None, jobs: int = 1,
-                batch_seeds: bool = True, force: bool = False, allow_flat_potential: bool = False,
-                report: Report | None = None) -> list[dict]:
-    """Train ``method_name`` for each seed, running (or reusing) the upstream stages it needs.
-    ``inputs`` names the stored stages the method reads (``{"vae": id}``); ``after`` = ``(kind, id)``
-    starts every seed's chain after a stored stage the user built (``train --solve ID``).
+@dataclasses.dataclass
+class Training:
+    """One training request (a method, its configuration, its seeds), checked and planned against the
+    store with nothing written: each seed's whole chain (``keys_of``) and what is left of it (``plans``:
+    the stages still to compute and the :class:`Upstream` of the deepest finished one)."""
 
-    Each stage is checked and recorded ``running`` as it starts and ``done`` the moment it finishes, so
-    an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``.
-    With ``batch_seeds`` a method that has a seed-batched form trains its seeds together (in ``jobs``
-    batches, one per worker), bit for bit as one by one."""
+    method: str
+    preset: AnyPreset
+    seeds: list[int]
+    keys_of: dict[int, list[StageKey]]
+    upstream: Upstream
+    """What every chain starts from: the stored inputs (``--vae``) and the stage given with ``after``."""
+    plans: dict[int, tuple[list[StageKey], Upstream]]
+    force: bool = False
+    allow_flat_potential: bool = False
+
+    @property
+    def to_run(self) -> dict[int, tuple[list[StageKey], Upstream]]:
+        return {seed: plan for seed, plan in self.plans.items() if plan[0]}
+
+    def check(self, key: StageKey, loaded: Upstream) -> None:
+        check_before(key, self.method, self.preset, loaded, self.allow_flat_potential)
+
+    def replan(self, store: RunStore, seed: int) -> tuple[list[StageKey], Upstream]:
+        """``seed``'s plan now: after stages another task of the session wrote, less of the chain is left."""
+        return _plan(store, self.keys_of[seed], self.upstream, self.force)
+
+    def records(self, store: RunStore, ran: set[int]) -> list[dict]:
+        return [{**store.get(self.keys_of[seed][-1].id), "reused": seed not in ran} for seed in self.seeds]
+
+
+def plan_training(store: RunStore, method_name: str, preset: AnyPreset, seeds: list[int], *,
+                  inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None,
+                  force: bool = False, allow_flat_potential: bool = False) -> Training:
+    """Check a training request and plan it (see :func:`train_stage`): loads the inputs and each seed's
+    deepest finished stage, checks every stage left that can be checked now. May raise; writes nothing."""
     recipe = method(method_name).recipe(preset.env)
     preset = resolve_device(preset)
     given = inputs or {}
@@ -265,17 +290,39 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         input_ids.append(stage_id)
     keys_of = {seed: chain(method_name, preset, seed, tuple(input_ids), after[0] if after else None) for seed in seeds}
     plans = {seed: _plan(store, keys_of[seed], upstream, force) for seed in seeds}  # loads: may raise, writes nothing
+    training = Training(method_name, preset, list(seeds), keys_of, upstream, plans, force, allow_flat_potential)
     for keys, loaded in plans.values():  # what can be checked before anything runs (again as each stage starts)
         for key in keys:
-            check_before(key, method_name, preset, loaded, allow_flat_potential)
-    to_run = {seed: plan for seed, plan in plans.items() if plan[0]}
+            training.check(key, loaded)
+    return training
+
+
+def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: list[int], *,
+                inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None,
+                jobs: int | None = 1, batch_seeds: bool = True, force: bool = False,
+                allow_flat_potential: bool = False, report: Report | None = None, executor: str = "local",
+                ray_address: str | None = None) -> list[dict]:
+    """Train ``method_name`` for each seed, running (or reusing) the upstream stages it needs.
+    ``inputs`` names the stored stages the method reads (``{"vae": id}``); ``after`` = ``(kind, id)``
+    starts every seed's chain after a stored stage the user built (``train --solve ID``).
+
+    Each stage is checked and recorded ``running`` as it starts and ``done`` the moment it finishes, so
+    an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``.
+    With ``batch_seeds`` a method that has a seed-batched form trains its seeds together (in ``jobs``
+    batches, one per worker), bit for bit as one by one. ``executor``: ``local`` (this process with one
+    job, else ``jobs`` worker processes) or ``ray`` (:mod:`abshape_cli.executors`; ``jobs`` None: the
+    cluster's CPUs); either way only this process writes the store."""
+    choice = executors.choose(executor, ray_address)  # Ray asked for and missing: one line, nothing written
+    training = plan_training(store, method_name, preset, seeds, inputs=inputs, after=after, force=force,
+                             allow_flat_potential=allow_flat_potential)
+    method_name, preset, to_run = training.method, training.preset, training.to_run
 
     def before(key: StageKey, loaded: Upstream) -> None:
-        check_before(key, method_name, preset, loaded, allow_flat_potential)
+        training.check(key, loaded)
         _start(store, key)
 
     chains = list(to_run.values())
-    if jobs <= 1 or len(chains) <= 1:
+    if choice.name == "local" and ((jobs or 1) <= 1 or len(chains) <= 1):
         started = [key.id for keys, _ in chains for key in keys]
         try:
             with store.beating(started):
@@ -285,85 +332,262 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
             _stopped(store, started, error)
             raise
     else:
-        groups = [chains[i::jobs] for i in range(jobs)] if batch_seeds else [[c] for c in chains]
-        _run_parallel(store, method_name, preset, [g for g in groups if g], jobs, report, batch_seeds,
-                      allow_flat_potential)
-    return [{**store.get(keys_of[seed][-1].id), "reused": seed not in to_run} for seed in seeds]
+        run_session(store, [training], choice, jobs, report=report, batch=batch_seeds)
+    return training.records(store, set(to_run))
 
 
-def seed_job(chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset, messages,
-             code_version: str, batch: bool, allow_flat_potential: bool) -> None:
-    """A worker's share: some seeds' remaining stages (batched together when ``batch``), computed
-    without the store. Progress and each finished stage's result go to the coordinator through
-    ``messages`` as they happen; ``code_version`` is the coordinator's: a worker started after abshape's
-    source changed must not store under old ids."""
+def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
+             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1) -> None:
+    """A task's share (:mod:`abshape_cli.executors`): some seeds' remaining stages (batched together when
+    ``batch``), computed without the store, on ``threads`` torch threads. Progress (every 1 %, the same
+    messages on every run: Ray replays a retried task's stream) and each finished stage's result go to
+    the driver through ``messages`` as they happen; ``code_version`` is the driver's: a worker started
+    after abshape's source changed must not store under old ids."""
     if code_version != CODE_VERSION:
-        raise AbshapeError("abshape's source changed while this command was running; run it again")
+        raise AbshapeError("abshape's source changed while this command was running (or a worker runs other code "
+                           "than the driver); run it again")
+    torch.set_num_threads(threads)
 
     def report(label: str, done: int, total: int) -> None:
-        messages.put_nowait(("progress", label, done, total))
+        if done == total or done % max(1, total // 100) == 0:
+            messages.put_nowait(("progress", label, done, total))
 
     run_seeds(chains, method_name, preset, report, batch=batch,
               before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
               on_result=lambda key, result: messages.put(("result", key, result)))
 
 
-def _run_parallel(store: RunStore, method_name: str, preset: AnyPreset,
-                  groups: list[list[tuple[list[StageKey], Upstream]]], jobs: int, report: Report | None,
-                  batch: bool, allow_flat_potential: bool) -> None:
-    """Groups of seeds in worker processes; this process writes each stage as its result arrives."""
-    started = [key.id for group in groups for keys, _ in group for key in keys]
-    for group in groups:
-        for keys, _ in group:
-            for key in keys:
-                _start(store, key)
-    context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
-    manager = SyncManager(ctx=context)
-    manager.start(_ignore_interrupts)  # Ctrl-C is this process's to handle: it stops the workers itself
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=_ignore_interrupts)
-    messages = manager.Queue()
-    error: BaseException | None = None
-    try:
-        with store.beating(started):
-            futures = {pool.submit(seed_job, group, method_name, preset, messages, CODE_VERSION, batch,
-                                   allow_flat_potential): group for group in groups}
-            pending = set(futures)
-            while pending:
-                completed, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-                _drain(messages, store, report)
-                for future in completed:
-                    raised = future.exception()
-                    if raised is not None:
-                        _drain(messages, store, report)  # what the worker finished before it failed
-                        _stopped(store, [key.id for keys, _ in futures[future] for key in keys], raised)
-                        error = error or raised
-            _drain(messages, store, report)
-    except BaseException as stop:  # Ctrl-C: stop the workers now, keep what finished
-        _drain(messages, store, report)
-        for process in list(getattr(pool, "_processes", {}).values()):  # no public API stops a busy worker
-            process.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
-        manager.shutdown()
-        _stopped(store, started, stop)
-        raise
-    pool.shutdown()
-    manager.shutdown()
-    if error is not None:
-        raise error
+# -- the driver: one executor session, any number of training requests ---------------------------------
+
+@dataclasses.dataclass(eq=False)
+class _Task:
+    """Some seeds of one training, run as one executor task; its stages are the session's (claimed)
+    until their results are written."""
+
+    training: Training
+    chains: list[tuple[list[StageKey], Upstream]]
+    beat: contextlib.ExitStack = dataclasses.field(default_factory=contextlib.ExitStack)
+
+    @property
+    def keys(self) -> list[StageKey]:
+        return [key for keys, _ in self.chains for key in keys]
 
 
-def _ignore_interrupts() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def run_session(store: RunStore, trainings: list[Training], choice: executors.Choice, jobs: int | None, *,
+                report: Report | None = None, batch: bool = True, overall: str | None = None) -> set[str]:
+    """Compute what is left of ``trainings`` on one executor session (started here, only if anything is
+    left) and return the ids of the stages it computed. This process is the single writer: each stage is
+    recorded ``running`` when its task is handed to the executor and ``done`` when its result has arrived
+    whole. ``overall``: the label of a progress bar over every stage of the session."""
+    if not any(training.to_run for training in trainings):
+        return set()
+    session = _Session(store, trainings, choice.start(jobs), batch, report, overall)
+    session.run()
+    return session.written
 
 
-def _drain(messages, store: RunStore, report: Report | None) -> None:
-    """Handle what the workers sent: progress for the bars, finished stages for the store."""
-    while True:
+class _Session:
+    """The driver loop every executor shares. It forms tasks (a training's ready seeds in at most
+    ``slots`` batches), hands them to the executor as slots free up, writes each result as it arrives,
+    and marks a failed task's unfinished stages failed (or, after Ctrl-C, every running one interrupted).
+
+    A stage is computed once per session: a seed whose chain meets a stage another task is computing
+    (the same exploration under two ω, one AMDP for every Q(λ) seed) waits until it is written, and is
+    then planned again from the store; a training's waiting seeds go together, so they still batch."""
+
+    def __init__(self, store: RunStore, trainings: list[Training], executor: executors.Executor, batch: bool,
+                 report: Report | None, overall: str | None) -> None:
+        self.store, self.trainings, self.executor, self.batch = store, trainings, executor, batch
+        self.report, self.overall = report, overall
+        self.waiting = {i: list(training.to_run) for i, training in enumerate(trainings)}
+        self.fresh = set(range(len(trainings)))  # planned just now: no need to plan again before the first task
+        self.claimed: dict[str, _Task] = {}  # stage id -> the task computing it, until its result is written
+        self.failed: set[str] = set()
+        self.formed: collections.deque[_Task] = collections.deque()
+        self.running: dict[int, _Task] = {}
+        self.started: list[str] = []
+        self.written: set[str] = set()
+        self.errors: list[BaseException] = []
+        self.total = len({key.id for t in trainings for keys, _ in t.to_run.values() for key in keys})
+
+    def run(self) -> None:
         try:
-            message = messages.get_nowait()
-        except (queue_module.Empty, OSError, EOFError):  # empty, or the manager gone after Ctrl-C
-            return
+            self._schedule()
+            while self.running:
+                self.executor.poll(self._on_message, self._on_done, 0.2)
+                self._schedule()
+        except BaseException as stop:  # Ctrl-C: stop the tasks now, keep what finished
+            try:
+                self.executor.stop(self._on_message)
+            finally:
+                for task in self.running.values():
+                    task.beat.close()
+                _stopped(self.store, self.started, stop)
+            raise
+        self.executor.close()
+        if any(self.waiting.values()):  # every claim is released when its task ends, so none can wait
+            raise RuntimeError(f"seeds left unscheduled: {self.waiting}")
+        if self.errors:
+            raise self.errors[0]
+
+    def _schedule(self) -> None:
+        for i, training in enumerate(self.trainings):
+            seeds = self.waiting[i]
+            if seeds and not any(key.id in self.claimed for seed in seeds for key in training.keys_of[seed]):
+                self._form(i, training, seeds)
+        while self.formed and len(self.running) < self.executor.slots:
+            self._submit(self.formed.popleft())
+
+    def _form(self, i: int, training: Training, seeds: list[int]) -> None:
+        ready: list[tuple[list[StageKey], Upstream]] = []
+        later: list[int] = []
+        claims: set[str] = set()
+        for seed in seeds:
+            if any(key.id in self.failed for key in training.keys_of[seed]):
+                continue  # a stage it reads failed: that error is reported, the seed is not run
+            keys, loaded = training.plans[seed] if i in self.fresh else training.replan(self.store, seed)
+            ids = {key.id for key in keys}
+            if ids & claims:  # shares a stage with a seed formed just now (one AMDP for every Q(λ) seed)
+                later.append(seed)
+                continue
+            if keys:
+                try:
+                    for key in keys:
+                        training.check(key, loaded)
+                except AbshapeError as error:
+                    self.errors.append(error)
+                    continue
+                claims |= ids
+                ready.append((keys, loaded))
+        self.fresh.discard(i)
+        self.waiting[i] = later
+        n = min(self.executor.slots, len(ready)) if self.batch else len(ready)
+        for group in ([ready[j::n] for j in range(n)] if self.batch else [[c] for c in ready]):
+            task = _Task(training, group)
+            self.claimed.update(dict.fromkeys([key.id for key in task.keys], task))
+            self.formed.append(task)
+
+    def _submit(self, task: _Task) -> None:
+        ids = [key.id for key in task.keys]
+        for key in task.keys:
+            _start(self.store, key)
+        self.started += ids
+        task.beat.enter_context(self.store.beating(ids))
+        training = task.training
+        needs = executors.resources(training.method, training.preset)
+        args = (task.chains, training.method, training.preset, CODE_VERSION, self.batch,
+                training.allow_flat_potential, needs.threads)
+        self.running[self.executor.submit(seed_job, args, needs)] = task
+
+    def _on_message(self, message: tuple) -> None:
         if message[0] == "result":
-            write_result(store, message[1], message[2])
-        elif report:
-            report(*message[1:])
+            key, result = message[1], message[2]
+            if key.id in self.written:  # a retried task's replay
+                return
+            write_result(self.store, key, result)
+            self.written.add(key.id)
+            self.claimed.pop(key.id, None)
+            if self.report and self.overall:
+                self.report(self.overall, len(self.written), self.total)
+        elif self.report:
+            self.report(*message[1:])
+
+    def _on_done(self, handle: int, error: BaseException | None) -> None:
+        task = self.running.pop(handle)
+        task.beat.close()
+        unfinished = [key.id for key in task.keys if key.id not in self.written]
+        for sid in unfinished:
+            self.claimed.pop(sid, None)
+        if unfinished and error is None:
+            error = RuntimeError(f"a task ended without computing stages {', '.join(unfinished)}")
+        if error is not None:
+            _stopped(self.store, unfinished, error)
+            self.failed.update(unfinished)
+            self.errors.append(error)
+
+
+# -- sweeps: methods × configurations × seeds --------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class SweepPoint:
+    """One configuration of a sweep: a method, its whole configuration, and the grid values that made it
+    (only the keys that change one of its stages: ω means nothing to plain DQN)."""
+
+    method: str
+    preset: AnyPreset
+    grid: dict
+
+
+def sweep_points(requests: list[tuple[str, AnyPreset]], grid: dict[str, list]) -> list[SweepPoint]:
+    """Each request (a method and its base configuration, one per environment) under every combination
+    of the ``grid`` values (``{"shaping.omega": ["0.1", "1"]}``, as ``--set`` takes them), each distinct
+    configuration once. A grid key that changes no stage of any request is refused, as is one the
+    configuration does not have (:func:`apply_settings`'s error, with the valid keys)."""
+    combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
+    points: list[SweepPoint] = []
+    used: set[str] = set()
+    for method_name, base in requests:
+        def ids(settings: dict, method_name: str = method_name, base: AnyPreset = base) -> tuple[str, ...]:
+            return tuple(key.id for key in chain(method_name, resolve_device(apply_settings(base, settings)), 0))
+
+        stages = [ids(combo) for combo in combos]
+        relevant = {key for key in grid if any(stages[j] != ids({k: v for k, v in combo.items() if k != key})
+                                               for j, combo in enumerate(combos))}
+        used |= relevant
+        seen: set[tuple[str, ...]] = set()
+        for combo, chain_ids in zip(combos, stages):
+            if chain_ids not in seen:
+                seen.add(chain_ids)
+                points.append(SweepPoint(method_name, apply_settings(base, combo),
+                                         {key: value for key, value in combo.items() if key in relevant}))
+    for key in grid:
+        if key not in used:
+            asked = ", ".join(sorted({f"{m} on {p.env}" for m, p in requests}))
+            raise AbshapeError(f"--grid {key} changes no stage of {asked} (it does not apply to them, or its values "
+                               "are the preset's); drop it")
+    return points
+
+
+def sweep(store: RunStore, requests: list[tuple[str, AnyPreset]], grid: dict[str, list], seeds: list[int], *,
+          inputs: dict[str, str | None] | None = None, executor: str = "local", ray_address: str | None = None,
+          jobs: int | None = None, batch_seeds: bool = True, allow_flat_potential: bool = False,
+          dry_run: bool = False, report: Report | None = None) -> list[dict]:
+    """Train every :func:`sweep_points` point for every seed in one executor session, reusing the stages
+    already in the store (an interrupted sweep continues where it stopped) and computing a stage the
+    points share once. Every point is checked and planned before anything is written; ``dry_run`` stops
+    there. Returns one record per point and seed, with each stage of its chain: ``action`` run, reuse or
+    shared (run by an earlier record) under ``dry_run``, else ``status`` and ``reused``."""
+    choice = executors.choose(executor, ray_address)
+    points = sweep_points(requests, grid)
+    trainings = [plan_training(store, point.method, point.preset, seeds, inputs=inputs,
+                               allow_flat_potential=allow_flat_potential) for point in points]
+    if dry_run:
+        return _dry_run(points, trainings)
+    total = len({key.id for t in trainings for keys, _ in t.to_run.values() for key in keys})
+    computed = run_session(store, trainings, choice, jobs, report=report, batch=batch_seeds,
+                           overall=f"sweep: {total} stages")
+    records = []
+    for point, training in zip(points, trainings):
+        for seed in seeds:
+            stages = [{"id": key.id, "kind": key.kind, "status": store.get(key.id)["status"],
+                       "reused": key.id not in computed} for key in training.keys_of[seed]]
+            records.append({**_entry(point, seed), **stages[-1], "stages": stages})
+    return records
+
+
+def _entry(point: SweepPoint, seed: int) -> dict:
+    return {"method": point.method, "env": point.preset.env, "grid": point.grid, "seed": seed}
+
+
+def _dry_run(points: list[SweepPoint], trainings: list[Training]) -> list[dict]:
+    records, seen = [], set()
+    for point, training in zip(points, trainings):
+        for seed in training.seeds:
+            left = {key.id for key in training.plans[seed][0]}
+            stages = []
+            for key in training.keys_of[seed]:
+                action = "reuse" if key.id not in left else "shared" if key.id in seen else "run"
+                seen.add(key.id)
+                stages.append({"id": key.id, "kind": key.kind, "action": action})
+            records.append({**_entry(point, seed), **stages[-1], "stages": stages})
+    return records

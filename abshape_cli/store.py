@@ -4,6 +4,7 @@ CLI's reading commands and its checks of a user's ids."""
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from abshape_cli import CODE_VERSION
@@ -21,21 +22,37 @@ def store_path(path: str | Path | None) -> Path:
 
 
 def open_store(path: str | Path | None = None) -> RunStore:
+    """The store at ``path`` (default: ``$ABSHAPE_STORE``, else ``./abshape-runs``), **created** if there is
+    none: for writing stages. To read stages that exist, use :func:`existing_store`."""
     return RunStore(store_path(path), code_version=CODE_VERSION)
 
 
 def existing_store(path: str | Path | None = None) -> RunStore:
-    """Open a store that must already exist (for reading commands): never create one by mistake."""
+    """The store at ``path`` (default as :func:`open_store`), which must already exist: for reading (the
+    CLI's reading commands, ``stages.load_abstraction`` in a script). It never creates a store: where there
+    is none it raises :class:`AbshapeError` ("no run store at …"), as the CLI says."""
     root = store_path(path)
     if not (root / "index.db").exists():
-        raise AbshapeError(f"no run store at {root}; run a stage first or pass --store / set {STORE_ENV}")
+        raise AbshapeError(f"no run store at {root}; run a stage first, or give the store's path (--store PATH, "
+                           f"{STORE_ENV}, or existing_store(PATH) in Python)")
     return open_store(root)
+
+
+def env_name(env: str) -> str:
+    """An environment id as tables and file names show it: without the ``abshape/`` namespace and the
+    version (``abshape/FlagCollection-Standard-v0`` → ``FlagCollection-Standard``, ``MountainCar-v0`` →
+    ``MountainCar``)."""
+    return re.sub(r"-v\d+$", "", env.removeprefix("abshape/"))
+
+
+def _a(kind: str) -> str:
+    return f"an {kind}" if kind[:1] in "aeiou" else f"a {kind}"
 
 
 def done_stage(store: RunStore, stage_id: str, kind: str) -> dict:
     stage = store.get(stage_id)
     if stage["kind"] != kind:
-        raise AbshapeError(f"run {stage['id']} is a {stage['kind']} stage, not a {kind} stage")
+        raise AbshapeError(f"run {stage['id']} is {_a(stage['kind'])} stage, not {_a(kind)} stage")
     if stage["status"] != "done":
         raise AbshapeError(f"run {stage['id']} is {stage['status']}, not done; rerun it with --force")
     return stage

@@ -178,7 +178,7 @@ def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None
                   f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
                   f"{ci([r['finish_s'] for r in rows])} |", flush=True)
     print_comparisons(report["envs"])
-    paths = plot_stage(store, ids, None, Path(args.figure), 25)
+    paths, _ = plot_stage(store, ids, None, Path(args.figure), 25)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2, default=float))
     print("\nfigures:", *paths)

@@ -106,7 +106,7 @@ def reproduce(args: argparse.Namespace) -> None:
               f"{ci([r['mean_return'] for r in rows])} | "
               f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
               f"{ci([r['steps_per_s'] for r in rows])} |")
-    paths = plot_stage(store, ids, CAR_RACING, figures / "figure-5-10", args.window)
+    paths, _ = plot_stage(store, ids, CAR_RACING, figures / "figure-5-10", args.window)
     print("\nwall times (s):", {k: round(v) for k, v in wall.items()}, "\nfigures:", *paths)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2, default=float))

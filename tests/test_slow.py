@@ -17,7 +17,8 @@ def test_preset_exploration_reaches_the_goal_and_upsa_learns_early():
     config = preset("MountainCar-v0")
     config = override(config, dqn=override(config.dqn, episodes=150))
     results: list = []
-    run_chain(chain("upsa", config, 0), "upsa", config, Upstream(), on_result=lambda key, result: results.append(result))
+    run_chain(chain("upsa", config, 0), "upsa", config, Upstream(),
+              on_result=lambda key, result: results.append(result))
     explored, built, solved, trained = results
     assert explored.summary["goal_episodes"] >= 1
     assert built.summary["goal_states_reached"] >= 1
