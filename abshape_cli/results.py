@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from abshape_cli.abstraction.knowledge_amdp import room_partition, tile_partition
-from abshape_cli.config import KnowledgeAMDPConfig
+from abshape_cli.config import KnowledgeAMDPConfig, flatten
 from abshape_cli.envs import env_family
 from abshape_cli.envs.flag_collection import MAPS, load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
@@ -69,17 +69,6 @@ class RunGroup:
                 "code_version": self.code_version, "seeds": self.seeds, "runs": [run["id"] for run in self.runs]}
 
 
-def flat(config: dict, prefix: str = "") -> dict[str, object]:
-    """A nested configuration as dotted keys: ``{"dqn": {"gamma": 0.99}}`` → ``{"dqn.gamma": 0.99}``."""
-    out: dict[str, object] = {}
-    for key, value in config.items():
-        if isinstance(value, dict):
-            out |= flat(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def _shown(value) -> str:
     """A configuration value as a legend shows it: ``[20, 20]`` → ``20×20``, a map's text → its hash."""
     if isinstance(value, list):
@@ -128,11 +117,12 @@ def group_runs(runs: list[dict], *, label_keys: list[str] | None = None,
     labelled = []
     for config, version, members in groups:
         rivals = [(c, v) for c, v, _ in groups if c["env"] == config["env"] and run_label(c) == run_label(config)]
-        mine = flat(config) | {"code": version}
+        mine = flatten(config) | {"code": version}
         if label_keys:
             keys = [k for k in label_keys if k in mine]
         else:
-            keys = sorted(k for k in mine if len({json.dumps((flat(c) | {"code": v}).get(k)) for c, v in rivals}) > 1)
+            theirs = [flatten(c) | {"code": v} for c, v in rivals]
+            keys = sorted(k for k in mine if len({json.dumps(other.get(k)) for other in theirs}) > 1)
         parts = [f"{_name(k, keys)} {_shown(mine[k])}" for k in keys]
         label = ", ".join([run_label(config), *parts])
         labelled.append(RunGroup(label, config, version, tuple(sorted(members, key=lambda m: m["seed"]))))
@@ -141,7 +131,7 @@ def group_runs(runs: list[dict], *, label_keys: list[str] | None = None,
 
 def _matches(config: dict, where: dict[str, str]) -> bool:
     """Whether ``config`` has each ``where`` value, written as the legend shows it or as ``--set`` takes it."""
-    values = flat(config)
+    values = flatten(config)
 
     def spellings(value) -> set[str]:
         return {str(value), _shown(value), ",".join(map(str, value)) if isinstance(value, list) else str(value)}
