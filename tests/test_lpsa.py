@@ -143,6 +143,15 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     assert dqn["config"]["device"] == lpsa["config"]["device"] == "cpu" and "device" not in abstract["config"]
     code, out, err = cli("plot", "--env", CAR, "--window", "2", "--out", "fig510")
     assert code == 0 and "steps-per-second" in out, err
+    # the Python API shapes a CarRacing of one's own with that abstract agent (issue 19)
+    import gymnasium as gym
+
+    import abshape_cli as abshape
+
+    env = abshape.lpsa_shaped(gym.make(CAR), abstract["id"], store="abshape-runs")
+    env.reset(seed=0)
+    _, reward, *_, info = env.step(0)
+    assert reward == pytest.approx(info["raw_reward"] + info["shaping"]) and info["shaping"] != 0.0
 
 
 @pytest.mark.parametrize("args, message", [
