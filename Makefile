@@ -5,6 +5,9 @@ TORCH ?= torch==2.13.0
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# RAY=1: also install Ray (the optional extra abshape[ray]) for --executor ray, e.g. make install RAY=1
+RAY ?=
+RAY_STAMP := $(if $(RAY),$(VENV)/.ray-installed)
 STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
@@ -21,14 +24,18 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-install: $(STAMP)  ## create .venv and install abshape (torch pinned; override with TORCH=...)
+$(VENV)/.ray-installed: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[test,ray]"
+	touch $@
 
-test: $(STAMP)  ## lint (ruff), type-check (mypy), then run the fast test suite (slow tests excluded)
+install: $(STAMP) $(RAY_STAMP)  ## create .venv and install abshape (torch pinned; override with TORCH=...; RAY=1 adds Ray)
+
+test: $(STAMP) $(RAY_STAMP)  ## lint (ruff), type-check (mypy), then run the fast test suite (slow tests excluded)
 	$(BIN)/ruff check abshape_cli registry tests benchmarks
 	$(BIN)/mypy abshape_cli registry
 	$(BIN)/python -m pytest -q abshape_cli registry tests
 
-test-slow: $(STAMP)  ## run only the slow tests
+test-slow: $(STAMP) $(RAY_STAMP)  ## run only the slow tests (RAY=1: with the Ray executor's)
 	$(BIN)/python -m pytest -q -m slow tests
 
 demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (2-3 min on 2 cores after the set-up)

@@ -182,8 +182,13 @@ def user_errors():
     except AbshapeError as error:
         _fail(error)
     except Exception as error:
+        import sqlite3
+
         from registry import StoreError  # the store's own user errors: an unknown id, a corrupt artifact
 
+        if isinstance(error, sqlite3.DatabaseError):  # an index damaged where opening it did not read
+            _fail(AbshapeError(f"the run store's index is unreadable ({error}): it is damaged; move it away "
+                               "(a new store starts empty) or restore it from a backup"))
         if not isinstance(error, StoreError):
             raise
         _fail(error)
@@ -195,9 +200,10 @@ def _fail(error: Exception):
 
 
 @contextmanager
-def progress_bars(quiet: bool):
+def progress_bars(quiet: bool, prune: bool = False):
     """A rich progress bar per task label (explore seed 0, upsa seed 0, …); nothing when ``quiet``.
-    The bars appear with the first report, so a command that fails its checks prints only its error."""
+    The bars appear with the first report, so a command that fails its checks prints only its error.
+    ``prune``: a bar goes once its task is complete (a sweep's many stages), but a ``sweep:`` bar."""
     if quiet:
         yield None
         return
@@ -206,18 +212,22 @@ def progress_bars(quiet: bool):
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     bars = Progress(*columns, console=console, transient=False)
     tasks: dict[str, Any] = {}
+    started: list[bool] = []
 
     def report(label: str, done: int, total: int) -> None:
-        if not tasks:
+        if not started:
             bars.start()
+            started.append(True)
         if label not in tasks:
             tasks[label] = bars.add_task(label, total=total)
         bars.update(tasks[label], completed=done)
+        if prune and done >= total and not label.startswith("sweep:"):
+            bars.remove_task(tasks.pop(label))
 
     try:
         yield report
     finally:
-        if tasks:
+        if started:
             bars.stop()
 
 
@@ -255,6 +265,20 @@ def _bins(text: str | None) -> tuple[int, ...] | None:
     from abshape_cli.abstraction.partition import parse_bins
 
     return parse_bins(text) if text is not None else None
+
+
+def _snapshots(text: str | None) -> tuple[int, ...] | None:
+    """train-vae's ``--snapshots 50,150,300``: the batch counts after which reconstructions are kept."""
+    if text is None:
+        return None
+    try:
+        counts = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise AbshapeError(f"--snapshots '{text}' is malformed; give comma-separated batch counts, e.g. "
+                           "--snapshots 50,150,300") from None
+    if any(n < 1 for n in counts):
+        raise AbshapeError(f"--snapshots '{text}' has a batch count below 1; every count must be a positive integer")
+    return counts
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
@@ -314,7 +338,7 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
                 "reward": "amdp.reward_mode"},
     "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
     "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
-            "device": "device", "vae": None},
+            "device": "device", "vae": None, "profile": None},
 }
 
 
@@ -340,10 +364,12 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
     """Explore without learning and record every abstract transition (thesis §4.2.2); on CarRacing,
     random rollouts for the VAE (§5.10)."""
     with user_errors():
+        from abshape_cli.config import parse_seeds
         from abshape_cli.envs import env_family
         from abshape_cli.presets import preset
         from abshape_cli.store import open_store
 
+        [chosen] = parse_seeds(seed, None)
         if env_family(env) not in EXPLORE_OPTIONS:
             raise AbshapeError("Flag Collection AMDPs come from domain knowledge, not exploration: "
                                f"abshape build-amdp --env {env} --tiling 5")
@@ -352,8 +378,9 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
                    "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names}
         base = preset(env, names=_names(names), profile=profile)
         cfg, _ = configure(base, env, options, keys, config_file, settings)
+        _stages().check_stage(stage, cfg)  # before the store is opened (and so created)
         with progress_bars(as_json) as report:
-            result = _stages().run_stage(open_store(store), stage, cfg, seed or 0, force=force, report=report)
+            result = _stages().run_stage(open_store(store), stage, cfg, chosen, force=force, report=report)
     show(result, as_json)
 
 
@@ -387,6 +414,7 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
                 raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
             cfg, _ = configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
                                config_file, settings)
+            _stages().check_stage("knowledge-amdp", cfg)  # before the store is opened (and so created)
             result = _stages().run_stage(open_store(store), "knowledge-amdp", cfg, force=force)
         else:
             raise AbshapeError("give --explore ID (UPSA) or --env abshape/FlagCollection-<map>-v0 with --tiling K or "
@@ -425,17 +453,38 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
     """Train the VAE whose encoder is LPSA's abstraction (thesis §5.10): loss curve and reconstructions as
     artifacts (Figs 5.5-5.7: see them with abshape runs export <vae-id>)."""
     with user_errors():
+        from abshape_cli.config import parse_seeds
         from abshape_cli.presets import lpsa_preset
         from abshape_cli.store import existing_store
 
+        [chosen] = parse_seeds(seed, None)
         run_store = existing_store(store)
-        options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _bins(snapshots),
+        options = {"batches": batches, "batch_size": batch_size, "latent": latent, "snapshots": _snapshots(snapshots),
                    "device": device}
         keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
         cfg, _ = configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file, settings)
         with progress_bars(as_json) as report:
-            result = _stages().run_stage(run_store, "vae", cfg, seed or 0, parent=explore_id, force=force, report=report)
+            result = _stages().run_stage(run_store, "vae", cfg, chosen, parent=explore_id, force=force, report=report)
     show(result, as_json)
+
+
+JOBS_HELP = ("Tasks at once for several seeds: worker processes (default: 1), or with --executor ray Ray tasks "
+             "(default: the cluster's CPUs).")
+EXECUTOR_HELP = ("Where the seeds run: local (this machine) or ray (a Ray cluster: --ray-address or $RAY_ADDRESS; "
+                 "neither: a Ray instance on this machine; needs pip install 'abshape\\[ray]'). Only this process "
+                 "writes the store either way.")
+RAY_ADDRESS_HELP = ("--executor ray: the address of a running Ray cluster, e.g. 10.0.0.5:6379, or auto for the one "
+                    "`ray start` began on this machine (default: $RAY_ADDRESS).")
+
+
+def _check_executor(jobs: int | None, executor: str, ray_address: str | None) -> None:
+    """``--jobs``, ``--executor`` and ``--ray-address``, before any store is opened: asking for Ray where it
+    is not installed is a one-line error that says how to install it."""
+    from abshape_cli.executors import choose
+
+    if jobs is not None and jobs < 1:
+        raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
+    choose(executor, ray_address)
 
 
 @app.command()
@@ -443,7 +492,9 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           env: Annotated[str | None, typer.Option("--env", help="Environment id (default: MountainCar-v0, or the environment of the stage given with --explore/--amdp/--solve).")] = None,
           seed: Seed = None,
           seeds: Annotated[str | None, typer.Option(help="Several seeds, instead of --seed: 0-9 or 1,4,7.")] = None,
-          jobs: Annotated[int, typer.Option(help="Worker processes for several seeds.")] = 1,
+          jobs: Annotated[int | None, typer.Option(help=JOBS_HELP)] = None,
+          executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
+          ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)] = None,
           batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train several seeds in one process, one batched update for all (bit for bit the same runs, several times faster); with --jobs, one batch per worker.")] = True,
           episodes: Annotated[int | None, typer.Option(help=EPISODES_HELP)] = None,
           omega: Annotated[float | None, typer.Option(help=OMEGA_HELP)] = None,
@@ -462,7 +513,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           tiling: Annotated[int | None, typer.Option("--tiling", rich_help_panel=FLAG, help=TILING_HELP)] = None,
           abstraction: Annotated[str | None, typer.Option("--abstraction", rich_help_panel=FLAG, help=ABSTRACTION_HELP)] = None,
           map_file: Annotated[str | None, typer.Option("--map", rich_help_panel=FLAG, help=MAP_HELP)] = None,
-          profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
+          profile: Annotated[str | None, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP + " (default: small)")] = None,
           vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
           abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"lpsa: the abstract agent's episodes (default, by profile: {_profiles(lambda p: p.abstract.episodes)}).")] = None,
           device: Annotated[str | None, typer.Option(rich_help_panel=CAR, help=f"dqn / lpsa: where the CNN ground agent learns: {DEVICE_HELP}")] = None,
@@ -487,14 +538,13 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         if seed is not None and seeds is not None:
             raise AbshapeError(f"give --seed {seed} or --seeds {seeds}, not both")
         chosen = parse_seeds(seed, seeds)
-        if jobs < 1:
-            raise AbshapeError(f"--jobs must be at least 1, got {jobs}")
+        _check_executor(jobs, executor, ray_address)
         options = {"episodes": episodes, "explore_episodes": explore_episodes, "partitions": _bins(partitions),
                    "explore_partitions": _bins(explore_partitions), "names": names, "goal": goal, "reward": reward,
                    "explore_action_repeat": explore_action_repeat, "action_repeat": action_repeat, "unseen": unseen,
                    "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
                    "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
-                   "device": device}
+                   "device": device, "profile": profile}
         if built:  # the environment and the upstream configuration are the stored stage's
             from abshape_cli.store import existing_store, stored_preset
 
@@ -506,10 +556,11 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         else:
             env = env or "MountainCar-v0"
             base = preset(env, names=_names(names), map_file=map_file, abstraction=abstraction, tile=tiling,
-                          profile=profile)
+                          profile=profile or "small")
         recipe = find_method(method).recipe(env)
         keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
         config, sources = configure(base, env, options, keys, config_file, settings)
+        _check_method_options(method, recipe, config, options, keys)
         after = None
         if built:
             kind, sid = built[0]
@@ -520,16 +571,184 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                                        f"the {key.split('.')[0]} configuration; drop the option or build a new stage")
             after = (kind, sid)
         else:
-            from abshape_cli.store import existing_store, open_store
+            from abshape_cli.store import existing_store, open_store, store_exists
 
             # an input's id prefix is resolved in an existing store, before any store is created
+            if vae is None and not store_exists(store):  # a refusal creates no store: check against an empty one
+                _plan_in_memory(method, config, chosen, force, allow_flat_potential)
             run_store = existing_store(store) if vae is not None else open_store(store)
         with progress_bars(as_json) as report:
             result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, after=after,
                                            jobs=jobs, batch_seeds=batch_seeds, force=force,
                                            allow_flat_potential=allow_flat_potential,
-                                           report=report)
+                                           report=report, executor=executor, ray_address=ray_address)
     show(result, as_json)
+
+
+OWN_OPTIONS = {"names": "explore.names", "tiling": "amdp", "abstraction": "amdp", "map_file": "amdp"}
+"""The setting each train option that chooses the preset itself configures, for :func:`_check_method_options`
+(``--profile`` chooses every CarRacing setting; ``--vae`` is a method's input)."""
+
+
+def _check_method_options(method: str, recipe, config, options: dict[str, Any], keys: Mapping[str, str | None]) -> None:
+    """Refuse an option that does not apply to ``method`` (``--partitions`` with ``--method dqn``): its setting
+    is in none of the preset sections the method's training records or its upstream stages read."""
+    from abshape_cli.envs import env_family as env_family_of
+    from abshape_cli.methods import read_sections, reads
+
+    sections = read_sections(recipe, config)
+
+    def applies(name: str) -> bool:
+        if name == "vae":
+            return "vae" in recipe.inputs
+        key = keys.get(name) or OWN_OPTIONS.get(name)
+        return key is None or reads(key, sections)
+
+    refused = [name for name, value in options.items() if value is not None and name in keys and not applies(name)]
+    if refused:
+        taken = [_option(name) for name in keys if applies(name)]
+        unshaped = " (this run is not shaped: ω needs --tiling or --abstraction)" if "omega" in refused and \
+            env_family_of(config.env) == "flag" else ""
+        raise AbshapeError(f"{', '.join(map(_option, refused))} {'does' if len(refused) == 1 else 'do'} not apply to "
+                           f"--method {method} on {config.env}{unshaped}; its options there are: {', '.join(taken)}")
+
+
+def _plan_in_memory(method: str, config, seeds: list[int], force: bool, allow_flat_potential: bool) -> None:
+    """Check a training request against an empty store in memory (every stage to run), so that a request
+    that would be refused is refused before a store is created for it."""
+    from abshape_cli import CODE_VERSION
+    from registry import RunStore
+
+    with RunStore(memory=True, code_version=CODE_VERSION) as empty:
+        _stages().plan_training(empty, method, config, seeds, force=force, allow_flat_potential=allow_flat_potential)
+
+
+GRID_HELP = ("KEY=V1,V2,…: a configuration key (as --set takes it) and the values to sweep; repeatable: every "
+             "combination runs. A key whose value is a tuple separates its values with | (or ;), e.g. "
+             "--grid 'explore.partitions=20,20|50,50'.")
+
+
+@app.command()
+def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Methods to train (repeatable, or comma-separated): dqn, upsa, mrl; qlambda (Flag Collection); abstract, lpsa (CarRacing) (default: upsa).")] = None,
+          env: Annotated[list[str] | None, typer.Option("--env", help="Environments (repeatable, or comma-separated) (default: MountainCar-v0).")] = None,
+          grid: Annotated[list[str] | None, typer.Option("--grid", help=GRID_HELP)] = None,
+          seed: Seed = None,
+          seeds: Annotated[str | None, typer.Option(help="Several seeds, instead of --seed: 0-9 or 1,4,7.")] = None,
+          episodes: Annotated[int | None, typer.Option(help="Training episodes of every method's learner (default: each preset's, as train --episodes).")] = None,
+          executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
+          ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)] = None,
+          jobs: Annotated[int | None, typer.Option(help=JOBS_HELP)] = None,
+          batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train a point's seeds batched, as train does (one batch per task).")] = True,
+          allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="upsa, qlambda: train even when a solved AMDP's values are all equal.")] = False,
+          dry_run: Annotated[bool, typer.Option("--dry-run", help="List every stage the sweep would run and every one it would reuse; write nothing.")] = False,
+          profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
+          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
+          settings: Settings = None, config_file: ConfigFile = None,
+          store: Store = None, as_json: Json = False) -> None:
+    """Train a grid in one call: methods × environments × --grid values × seeds, on either executor.
+
+    Stages already in the store are reused, so an interrupted sweep continues where it stopped, and a
+    stage that several points share (one exploration under several ω) is computed once. A --grid key
+    that changes none of a method's stages (ω for plain DQN) leaves that method one point; one that
+    changes no stage at all is refused. --json lists every stage id of every point."""
+    with user_errors():
+        from abshape_cli.config import parse_seeds
+        from abshape_cli.methods import method as find_method
+        from abshape_cli.presets import preset
+
+        if seed is not None and seeds is not None:
+            raise AbshapeError(f"give --seed {seed} or --seeds {seeds}, not both")
+        chosen = parse_seeds(seed, seeds)
+        _check_executor(jobs, executor, ray_address)
+        requests = []
+        for env_id in _listed(env) or ["MountainCar-v0"]:
+            base = preset(env_id, profile=profile)
+            for name in _listed(method) or ["upsa"]:
+                agent = find_method(name).recipe(env_id).agent
+                config, _ = configure(base, env_id, {"episodes": episodes}, {"episodes": f"{agent}.episodes"},
+                                      config_file, settings)
+                requests.append((name, config))
+        points = _stages().sweep_points(requests, _grid(grid or [], [config for _, config in requests]))
+        run_store = _sweep_store(store, dry_run, vae is not None)  # the grid's values checked: now a store
+        with progress_bars(as_json or dry_run, prune=True) as report:
+            records = _stages().sweep(run_store, points, chosen, inputs={"vae": vae}, executor=executor,
+                                      ray_address=ray_address, jobs=jobs, batch_seeds=batch_seeds,
+                                      allow_flat_potential=allow_flat_potential, dry_run=dry_run, report=report)
+    _show_sweep(records, as_json, dry_run)
+
+
+def _listed(values: list[str] | None) -> list[str]:
+    """Repeatable options that also take comma-separated lists: ``--method dqn,upsa --method mrl``."""
+    return [part.strip() for value in values or [] for part in value.split(",") if part.strip()]
+
+
+def _grid(pairs: list[str], configs: list) -> dict[str, list[str]]:
+    """``--grid KEY=V1,V2`` → ``{KEY: [V1, V2]}``; a tuple-valued key's values are separated by ``|`` or ``;``.
+    The values stay text: the stages layer applies them as ``--set`` would (and refuses an unknown key)."""
+    import re
+
+    from abshape_cli.config import parse_settings
+
+    grid: dict[str, list[str]] = {}
+    for pair in pairs:
+        [(key, text)] = parse_settings([pair], option="--grid").items()
+        if key in grid:
+            raise AbshapeError(f"--grid {key} is given twice; give its values once: --grid {key}=V1,V2")
+        values = [value.strip() for value in re.split(r"[|;]" if _tuple_setting(configs, key) else ",", text)]
+        if not all(values):
+            raise AbshapeError(f"--grid '{pair}' has an empty value; write --grid KEY=V1,V2")
+        grid[key] = values
+    return grid
+
+
+def _tuple_setting(configs: list, key: str) -> bool:
+    """Whether ``key`` (``explore.partitions``) names a tuple field in one of ``configs``."""
+    import dataclasses
+    import typing
+
+    *path, name = key.split(".")
+    for config in configs:
+        for part in path:
+            config = getattr(config, part, None)
+        if dataclasses.is_dataclass(config) and name in {f.name for f in dataclasses.fields(config)}:
+            hint = typing.get_type_hints(type(config))[name]
+            return any(typing.get_origin(h) is tuple for h in (hint, *typing.get_args(hint)))
+    return False
+
+
+def _sweep_store(path: Path | None, dry_run: bool, needs_existing: bool):
+    """A dry run reads the store if there is one and creates none; a sweep on --vae needs the store it is in."""
+    from abshape_cli.store import existing_store, open_store, store_path
+
+    if dry_run and not (store_path(path) / "index.db").exists() and not needs_existing:
+        from abshape_cli import CODE_VERSION
+        from registry import RunStore
+
+        return RunStore(memory=True, code_version=CODE_VERSION)  # nothing stored yet: everything would run
+    return existing_store(path) if dry_run or needs_existing else open_store(path)
+
+
+def _show_sweep(records: list[dict], as_json: bool, dry_run: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(records, default=str, indent=2))
+        return
+    table = Table("id", "method", "env", "seed", "grid", "action" if dry_run else "status", "upstream stages",
+                  box=None, pad_edge=False, header_style="bold")
+    envs = short_envs([r["env"] for r in records])
+    for r in records:
+        said = [s["action"] if dry_run else "reused" if s["reused"] else s["status"] for s in r["stages"][:-1]]
+        table.add_row(r["id"][:8], r["method"], envs[r["env"]], str(r["seed"]),
+                      " ".join(f"{k}={v}" for k, v in r["grid"].items()),
+                      r["action"] if dry_run else "reused" if r["reused"] else r["status"],
+                      ", ".join(f"{said.count(w)} {w}" for w in dict.fromkeys(said)))
+    Console().print(table)
+    stages = {s["id"]: s for r in records for s in r["stages"]}
+    if dry_run:
+        run = sum(s["action"] != "reuse" for s in stages.values())
+        typer.echo(f"would run {run} stages and reuse {len(stages) - run} (dry run: nothing written)")
+    else:
+        reused = sum(s["reused"] for s in stages.values())
+        typer.echo(f"{len(stages) - reused} stages computed, {reused} reused")
 
 
 @app.command()
@@ -555,11 +774,14 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
         from abshape_cli.config import parse_settings
         from abshape_cli.envs import env_family
 
+        _check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where, "label": label,
+                                       "merge_versions": merge_versions or None, "tiling": tiling,
+                                       "abstraction": abstraction, "map_file": map_file, "store": store})
         groups: list = []
         if figure == "maps":
             from abshape_cli import results
 
-            paths = results.plot_maps_stage(out or Path("figures/maps"))
+            paths = _writing(out, lambda: results.plot_maps_stage(out or Path("figures/maps")))
         elif figure == "partition":
             if env is None or env_family(env) != "flag":
                 raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
@@ -567,14 +789,17 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
             from abshape_cli.presets import flag_preset
 
             cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
-            paths = results.plot_partition_stage(cfg, out or results.default_figure(env, f"partition-{cfg.tile or cfg.abstraction}"))
+            paths = _writing(out, lambda: results.plot_partition_stage(
+                cfg, out or results.default_figure(env, f"partition-{cfg.tile or cfg.abstraction}")))
         else:
             filters = parse_settings(where or [], option="--where")
             from abshape_cli import results
             from abshape_cli.store import existing_store
 
-            paths, groups = results.plot_stage(existing_store(store), run_ids, env, out, window, figure, method=method,
-                                               where=filters, label_keys=label, merge_versions=merge_versions)
+            run_store = existing_store(store, read_only=True)
+            paths, groups = _writing(out, lambda: results.plot_stage(
+                run_store, run_ids, env, out, window, figure, method=method, where=filters, label_keys=label,
+                merge_versions=merge_versions))
     if as_json:
         typer.echo(json.dumps({"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}, indent=2))
     else:
@@ -582,8 +807,38 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                               *(f"wrote {p}" for p in paths)]))
 
 
+FIGURE_OPTIONS = {"maps": (), "partition": ("env", "tiling", "abstraction", "map_file"),
+                  "curves": ("run_ids", "env", "method", "where", "label", "merge_versions", "store")}
+"""The options each ``plot --figure`` reads (``timing`` as ``curves``); every other one is refused."""
+
+
+def _check_figure_options(figure: str, given: dict[str, Any]) -> None:
+    taken = FIGURE_OPTIONS.get("curves" if figure == "timing" else figure)
+    if taken is None:
+        return  # an unknown figure: results.plot_stage names the figures
+    refused = [name for name, value in given.items() if value not in (None, []) and name not in taken]
+    if refused:
+        names = ["RUN_IDS" if name == "run_ids" else _option(name) for name in refused]
+        what = {"maps": "draws the six shipped maps", "partition": "draws a map and its abstraction"}.get(
+            figure, "draws stored training runs")
+        raise AbshapeError(f"--figure {figure} {what}; {', '.join(names)} {'does' if len(names) == 1 else 'do'} not "
+                           f"apply to it (it takes: {', '.join(map(_option, taken)) or 'only --out'})")
+
+
+def _writing(out: Path | None, write: Callable[[], Any]):
+    """``write()``, with a file that cannot be written (a folder that is a file, no permission) as one line."""
+    try:
+        return write()
+    except OSError as error:
+        where = error.filename or out
+        raise AbshapeError(f"cannot write {where}: {error.strerror or error}; give --out a path in a folder you may "
+                           "write") from None
+
+
 KINDS = ("explore", "amdp", "solve", "vae", "train")
 """The stored stage kinds (CarRacing's rollouts are explore stages, its abstract agent a train stage)."""
+STATUSES = ("running", "done", "failed", "interrupted", "stale")
+"""A stage's statuses (``stale``: running, with a heartbeat too old for its process to be alive)."""
 TIMES = ("created", "started", "finished", "heartbeat")
 """A stage's times: epoch seconds in the store and under --json, local ISO 8601 in tables."""
 
@@ -635,7 +890,9 @@ def runs_list(kind: Annotated[str | None, typer.Option(help=f"Only stages of thi
 
         if kind is not None and kind not in KINDS:
             raise AbshapeError(f"unknown kind '{kind}'; choose one of: {', '.join(KINDS)}")
-        run_store = existing_store(store)
+        if status is not None and status not in STATUSES:
+            raise AbshapeError(f"unknown status '{status}'; choose one of: {', '.join(STATUSES)}")
+        run_store = existing_store(store, read_only=True)
         everything = {r["id"]: r for r in run_store.stages()}  # newest first
         records = [dict(r) for r in everything.values()
                    if (kind is None or r["kind"] == kind) and (status is None or r["status"] == status)]
@@ -701,7 +958,7 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
     with user_errors():
         from abshape_cli.store import existing_store
 
-        run_store = existing_store(store)
+        run_store = existing_store(store, read_only=True)
         record = run_store.get(run_id)
         record["seed"] = shown_seed(record)
         record["artifacts"] = run_store.artifacts(record["id"])
@@ -731,16 +988,23 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
 
 @runs_app.command("export")
 def runs_export(run_id: Annotated[str, typer.Argument(help="Stage id (a unique prefix is enough).")],
-                out: Annotated[Path | None, typer.Option(help="Folder to write into (default: ./export-<id>).")] = None,
+                out: Annotated[Path | None, typer.Option(help="Folder to write into (default: ./export-<id>); it must be new or empty, unless --force.")] = None,
+                force: Annotated[bool, typer.Option("--force", help="Write into a folder that has files already, replacing those of the same names.")] = False,
                 store: Store = None, as_json: Json = False) -> None:
     """Export a stage as files a notebook reads: metrics.csv (pandas), *.npz (numpy), stage.json."""
     with user_errors():
         from abshape_cli import results
         from abshape_cli.store import existing_store
 
-        run_store = existing_store(store)
+        run_store = existing_store(store, read_only=True)
         record = run_store.get(run_id)
-        paths = results.export_stage(run_store, record["id"], out or Path(f"export-{record['id']}"))
+        folder = out or Path(f"export-{record['id']}")
+        if _writing(folder, lambda: folder.exists() and not folder.is_dir()):
+            raise AbshapeError(f"--out {folder} is a file, not a folder; give a folder to export into")
+        if _writing(folder, lambda: folder.is_dir() and any(folder.iterdir())) and not force:
+            raise AbshapeError(f"--out {folder} has files already; give a new or empty folder, or --force to write "
+                               "into it (replacing files of the same names)")
+        paths = _writing(folder, lambda: results.export_stage(run_store, record["id"], folder))
     if as_json:
         typer.echo(json.dumps([str(p) for p in paths]))
     else:

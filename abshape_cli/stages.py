@@ -44,7 +44,7 @@ from abshape_cli.pipeline import (
     load_npz,
     run_seeds,
 )
-from abshape_cli.store import done_stage
+from abshape_cli.store import done_stage, env_name
 from registry import RunStore
 
 # -- reading upstream stages ------------------------------------------------------------------------
@@ -161,6 +161,7 @@ def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = 
     key = StageKey(name, stage.kind, config, parents, config.get("seed"))
     found = store.find_done(key.kind, key.config, key.parents)
     if found and not force:
+        store.verify(found)  # reused without being read: its files must still be whole
         return {**store.get(found), "reused": True}
     _start(store, key)
     try:
@@ -171,6 +172,12 @@ def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = 
         _stopped(store, [key.id], error)
         raise
     return {**store.get(key.id), "reused": False}
+
+
+def check_stage(name: str, preset: AnyPreset) -> None:
+    """The checks :func:`run_stage` makes of a stage that reads no stored stage (``explore``,
+    ``knowledge-amdp``), without a store: the CLI makes them before it opens (and so creates) one."""
+    STAGES[name].check(resolve_device(preset), Upstream())
 
 
 def _stopped(store: RunStore, stage_ids: list[str], error: BaseException) -> None:
@@ -218,6 +225,7 @@ def _plan(store: RunStore, keys: list[StageKey], upstream: Upstream, force: bool
     """The stages of ``keys`` still to compute, and ``upstream`` with the deepest finished one loaded."""
     done = [store.find_done(k.kind, k.config, k.parents) is not None for k in keys]
     if done[-1] and not force:
+        store.verify(keys[-1].id)  # reused without being read: its files must still be whole
         return [], upstream
     last_done = max((i for i, d in enumerate(done[:-1]) if d), default=-1)
     if last_done >= 0:
@@ -253,6 +261,8 @@ class Training:
     plans: dict[int, tuple[list[StageKey], Upstream]]
     force: bool = False
     allow_flat_potential: bool = False
+    tag: str = ""
+    """What its progress bars begin with (a sweep's point: ``MountainCar shaping.omega=0.1``)."""
 
     @property
     def to_run(self) -> dict[int, tuple[list[StageKey], Upstream]]:
@@ -337,7 +347,7 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
 
 
 def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
-             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1) -> None:
+             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1, tag: str = "") -> None:
     """A task's share (:mod:`abshape_cli.executors`): some seeds' remaining stages (batched together when
     ``batch``), computed without the store, on ``threads`` torch threads. Progress (every 1 %, the same
     messages on every run: Ray replays a retried task's stream) and each finished stage's result go to
@@ -350,7 +360,7 @@ def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_nam
 
     def report(label: str, done: int, total: int) -> None:
         if done == total or done % max(1, total // 100) == 0:
-            messages.put_nowait(("progress", label, done, total))
+            messages.put_nowait(("progress", f"{tag}: {label}" if tag else label, done, total))
 
     run_seeds(chains, method_name, preset, report, batch=batch,
               before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
@@ -400,7 +410,7 @@ class _Session:
         self.store, self.trainings, self.executor, self.batch = store, trainings, executor, batch
         self.report, self.overall = report, overall
         self.waiting = {i: list(training.to_run) for i, training in enumerate(trainings)}
-        self.fresh = set(range(len(trainings)))  # planned just now: no need to plan again before the first task
+        self.fresh = set(range(len(trainings)))  # planned just now: valid through the first scheduling pass
         self.claimed: dict[str, _Task] = {}  # stage id -> the task computing it, until its result is written
         self.failed: set[str] = set()
         self.formed: collections.deque[_Task] = collections.deque()
@@ -435,6 +445,7 @@ class _Session:
             seeds = self.waiting[i]
             if seeds and not any(key.id in self.claimed for seed in seeds for key in training.keys_of[seed]):
                 self._form(i, training, seeds)
+        self.fresh.clear()  # the store changes from now on: a seed's plan is made again when it is formed
         while self.formed and len(self.running) < self.executor.slots:
             self._submit(self.formed.popleft())
 
@@ -459,7 +470,6 @@ class _Session:
                     continue
                 claims |= ids
                 ready.append((keys, loaded))
-        self.fresh.discard(i)
         self.waiting[i] = later
         n = min(self.executor.slots, len(ready)) if self.batch else len(ready)
         for group in ([ready[j::n] for j in range(n)] if self.batch else [[c] for c in ready]):
@@ -476,7 +486,7 @@ class _Session:
         training = task.training
         needs = executors.resources(training.method, training.preset)
         args = (task.chains, training.method, training.preset, CODE_VERSION, self.batch,
-                training.allow_flat_potential, needs.threads)
+                training.allow_flat_potential, needs.threads, training.tag)
         self.running[self.executor.submit(seed_job, args, needs)] = task
 
     def _on_message(self, message: tuple) -> None:
@@ -548,19 +558,23 @@ def sweep_points(requests: list[tuple[str, AnyPreset]], grid: dict[str, list]) -
     return points
 
 
-def sweep(store: RunStore, requests: list[tuple[str, AnyPreset]], grid: dict[str, list], seeds: list[int], *,
+def sweep(store: RunStore, points: list[SweepPoint], seeds: list[int], *,
           inputs: dict[str, str | None] | None = None, executor: str = "local", ray_address: str | None = None,
           jobs: int | None = None, batch_seeds: bool = True, allow_flat_potential: bool = False,
           dry_run: bool = False, report: Report | None = None) -> list[dict]:
-    """Train every :func:`sweep_points` point for every seed in one executor session, reusing the stages
-    already in the store (an interrupted sweep continues where it stopped) and computing a stage the
-    points share once. Every point is checked and planned before anything is written; ``dry_run`` stops
-    there. Returns one record per point and seed, with each stage of its chain: ``action`` run, reuse or
-    shared (run by an earlier record) under ``dry_run``, else ``status`` and ``reused``."""
+    """Train every point (:func:`sweep_points`) for every seed in one executor session, reusing the
+    stages already in the store (an interrupted sweep continues where it stopped) and computing a stage
+    the points share once. Every point is checked and planned before anything is written; ``dry_run``
+    stops there. Returns one record per point and seed, in that order, with each stage of its chain:
+    ``action`` run, reuse or shared (run by an earlier record) under ``dry_run``, else ``status`` and
+    ``reused``."""
     choice = executors.choose(executor, ray_address)
-    points = sweep_points(requests, grid)
     trainings = [plan_training(store, point.method, point.preset, seeds, inputs=inputs,
                                allow_flat_potential=allow_flat_potential) for point in points]
+    envs = {point.preset.env for point in points}
+    for point, training in zip(points, trainings):  # a bar per stage: "Catcher shaping.omega=0.1: upsa seed 0"
+        where = [env_name(point.preset.env)] if len(envs) > 1 else []
+        training.tag = " ".join([*where, *(f"{key}={value}" for key, value in point.grid.items())])
     if dry_run:
         return _dry_run(points, trainings)
     total = len({key.id for t in trainings for keys, _ in t.to_run.values() for key in keys})

@@ -6,7 +6,8 @@ revision; shaping only on abstract change (the thesis's wording); exploration ac
 of Table 4.1's; and ω = 0.1 (a diagnostic of the shaping's scale, not a reading). Prints one markdown
 row per variant. Run: `python benchmarks/upsa_readings.py --env abshape/Catcher-v0 --seeds 0-2
 --variants preset,abstract-change,repeat-quarter,omega-0.1` (`--quick`, for CI: every variant, 2 seeds × 2
-episodes, into a temporary store).
+episodes, into a temporary store). The variants train in one sweep (`abshape_cli.stages.sweep`): a stage they
+share (the exploration of all but repeat-quarter) is computed once, and `--executor ray` runs it on Ray.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 from abshape_cli.config import parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import reaching
-from abshape_cli.stages import train_stage
+from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, variants
 from quick import add_quick, pick, scratch, tiny_control
@@ -33,6 +34,8 @@ def main() -> None:
     parser.add_argument("--variants", default="preset,no-revise,unseen-zero,unseen-zero-no-revise,"
                                                "abstract-change,repeat-quarter")
     parser.add_argument("--json", default=None, help="[docs/results/upsa-readings-<domain>.json]")
+    parser.add_argument("--executor", default="local", choices=("local", "ray"))
+    parser.add_argument("--ray-address", default=None, help="--executor ray: a cluster [$RAY_ADDRESS, else local]")
     add_quick(parser)
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-4")
@@ -53,11 +56,15 @@ def reproduce(args: argparse.Namespace) -> None:
     print(f"| variant | seeds reaching {threshold:g} | time to reach (s) | best 100-episode mean | "
           "abstract states seen | goal states reached |")
     print("|---|---|---|---|---|---|")
-    for key in args.variants.split(","):
-        name, config = table[key]
+    keys = args.variants.split(",")
+    points = sweep_points([("upsa", table[key][1]) for key in keys], {})  # no grid: one point per variant
+    records = sweep(store, points, seeds, jobs=args.jobs, executor=args.executor, ray_address=args.ray_address,
+                    allow_flat_potential=args.quick)  # --quick's 10 explorations may never reach the goal
+    for i, key in enumerate(keys):
+        name = table[key][0]
         numbers = []
-        for stage in train_stage(store, "upsa", config, seeds, jobs=args.jobs):
-            c = curve(store, stage)
+        for record in records[i * len(seeds):(i + 1) * len(seeds)]:
+            c = curve(store, store.get(record["id"]))
             numbers.append({**reaching(c["returns"], c["seconds"], c["env_steps"], threshold)._asdict(),
                             "coverage": c["coverage"]})
         results[name] = numbers
