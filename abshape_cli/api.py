@@ -82,7 +82,7 @@ def load_potential(solve_id: str, *, store: str | Path | None = STORE_DEFAULT, r
     from abshape_cli.stages import load_abstraction
     from abshape_cli.store import existing_store
 
-    a = load_abstraction(existing_store(None if store in (None, STORE_DEFAULT) else store), solve_id)
+    a = load_abstraction(existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True), solve_id)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
                          unseen=a.solve.unseen, tol=a.solve.tol, revise=revise)
 
@@ -118,7 +118,7 @@ def lpsa_shaped(env: gym.Env, abstract_agent_id: str, *, omega: float = 2.5e-3,
     from abshape_cli.stages import load
     from abshape_cli.store import existing_store
 
-    run_store = existing_store(None if store in (None, STORE_DEFAULT) else store)
+    run_store = existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True)
     agent_id, upstream = load(run_store, abstract_agent_id, "train")
     vae_id = run_store.get(agent_id)["parents"][0]
     _, upstream = load(run_store, vae_id, "vae", upstream)

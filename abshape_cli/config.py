@@ -8,6 +8,7 @@ field from the command line (``--set dqn.learning_rate=3e-4``) or a TOML file, t
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
@@ -25,6 +26,55 @@ SHAPE_ON = ("every-step", "abstract-change")
 """When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
 ABSTRACTIONS = ("none", "tiling", "rooms")
 """Chapter 3's abstractions: no shaping, k×k tiles (§3.2) or the map's hand-labelled rooms (§3.4)."""
+
+# -- limits: values that pass the range checks but could never run (they would not fit in memory, or in
+# the store's 64-bit integers) are refused here, before anything is computed or written.
+MAX_SEED = 2 ** 32 - 1
+"""The largest seed: numpy's legacy seeding and gymnasium's spaces take 32-bit seeds."""
+MAX_SEEDS = 1000
+"""Seeds one command trains at most (ours: a 1 000-seed sweep is already days of compute)."""
+MAX_EPISODES = 10 ** 7
+"""Episodes (or VAE batches) one stage runs at most: each keeps a row of metrics per episode in memory and
+in the store (10 million rows ≈ 0.5 GiB); at Mountain Car's speed it is already years of computing."""
+MAX_ABSTRACT_STATES = 2 ** 22
+"""States of a partition at most (the product of its bin counts): the AMDP, value iteration, MRL's tiles and
+the exploration's counts keep arrays over every state (see :func:`partition_bytes`). Ours: 4 194 304, a
+hundred times the thesis's largest (Catcher's 20×10×20×10 = 40 000), a few hundred MiB."""
+
+
+def check_count(value: int, what: str, *, low: int = 1, high: int = MAX_EPISODES) -> None:
+    """Refuse a count outside ``low … high`` with one line that names it and the limit."""
+    if not low <= value <= high:
+        raise AbshapeError(f"{what} must be between {low:,} and {high:,}, got {value:,}")
+
+
+def check_finite(value: float, what: str) -> None:
+    """Refuse NaN and ±inf: they compare false with every bound and cannot be stored (canonical JSON)."""
+    if not math.isfinite(value):
+        raise AbshapeError(f"{what} must be a finite number, got {value}")
+
+
+def partition_bytes(bins: tuple[int, ...]) -> int:
+    """The memory a partition's per-state arrays take, about: the centres (8 B per dimension, twice while
+    built), the AMDP's and value iteration's masks and values, and the exploration's Python counts."""
+    return math.prod(bins) * (16 * len(bins) + 96)
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024 or unit == "PiB":
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"
+
+
+def check_partition(option: str, bins: tuple[int, ...]) -> None:
+    """A partition small enough to hold in memory, refused before any array is allocated."""
+    n = math.prod(bins)
+    if n > MAX_ABSTRACT_STATES:
+        raise AbshapeError(f"{option} {','.join(map(str, bins))} makes {n:,} abstract states, whose arrays would "
+                           f"need about {_size(partition_bytes(bins))}; at most {MAX_ABSTRACT_STATES:,} states "
+                           f"({_size(partition_bytes((MAX_ABSTRACT_STATES,) + (1,) * (len(bins) - 1)))})")
 
 
 @dataclass(frozen=True)
@@ -59,8 +109,10 @@ class DQNConfig:
     def __post_init__(self) -> None:
         # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
         check(self.episodes >= 1, "episodes >= 1", self.episodes)
+        check_count(self.episodes, "episodes")
         check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
         check(0.0 < self.tau <= 1.0, "0 < tau <= 1", self.tau)
+        check_finite(self.learning_rate, "learning_rate")
         check(self.learning_rate > 0, "learning_rate > 0", self.learning_rate)
         check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
               (self.epsilon_start, self.epsilon_end))
@@ -88,6 +140,7 @@ class QLambdaConfig:
 
     def __post_init__(self) -> None:
         check(self.episodes >= 1, "episodes >= 1", self.episodes)
+        check_count(self.episodes, "episodes")
         check(0.0 < self.alpha <= 1.0, "0 < alpha <= 1", self.alpha)
         check(0.0 <= self.lam <= 1.0, "0 <= lambda <= 1", self.lam)
         check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
@@ -109,6 +162,7 @@ class RolloutConfig:
     def __post_init__(self) -> None:
         check(self.episodes >= 1, "rollout episodes >= 1", self.episodes)
         check(self.steps >= 1, "steps per rollout >= 1", self.steps)
+        check_count(self.episodes * self.steps, "rollout episodes × steps")
         check(self.refresh >= 1, "refresh >= 1", self.refresh)
 
 
@@ -130,7 +184,10 @@ class VAEConfig:
         check(self.latent >= 1, "latent size >= 1", self.latent)
         check(self.batch_size >= 1, "VAE batch size >= 1", self.batch_size)
         check(self.batches >= 1, "VAE batches >= 1", self.batches)
+        check_count(self.batches, "VAE batches")
         check(self.learning_rate > 0, "VAE learning rate > 0", self.learning_rate)
+        check_finite(self.learning_rate, "VAE learning rate")
+        check(all(1 <= b for b in self.snapshots), "snapshot batch counts >= 1", self.snapshots)
 
 
 @dataclass(frozen=True)
@@ -169,10 +226,16 @@ class ExploreConfig:
                     f"{option} has {len(bins)} bin counts but {self.env} has {d} dimensions "
                     f"({', '.join(self.names)}); give one count per dimension, e.g. {option} " + ",".join(["10"] * d))
             check(all(b >= 1 for b in bins), f"{option} counts >= 1", bins)
+            check_partition(option, bins)
+        for bound in (*self.low, *self.high):
+            if bound is not None:
+                check_finite(bound, "a partition bound (explore.low, explore.high)")
         check(self.episodes >= 1, "exploration episodes >= 1", self.episodes)
+        check_count(self.episodes, "exploration episodes")
         check(self.action_repeat >= 1, "exploration action repeat >= 1", self.action_repeat)
         check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
         check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
+        check_count(self.range_episodes, "range episodes")
 
     def require_partitions(self, *, exploration: bool = True) -> None:
         """UPSA needs both partitions, MRL the abstract one (``exploration=False``); a task without a
@@ -220,7 +283,16 @@ class SolveConfig:
     def __post_init__(self) -> None:
         check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
         check(self.tol > 0, "tol > 0", self.tol)
+        check_finite(self.tol, "tol")
         check(self.unseen in UNSEEN_RULES, f"unseen rule in {UNSEEN_RULES}", self.unseen)
+
+
+def check_omega(omega: float) -> None:
+    """ω scales F = ω(γΦ(s') − Φ(s)): finite, and not negative (a negative ω would pay the learner for moving
+    away from the goal; ω = 0 is the unshaped learner)."""
+    check_finite(omega, "ω (--omega)")
+    if omega < 0:
+        raise AbshapeError(f"ω (--omega) must be at least 0, got {omega}; ω = 0 turns the shaping off")
 
 
 @dataclass(frozen=True)
@@ -237,6 +309,7 @@ class ShapingConfig:
     exploration phase's (docs/readings.md)."""
 
     def __post_init__(self) -> None:
+        check_omega(self.omega)
         check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
         check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
 
@@ -302,6 +375,9 @@ class FlagPreset:
     omega: float = 20.0
     """Shaping scale ω (§3.4)."""
 
+    def __post_init__(self) -> None:
+        check_omega(self.omega)
+
     @property
     def env(self) -> str:
         return self.amdp.env
@@ -322,6 +398,9 @@ class LPSAPreset:
     device: str = "auto"
     """Where the CNN ground agent (``dqn``, ``lpsa``) learns: ``auto`` (a GPU when there is one), ``cpu``
     or ``cuda``; resolved before a run is recorded. The abstract agent's MLP stays on the CPU."""
+
+    def __post_init__(self) -> None:
+        check_omega(self.omega)
 
     @property
     def env(self) -> str:
@@ -429,13 +508,18 @@ def _coerce(value, hint, key: str):
             return False
         raise bad
     try:
+        if hint is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
         if hint is int and not isinstance(value, bool) and float(value) == int(float(value)):
             return int(float(value))
         if hint is float and not isinstance(value, bool):
-            return float(value)
+            number = float(value)
+            if not math.isfinite(number):
+                raise AbshapeError(f"setting '{key}' expects a finite float, got '{value}'")
+            return number
         if hint is str and isinstance(value, str):
             return value
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         pass
     raise bad
 
@@ -450,16 +534,26 @@ def _type_name(hint) -> str:
 
 
 def parse_seeds(seed: int | None, seeds: str | None) -> list[int]:
-    """``--seed 3`` → [3]; ``--seeds 0-9`` → [0..9]; ``--seeds 1,4,7`` → [1, 4, 7]."""
+    """``--seed 3`` → [3]; ``--seeds 0-9`` → [0..9]; ``--seeds 1,4,7`` → [1, 4, 7]. Seeds are 0 …
+    :data:`MAX_SEED`, at most :data:`MAX_SEEDS` of them."""
     if seeds is None:
-        return [0 if seed is None else seed]
+        chosen = 0 if seed is None else seed
+        if not 0 <= chosen <= MAX_SEED:
+            raise AbshapeError(f"--seed must be between 0 and {MAX_SEED:,} (2^32 − 1), got {chosen}")
+        return [chosen]
     try:
-        result: list[int] = []
+        ranges: list[tuple[int, int]] = []
         for part in seeds.split(","):
             first, _, last = part.partition("-")
-            result += list(range(int(first), int(last or first) + 1))
+            ranges.append((int(first), int(last or first)))
     except ValueError:
         raise AbshapeError(f"seeds '{seeds}' are malformed; write e.g. --seeds 0-9 or --seeds 1,4,7") from None
-    if not result or min(result) < 0:
-        raise AbshapeError(f"seeds '{seeds}' must be non-negative integers, e.g. --seeds 0-9")
-    return sorted(set(result))
+    if any(last < first for first, last in ranges):
+        raise AbshapeError(f"seeds '{seeds}' have a range that ends before it starts; write e.g. --seeds 0-9")
+    if min(first for first, _ in ranges) < 0 or max(last for _, last in ranges) > MAX_SEED:
+        raise AbshapeError(f"seeds '{seeds}' must be integers between 0 and {MAX_SEED:,} (2^32 − 1), e.g. --seeds 0-9")
+    count = sum(last - first + 1 for first, last in ranges)
+    if count > MAX_SEEDS:
+        raise AbshapeError(f"seeds '{seeds}' are {count:,} seeds; one command trains at most {MAX_SEEDS:,} "
+                           "(split them over several commands)")
+    return sorted({s for first, last in ranges for s in range(first, last + 1)})

@@ -116,6 +116,25 @@ METHODS: dict[str, Method] = {m.name: m for m in (
 )}
 
 
+STAGE_SECTIONS = {"explore": "explore", "rollouts": "rollouts", "amdp": "amdp", "knowledge-amdp": "amdp",
+                  "solve": "solve", "vae": "vae", "abstract-agent": "abstract"}
+"""The preset section each upstream stage (:data:`abshape_cli.pipeline.STAGES`) is configured by: here too,
+torch-free, for the CLI's checks (tests/test_reliability.py keeps the two equal)."""
+
+
+def read_sections(recipe: Recipe, preset: AnyPreset) -> tuple[str, ...]:
+    """The preset sections (or fields: ``explore.partitions``) a method's run on ``preset`` reads: those its
+    training records and those its upstream stages are configured by. A setting outside them changes
+    nothing of the run."""
+    sections = recipe.sections(preset) if callable(recipe.sections) else recipe.sections
+    return (*sections, *(STAGE_SECTIONS[name] for name in recipe.upstream(preset)))
+
+
+def reads(key: str, sections: tuple[str, ...]) -> bool:
+    """Whether the setting ``key`` (``explore.episodes``, ``omega``) is in one of ``sections``."""
+    return key in sections or key.split(".")[0] in sections
+
+
 def method(name: str) -> Method:
     try:
         return METHODS[name]

@@ -23,7 +23,7 @@ import torch
 from abshape_cli import CODE_VERSION
 from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage
 from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
-from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.abstraction.goal import goal_mask, parse_goal
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.rollouts import collect
@@ -337,10 +337,27 @@ def check_explore(preset: ControlPreset, upstream: Upstream) -> None:
 
 
 def check_amdp(preset: ControlPreset, upstream: Upstream) -> None:
-    """A goal that is missing, malformed or names no dimension of the partition."""
+    """A goal that is missing, malformed, names no dimension of the partition, or selects none of its
+    abstract states (judged on every state's centre, seen or not; where the partition is not known yet,
+    its bounds coming from the exploration, only the expression is checked)."""
+    cfg = preset.explore
     preset.amdp.require_goal(preset.env)
-    names = upstream.explored.partition.names if upstream.explored else preset.explore.names
-    goal_mask(preset.amdp.goal, names, np.zeros((1, len(names))))
+    bounds = configured_bounds(cfg)
+    if upstream.explored:
+        partition = upstream.explored.partition
+    elif bounds is not None and cfg.partitions:
+        partition = UniformPartition(*bounds, cfg.partitions, cfg.names)
+    else:
+        parse_goal(preset.amdp.goal, cfg.names)
+        return
+    centres = partition.centres()
+    if not goal_mask(preset.amdp.goal, partition.names, centres).any():
+        ranges = ", ".join(f"{name} {lo:.4g} … {hi:.4g}" for name, lo, hi in zip(partition.names, partition.low,
+                                                                               partition.high))
+        middles = ", ".join(f"{name} {lo:.4g} … {hi:.4g}" for name, lo, hi in zip(partition.names, centres.min(0),
+                                                                                centres.max(0)))
+        raise AbshapeError(f"the goal '{preset.amdp.goal}' selects no abstract state; the dimensions range {ranges} "
+                           f"(the abstract states' centres, where the goal is judged: {middles})")
 
 
 def check_knowledge_amdp(preset: FlagPreset, upstream: Upstream) -> None:

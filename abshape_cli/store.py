@@ -27,15 +27,22 @@ def open_store(path: str | Path | None = None) -> RunStore:
     return RunStore(store_path(path), code_version=CODE_VERSION)
 
 
-def existing_store(path: str | Path | None = None) -> RunStore:
-    """The store at ``path`` (default as :func:`open_store`), which must already exist: for reading (the
-    CLI's reading commands, ``stages.load_abstraction`` in a script). It never creates a store: where there
-    is none it raises :class:`AbshapeError` ("no run store at …"), as the CLI says."""
+def existing_store(path: str | Path | None = None, *, read_only: bool = False) -> RunStore:
+    """The store at ``path`` (default as :func:`open_store`), which must already exist: for stages that read
+    stored ones (``build-amdp --explore``, ``solve``), and, ``read_only``, for reading alone (``runs``,
+    ``plot``, ``stages.load_abstraction`` in a script): then nothing in the store is written, not even
+    SQLite's schema setup, so a read-only store can be read. It never creates a store: where there is none
+    it raises :class:`AbshapeError` ("no run store at …"), as the CLI says."""
     root = store_path(path)
-    if not (root / "index.db").exists():
+    if not (root / "index.db").is_file():
         raise AbshapeError(f"no run store at {root}; run a stage first, or give the store's path (--store PATH, "
                            f"{STORE_ENV}, or existing_store(PATH) in Python)")
-    return open_store(root)
+    return RunStore(root, code_version=CODE_VERSION, read_only=read_only)
+
+
+def store_exists(path: str | Path | None = None) -> bool:
+    """Whether there is a store at ``path`` (default as :func:`open_store`) already."""
+    return (store_path(path) / "index.db").is_file()
 
 
 def env_name(env: str) -> str:

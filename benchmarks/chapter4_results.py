@@ -152,7 +152,8 @@ def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None
         curves = {}
         for key, method, method_config in entries:
             t0 = time.perf_counter()
-            runs = train_stage(store, method, method_config, seeds, jobs=args.jobs)
+            runs = train_stage(store, method, method_config, seeds, jobs=args.jobs,
+                               allow_flat_potential=args.quick)  # --quick's explorations may reach no goal
             ids += [r["id"] for r in runs]
             curves[key] = [curve(store, r) for r in runs]
             domain["methods"][key] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}

@@ -62,7 +62,7 @@ def main() -> None:
             args.store = str(tmp / "store")
             config = tiny_control(preset(args.env))
             for method in QUICK_METHODS:
-                train_stage(open_store(args.store), method, config, [0, 1])
+                train_stage(open_store(args.store), method, config, [0, 1], allow_flat_potential=True)  # quick runs
         show(args)
 
 

@@ -86,7 +86,8 @@ def run(args) -> None:
         config = task_config(env, args.episodes, args.explore_episodes)
         results = {}
         for method in METHODS:
-            runs = train_stage(store, method, config, seeds, jobs=args.jobs)
+            runs = train_stage(store, method, config, seeds, jobs=args.jobs,
+                               allow_flat_potential=args.quick)  # --quick's 3 explorations may reach no goal
             ids += [r["id"] for r in runs]
             results[method] = summarise(store, runs)
         per = {m: np.array([r["mean_return"] for r in results[m]["runs"]]) for m in METHODS}

@@ -5,8 +5,10 @@ from registry.store import (
     RunStore,
     StoreError,
     UnknownStage,
+    UnreadableStore,
     canonical_json,
     derive_id,
 )
 
-__all__ = ["CorruptArtifact", "RunStore", "StoreError", "UnknownStage", "canonical_json", "derive_id"]
+__all__ = ["CorruptArtifact", "RunStore", "StoreError", "UnknownStage", "UnreadableStore", "canonical_json",
+           "derive_id"]

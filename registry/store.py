@@ -98,6 +98,15 @@ class CorruptArtifact(StoreError):
     pass
 
 
+class UnreadableStore(StoreError):
+    """The store's folder or index cannot be opened or read: not a folder, no permission, not a database."""
+
+
+HASH_ON_VERIFY = 64 * 2 ** 20
+"""Artifacts up to this size are hashed by :meth:`RunStore.verify` (a few tens of milliseconds); larger ones
+(network weights, frame sets) are checked by size only there, and by sha256 whenever they are read."""
+
+
 def canonical_json(value: Any) -> str:
     """JSON with sorted keys and no whitespace: equal configurations give equal text."""
     return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -109,10 +118,15 @@ def derive_id(kind: str, config: dict, parents: Sequence[str], code_version: str
     return hashlib.sha256(text.encode()).hexdigest()[:ID_LENGTH]
 
 
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)  # read once: the process's umask, which artifacts are created under as any file is
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide a shared store's artifacts from its readers
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
@@ -124,27 +138,79 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 class RunStore:
-    """A store at ``path`` (a folder: ``index.db`` and ``artifacts/``), or in memory for tests."""
+    """A store at ``path`` (a folder: ``index.db`` and ``artifacts/``), or in memory for tests.
 
-    def __init__(self, path: str | Path | None = None, *, memory: bool = False, code_version: str):
+    ``read_only``: open an existing store for reading only (SQLite's ``mode=ro``): nothing is created,
+    migrated or switched to WAL, so a store on a read-only disk, or one the user may not write, can be read.
+    A store that cannot be opened or read raises :class:`UnreadableStore`, saying why."""
+
+    def __init__(self, path: str | Path | None = None, *, memory: bool = False, code_version: str,
+                 read_only: bool = False):
         if (path is None) == (not memory):
             raise ValueError("Expect exactly one of path or memory=True")
         self.code_version = code_version
+        self.read_only = read_only and not memory
         self._tmp: str | None
         if path is None:  # memory=True: checked above
             self._tmp = tempfile.mkdtemp(prefix="abshape-store-")
             self.root = Path(self._tmp)
-            conn = sqlite3.connect(":memory:")
-        else:
-            self._tmp = None
-            self.root = Path(path)
-            self.root.mkdir(parents=True, exist_ok=True)
-            # timeout is SQLite's busy timeout: concurrent writers wait instead of failing.
-            conn = sqlite3.connect(self.root / DB_NAME, timeout=30.0)
-        self.db = sqlite_utils.Database(conn)
-        if not memory:
-            self.db.enable_wal()
-        self._migrate()
+            self.db = sqlite_utils.Database(sqlite3.connect(":memory:"))
+            self._migrate()
+            return
+        self._tmp = None
+        self.root = Path(path)
+        index = self.root / DB_NAME
+        try:
+            if self.read_only:
+                self.db = sqlite_utils.Database(self._connect_read_only(index))
+                self._check_schema()
+            else:
+                self.root.mkdir(parents=True, exist_ok=True)
+                # timeout is SQLite's busy timeout: concurrent writers wait instead of failing.
+                self.db = sqlite_utils.Database(sqlite3.connect(index, timeout=30.0))
+                self.db.enable_wal()
+                self._migrate()
+                self._check_schema()
+        except OSError as error:
+            raise UnreadableStore(f"cannot use {self.root} as a run store: {error.strerror or error}; give the path "
+                                  "of a folder you may write (--store PATH)") from None
+        except sqlite3.DatabaseError as error:
+            if not self.read_only and ("readonly" in str(error) or not os.access(self.root, os.W_OK)):
+                raise UnreadableStore(f"cannot write the run store at {self.root} ({error}): it is read-only to "
+                                      "you; reading it (runs, plot) still works; give another --store to write "
+                                      "stages") from None
+            raise UnreadableStore(f"the run store's index {index} is unreadable ({error}): it is damaged or not a "
+                                  "run store; move it away (a new store starts empty) or restore it from a "
+                                  "backup") from None
+
+    def _connect_read_only(self, index: Path) -> sqlite3.Connection:
+        """``index`` opened read-only. A WAL database needs its ``-shm`` file; where the folder is read-only
+        and that file is gone, SQLite can only read the file as immutable (no writer can exist there)."""
+        if not index.is_file():
+            raise sqlite3.OperationalError(f"there is no {DB_NAME}")
+        uri = index.resolve().as_uri()
+        try:
+            conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, timeout=30.0)
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            return conn
+        except sqlite3.OperationalError:
+            if os.access(self.root, os.W_OK):
+                raise
+            conn = sqlite3.connect(f"{uri}?mode=ro&immutable=1", uri=True)
+            conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            return conn
+
+    def _check_schema(self) -> None:
+        """Read the index once, so a damaged file is found when the store is opened, not mid-command."""
+        version = self.db.execute("PRAGMA user_version").fetchone()[0]
+        if version > len(MIGRATIONS):
+            raise sqlite3.DatabaseError(f"its schema version {version} is newer than this code's "
+                                        f"{len(MIGRATIONS)}; upgrade abshape")
+        if version < len(MIGRATIONS):
+            raise sqlite3.DatabaseError("its schema is older than this code's; open it once for writing to "
+                                        "migrate it")
+        for table in ("stages", "lineage", "artifacts", "metrics"):
+            self.db.execute(f"SELECT * FROM {table} LIMIT 1").fetchall()
 
     def close(self) -> None:
         self.db.close()
@@ -198,6 +264,9 @@ class RunStore:
             self.db.table("lineage").insert_all(({"child": sid, "parent": p} for p in parents), pk=("child", "parent"))
         for rel in old_paths:
             (self.root / rel).unlink(missing_ok=True)
+        # an earlier attempt killed while writing (SIGKILL skips _atomic_write's cleanup) left temporary files
+        for tmp in (self.root / ARTIFACT_DIR / sid).glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
         return sid
 
     def heartbeat(self, *stage_ids: str) -> None:
@@ -256,8 +325,10 @@ class RunStore:
         return rows[0] if rows else None
 
     def get(self, id_or_prefix: str) -> dict:
-        """A stage as a dict (config and summary decoded); a unique id prefix is enough."""
-        rows = list(self.db["stages"].rows_where("id LIKE ?", [id_or_prefix + "%"], limit=2)) if id_or_prefix else []
+        """A stage as a dict (config and summary decoded); a unique id prefix is enough. The prefix is
+        compared literally (``%`` and ``_`` are characters, not patterns), ignoring case as ids are hex."""
+        rows = list(self.db["stages"].rows_where("lower(substr(id, 1, ?)) = lower(?)",
+                                                 [len(id_or_prefix), id_or_prefix], limit=2)) if id_or_prefix else []
         if len(rows) != 1:
             what = "matches several stages; give more characters" if rows else "does not exist"
             raise UnknownStage(f"run id '{id_or_prefix}' {what} (see `abshape runs list`)")
@@ -304,6 +375,25 @@ class RunStore:
     def artifacts(self, stage_id: str) -> list[dict]:
         return list(self.db["artifacts"].rows_where("stage_id = ?", [stage_id], order_by="name"))
 
+    def verify(self, stage_id: str, hash_limit: int = HASH_ON_VERIFY) -> None:
+        """Check that every artifact of a stage is there with its recorded size, and its sha256 where it is
+        at most ``hash_limit`` bytes: a cheap check before a finished stage is reused without being read.
+        Raises :class:`CorruptArtifact` saying which file and how to recover."""
+        for row in self.artifacts(stage_id):
+            path = self.root / row["path"]
+            try:
+                size = path.stat().st_size
+            except FileNotFoundError:
+                raise CorruptArtifact(f"artifact {path} of finished stage {stage_id} is missing; rerun the same "
+                                      "command with --force to compute that stage again") from None
+            if size != row["size"]:
+                raise CorruptArtifact(f"artifact {path} of finished stage {stage_id} is {size} bytes, its record says "
+                                      f"{row['size']}: it is damaged; rerun the same command with --force to "
+                                      "compute that stage again")
+            if size <= hash_limit and hashlib.sha256(path.read_bytes()).hexdigest() != row["sha256"]:
+                raise CorruptArtifact(f"artifact {path} of finished stage {stage_id} fails its checksum; rerun the "
+                                      "same command with --force to compute that stage again")
+
     def read_artifact(self, stage_id: str, name: str) -> bytes:
         """An artifact's bytes, after checking them against the recorded sha256."""
         rows = list(self.db["artifacts"].rows_where("stage_id = ? AND name = ?", [stage_id, name]))
@@ -314,6 +404,8 @@ class RunStore:
             data = path.read_bytes()
         except FileNotFoundError:
             raise CorruptArtifact(f"artifact {path} is missing; rerun stage {stage_id} with --force") from None
+        except OSError as error:
+            raise UnreadableStore(f"cannot read artifact {path}: {error.strerror or error}") from None
         if hashlib.sha256(data).hexdigest() != rows[0]["sha256"]:
             raise CorruptArtifact(f"artifact {path} fails its checksum; rerun stage {stage_id} with --force")
         return data

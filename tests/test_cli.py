@@ -83,9 +83,9 @@ def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):
 @pytest.mark.parametrize("env", ["abshape/PuddleWorld-v0", "abshape/Catcher-v0", "MountainCar-v0"])
 def test_every_method_runs_on_every_environment(cli, env):
     for method in ("dqn", "mrl", "upsa"):
-        flat = ["--allow-flat-potential"] if method == "upsa" else []  # 2 exploration episodes may reach no goal
-        [run] = run_json(cli, "train", "--method", method, "--env", env, "--episodes", "1", "--explore-episodes", "2",
-                         *flat)
+        # only UPSA explores (an option a method does not read is refused); 2 exploration episodes may reach no goal
+        upsa = ["--explore-episodes", "2", "--allow-flat-potential"] if method == "upsa" else []
+        [run] = run_json(cli, "train", "--method", method, "--env", env, "--episodes", "1", *upsa)
         assert run["status"] == "done" and run["config"]["method"] == method and run["summary"]["episodes"] == 1
 
 

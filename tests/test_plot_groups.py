@@ -52,12 +52,13 @@ def test_plot_json_lists_the_groups_and_filters_pick_runs(cli):
     common = ["--method", "upsa", "--env", "MountainCar-v0", "--episodes", "1", "--explore-episodes", "2",
               "--seeds", "0-1", "--explore-partitions", "3,3", "--allow-flat-potential"]
     run_json(cli, "train", *common, "--partitions", "10,10")
-    run_json(cli, "train", *common, "--partitions", "6,6")
+    # 12 bins, not 6: 6 bins over Mountain Car's -1.2 … 0.6 have no centre above the goal's 0.5 (refused)
+    run_json(cli, "train", *common, "--partitions", "12,12")
     run_json(cli, "train", "--method", "dqn", "--episodes", "1")
     drawn = run_json(cli, "plot", "--env", "MountainCar-v0", "--out", "cmp", "--window", "1")
     assert {(g["label"], tuple(g["seeds"])) for g in drawn["groups"]} == {
-        ("upsa, partitions 10×10", (0, 1)), ("upsa, partitions 6×6", (0, 1)), ("dqn", (0,))}
-    only = run_json(cli, "plot", "--where", "explore.partitions=6,6", "--out", "only", "--window", "1")
+        ("upsa, partitions 10×10", (0, 1)), ("upsa, partitions 12×12", (0, 1)), ("dqn", (0,))}
+    only = run_json(cli, "plot", "--where", "explore.partitions=12,12", "--out", "only", "--window", "1")
     assert [(g["label"], len(g["runs"])) for g in only["groups"]] == [("upsa", 2)]
     dqn_only = run_json(cli, "plot", "--method", "dqn", "--out", "d", "--window", "1")["groups"]
     assert [g["method"] for g in dqn_only] == ["dqn"]

@@ -115,7 +115,8 @@ def test_unbounded_dimensions_take_the_explorations_observed_range(cli, tmp_path
     partition = json.loads((tmp_path / STORE / "artifacts" / explored["id"] / "partition.json").read_text())["abstract"]
     assert partition["names"] == ["x", "v", "angle", "spin"] and partition["low"][0] == pytest.approx(-4.8)
     assert -10 < partition["low"][1] < 0 < partition["high"][1] < 10  # observed, not ±inf
-    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "abs(angle) < 0.1")
+    # 4 bins over ±0.42 rad: the centres are ±0.105 and ±0.314, so "abs(angle) < 0.1" would select none
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "abs(angle) < 0.2")
     assert amdp["status"] == "done"
 
 

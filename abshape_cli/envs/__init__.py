@@ -83,7 +83,8 @@ def _task_spec(env: str) -> EnvSpec:
     except gym.error.Error as error:
         raise AbshapeError(f"unknown environment '{env}' ({error}); give a registered Gymnasium id with a Box "
                            f"observation and discrete actions (e.g. Acrobot-v1), one of {', '.join(KNOWN)}, "
-                           f"or a Flag Collection map: abshape/FlagCollection-{{{','.join(MAPS)}}}-v0") from None
+                           f"a Flag Collection map: abshape/FlagCollection-{{{','.join(MAPS)}}}-v0 (or "
+                           f"abshape/FlagCollection-v0 --map FILE), or {CAR_RACING}") from None
     observation, actions = made.observation_space, made.action_space
     made.close()
     if not (isinstance(observation, gym.spaces.Box) and len(observation.shape) == 1

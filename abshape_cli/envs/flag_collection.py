@@ -3,7 +3,13 @@
 State (x, y, flag bits): x the column, y the row from the top, one bit per flag (flags numbered in
 reading order). Four moves (0 up, 1 right, 2 down, 3 left); walls and the map's edge block (no
 wrap-around). Every step costs −1; stepping onto a flag picks it up; reaching G ends the episode with
-a reward of 1000 × flags held (instead of the −1). Episodes end only at the goal.
+a reward of 1000 × flags held (instead of the −1). Episodes end at the goal, or are cut (truncated) after
+:data:`MAX_EPISODE_STEPS` steps: the registered ids carry that limit as Gymnasium's ``max_episode_steps``
+(a ``TimeLimit`` wrapper; ``gym.make(id, max_episode_steps=N)`` sets another).
+
+A map is checked when it is parsed: at most :data:`MAX_SIDE` cells a side, at most :data:`MAX_FLAGS` flags
+and :data:`MAX_GROUND_STATES` ground states (cells × 2^flags), and the goal and every flag reachable from
+the start.
 
 A map is plain text (see ``abshape_cli/envs/maps/``): optional ``;`` comment lines, the layout (``#`` wall,
 ``.`` open, ``S`` start, ``G`` goal, ``F`` flag), a blank line, then the same grid with the room of
@@ -26,6 +32,20 @@ MAPS = ("Standard", "Big", "Open", "Strips", "HighConnectivity", "LowConnectivit
 MOVES = ((0, -1), (1, 0), (0, 1), (-1, 0))  # up, right, down, left
 STEP_REWARD = -1.0
 GOAL_REWARD_PER_FLAG = 1000.0
+MAX_EPISODE_STEPS = 1_000_000
+"""The registered step limit. Ours: 15× the longest episode we measured on the shipped maps (65 619 steps, an
+early unshaped Q(λ) episode on Big; Standard's longest is 7 618), so no run of theirs is ever cut, while a
+learner that cannot find the goal still ends each episode (about a second of Q(λ) steps)."""
+MAX_SIDE = 200
+"""Cells per side of a map at most. Ours: three times Big's 66×45, the thesis's largest map; the step
+table, the pictures (8 px a cell: 1 600 px) and every tiling stay small, and a mistyped file (a megabyte of
+text on one line) is refused at once."""
+MAX_FLAGS = 16
+"""Flags at most: the state space (and the knowledge AMDP's) doubles with each flag."""
+MAX_GROUND_STATES = 2 ** 20
+"""Ground states (width × height × 2^flags) at most: Q(λ)'s table holds 4 values for each (32 MiB as the Python
+list it is), the knowledge AMDP of 1×1 tiles as many states. The shipped maps have 2 640 (Standard) to
+23 760 (Big)."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +98,11 @@ def parse_layout(text: str, where: str = "map") -> Layout:
             block = []
     if len(blocks) != 2:
         raise AbshapeError(f"{where}: expected two grids (the layout, a blank line, the rooms), found {len(blocks)}")
+    height, width = len(blocks[0]), max(len(row) for row in blocks[0])
+    if height > MAX_SIDE or width > MAX_SIDE:
+        raise AbshapeError(f"{where}: the map is {width}×{height} cells; at most {MAX_SIDE}×{MAX_SIDE} "
+                           "(see docs/environments.md)")
+
     def grid(block: list[str]) -> np.ndarray | None:
         return np.array([list(row) for row in block]) if len({len(row) for row in block}) == 1 else None
 
@@ -86,7 +111,8 @@ def parse_layout(text: str, where: str = "map") -> Layout:
         raise AbshapeError(f"{where}: the layout and rooms grids must be rectangles of the same size")
     unknown = set(layout.ravel()) - set("#.SGF")
     if unknown:
-        raise AbshapeError(f"{where}: unknown layout characters {sorted(unknown)}; use # . S G F")
+        shown = ", ".join(repr(str(ch)) for ch in sorted(unknown))
+        raise AbshapeError(f"{where}: unknown layout characters {shown}; use # . S G F")
     walls = layout == "#"
     if ((rooms == "#") != walls).any():
         raise AbshapeError(f"{where}: every open cell needs a room label and every wall '#' in the rooms grid")
@@ -97,7 +123,35 @@ def parse_layout(text: str, where: str = "map") -> Layout:
     starts, goals, flags = cells("S"), cells("G"), cells("F")
     if len(starts) != 1 or len(goals) != 1:
         raise AbshapeError(f"{where}: needs exactly one S and one G, found {len(starts)} and {len(goals)}")
+    states = walls.size * 2 ** len(flags)
+    if len(flags) > MAX_FLAGS or states > MAX_GROUND_STATES:
+        raise AbshapeError(f"{where}: {len(flags)} flags on {walls.shape[1]}×{walls.shape[0]} cells make "
+                           f"{walls.size}·2^{len(flags)} = {states:,} states (the state space doubles with each flag); "
+                           f"at most {MAX_FLAGS} flags and {MAX_GROUND_STATES:,} states")
+    reached = _reachable(walls, starts[0])
+    for what, (x, y) in [("the goal G", goals[0]), *((f"flag {i + 1} (F)", cell) for i, cell in enumerate(flags))]:
+        if not reached[y, x]:
+            raise AbshapeError(f"{where}: {what} at column {x}, row {y} cannot be reached from S at column "
+                               f"{starts[0][0]}, row {starts[0][1]}: walls close it off")
     return Layout(text=text, walls=walls, rooms=rooms, start=starts[0], goal=goals[0], flags=tuple(flags))
+
+
+def _reachable(walls: np.ndarray, start: tuple[int, int]) -> np.ndarray:
+    """The open cells a walk from ``start`` (x, y) reaches: a breadth-first search over the four moves."""
+    height, width = walls.shape
+    reached = np.zeros_like(walls)
+    reached[start[1], start[0]] = True
+    frontier = [start]
+    while frontier:
+        following = []
+        for x, y in frontier:
+            for dx, dy in MOVES:
+                nx, ny = x + dx, y + dy
+                if 0 <= nx < width and 0 <= ny < height and not walls[ny, nx] and not reached[ny, nx]:
+                    reached[ny, nx] = True
+                    following.append((nx, ny))
+        frontier = following
+    return reached
 
 
 def load_layout(name_or_path: str) -> Layout:
@@ -175,6 +229,7 @@ def env_id(name: str) -> str:
 
 for _name in MAPS:
     gym.register(id=env_id(_name), entry_point="abshape_cli.envs.flag_collection:FlagCollectionEnv",
-                 kwargs={"layout": _name})
+                 kwargs={"layout": _name}, max_episode_steps=MAX_EPISODE_STEPS)
 # a map of the user's own: gym.make("abshape/FlagCollection-v0", layout="path/to/map.txt")
-gym.register(id="abshape/FlagCollection-v0", entry_point="abshape_cli.envs.flag_collection:FlagCollectionEnv")
+gym.register(id="abshape/FlagCollection-v0", entry_point="abshape_cli.envs.flag_collection:FlagCollectionEnv",
+             max_episode_steps=MAX_EPISODE_STEPS)
