@@ -53,6 +53,7 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/qlambda_speed.py --long
 	$(BIN)/python benchmarks/car_racing_speed.py
 	$(BIN)/python benchmarks/lpsa_speed.py
+	$(BIN)/python benchmarks/world_models_speed.py
 	$(BIN)/python benchmarks/cli_speed.py
 
 benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick mode (temporary stores; CI runs it)
@@ -64,6 +65,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/qlambda_speed.py --quick
 	$(BIN)/python benchmarks/car_racing_speed.py --quick
 	$(BIN)/python benchmarks/lpsa_speed.py --quick
+	$(BIN)/python benchmarks/world_models_speed.py --quick
 	$(BIN)/python benchmarks/chapter3_results.py --quick
 	$(BIN)/python benchmarks/figure_3_4.py --quick
 	$(BIN)/python benchmarks/chapter4_results.py --quick

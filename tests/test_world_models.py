@@ -1,0 +1,273 @@
+"""World Models (issue 12): M, the MDN-RNN, and C, the linear controller trained by CMA-ES."""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import abshape_cli  # noqa: F401  (registers abshape/CarRacingDiscrete-v0)
+from abshape_cli.abstraction.mdn_rnn import (
+    MDNRNN,
+    MDNRNNConfig,
+    Mixture,
+    Windows,
+    encode_frames,
+    hidden_state,
+    initial_hidden,
+    nll,
+    split_episodes,
+    train_mdn_rnn,
+)
+from abshape_cli.abstraction.vae import ConvVAE
+from abshape_cli.agents.world_models import (
+    ControllerConfig,
+    EpisodeEvaluator,
+    controller_action,
+    controller_size,
+    fitness,
+    install,
+    installed,
+    rollout_return,
+    train_controller,
+)
+from abshape_cli.envs.car_racing import ACTIONS, PEDALS, STEER, vae_frame
+from abshape_cli.errors import ConfigError
+from abshape_cli.shaping.latent import LatentEncoder
+
+CAR = "abshape/CarRacingDiscrete-v0"
+
+
+# -- M -----------------------------------------------------------------------------------------------
+
+def drift_episodes(n: int, steps: int, latent: int = 2, seed: int = 0) -> tuple[list, list]:
+    """z_{t+1} = z_t + D[a_t] + 0.05·noise, with a fixed drift D per action: learnable from (z_t, a_t)."""
+    rng = np.random.default_rng(seed)
+    drift = rng.uniform(-0.5, 0.5, (len(ACTIONS), latent))
+    latents, actions = [], []
+    for _ in range(n):
+        a = rng.integers(len(ACTIONS), size=steps)
+        z = np.zeros((steps, latent))
+        z[0] = rng.normal(size=latent)
+        for t in range(steps - 1):
+            z[t + 1] = np.clip(z[t] + drift[a[t]] + 0.05 * rng.normal(size=latent), -3, 3)
+        latents.append(z.astype(np.float32))
+        actions.append(a)
+    return latents, actions
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread, as the pipeline runs M: small models, and a busy machine, run faster on one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_mdn_nll_falls_on_a_learnable_sequence(one_thread):
+    latents, actions = drift_episodes(20, 30)
+    cfg = MDNRNNConfig(hidden=32, mixtures=2, sequence_length=16, batch_size=16, learning_rate=1e-2, steps=150)
+    result = train_mdn_rnn(latents, actions, cfg, seed=0)
+    assert result.loss.shape == result.seconds.shape == (150,)
+    first, last = result.loss[:10].mean(), result.loss[-10:].mean()
+    # from ~N(0, 1)-like guesses (> 1 nat) to a sharp prediction of the drift (noise σ 0.05: −1.6 nats at best)
+    assert first > 1.0 and last < first - 1.5, (first, last)
+    again = train_mdn_rnn(latents, actions, cfg, seed=0)
+    assert np.array_equal(again.loss, result.loss)  # seeded: the same curve
+
+
+def test_mdn_step_by_step_matches_the_sequence_and_rebuilds_from_weights():
+    torch.manual_seed(0)
+    model = MDNRNN(latent=3, hidden=8, mixtures=2)
+    rebuilt = MDNRNN.from_weights(model.state_dict())
+    assert (rebuilt.latent, rebuilt.hidden, rebuilt.mixtures) == (3, 8, 2)
+    z = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    a = np.array([0, 19, 4, 4, 7])
+    with torch.no_grad():
+        mixture, h_seq, _ = model(torch.as_tensor(z)[None], torch.as_tensor(a)[None])
+    assert mixture.mu.shape == (1, 5, 3, 2) and torch.allclose(mixture.log_pi.exp().sum(-1), torch.ones(1, 5, 3))
+    h, state = initial_hidden(rebuilt), None
+    assert not h.any()
+    for t in range(5):
+        h, state = hidden_state(rebuilt, z[t], int(a[t]), state)
+        np.testing.assert_allclose(h, h_seq[0, t].numpy(), atol=1e-6)
+
+
+def test_windows_mask_short_episodes_and_never_cross_episodes():
+    latents = [np.arange(4, dtype=np.float32)[:, None], np.arange(100, 140, dtype=np.float32)[:, None],
+               np.zeros((1, 1), np.float32)]  # a one-step episode has no transition: dropped
+    actions = [np.zeros(4, int), np.ones(40, int), np.zeros(1, int)]
+    data = Windows(latents, actions, length=8)
+    z, a, target, mask = data.sample(np.random.default_rng(0), 200)
+    assert z.shape == (200, 8, 1) and mask.shape == (200, 8)
+    short = z[:, 0, 0] < 100
+    assert (mask[short].sum(1) == 3).all() and (mask[~short].sum(1) == 8).all()
+    real = mask.bool()
+    assert torch.equal(target[real], z[real] + 1)  # the next frame of the same episode, always
+    assert short.float().mean() < 0.2  # windows drawn per transition: 3 of 42
+
+
+def test_nll_of_a_standard_normal_at_its_mean():
+    zeros = torch.zeros(2, 3, 4, 1)
+    mixture = Mixture(log_pi=zeros, mu=zeros, log_sigma=zeros)
+    assert nll(mixture, torch.zeros(2, 3, 4)).item() == pytest.approx(0.5 * np.log(2 * np.pi))
+    mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    far = torch.zeros(2, 3, 4)
+    far[:, 2] = 10.0  # only on masked-out steps
+    assert nll(mixture, far, mask).item() == pytest.approx(0.5 * np.log(2 * np.pi))
+
+
+# -- C and CMA-ES ------------------------------------------------------------------------------------
+
+def test_controller_quantises_to_the_nearest_discrete_action():
+    n_in = 4
+    size = controller_size(2, 2)
+    assert size == (2 + 2 + 1) * 3
+
+    def action_for(bias: tuple[float, float, float]) -> tuple:
+        params = np.zeros(size)
+        params[3 * n_in:] = bias
+        return tuple(ACTIONS[controller_action(params, np.zeros(2), np.zeros(2))])
+
+    assert action_for((0, 0, 0)) == (0.0, 0.5, 0.0)  # tanh 0 → straight, half gas, no brake
+    assert action_for((9, 9, -9)) == (1.0, 1.0, 0.0)  # full right, full gas
+    assert action_for((-9, -9, 9)) == (-1.0, 0.0, 0.8)  # full left, brake
+    assert action_for((0.3, -9, -9)) == (0.5, 0.0, 0.0)  # tanh 0.3 = 0.29 → steer 0.5, coast
+    assert {controller_action(np.random.default_rng(i).normal(size=size), np.ones(2), np.ones(2))
+            for i in range(200)} <= set(range(len(STEER) * len(PEDALS)))
+
+
+TARGET = np.random.default_rng(7).normal(size=(3, 4))
+
+
+def linear_fit(params: np.ndarray, seed: int) -> float:
+    """A toy "episode": −mean ‖W x − W* x‖² over inputs drawn from the seed; optimum W = W* (12 numbers)."""
+    x = np.random.default_rng(seed).normal(size=(4, 16))
+    return -float(((params.reshape(3, 4) @ x - TARGET @ x) ** 2).mean())
+
+
+def test_cma_finds_a_linear_controller_with_a_known_optimum():
+    cfg = ControllerConfig(generations=120, population=12, episodes_per_member=2, sigma0=0.5, mean_episodes=1)
+    result = train_controller(linear_fit, 12, cfg, seed=0)
+    assert np.abs(result.mean.reshape(3, 4) - TARGET).max() < 0.05
+    assert np.abs(result.best.reshape(3, 4) - TARGET).max() < 0.1
+    g = result.generations
+    assert g.best.shape == (120,) and g.cma_mean[-1] > -1e-3 > g.cma_mean[0]  # fitness rose to the optimum 0
+    assert g.episodes[-1] == 120 * (12 * 2 + 1) and (g.failures == 0).all()
+    assert result.member_returns.shape == (120, 12, 2) and result.mean_returns.shape == (120, 1)
+
+
+def test_same_seed_same_generation_zero():
+    cfg = ControllerConfig(generations=1, population=6, episodes_per_member=2, mean_episodes=0)
+
+    def run(seed: int) -> tuple[list, np.ndarray]:
+        seen: list = []
+
+        def evaluate(params, track):
+            seen.append((params.copy(), track))
+            return linear_fit(params, track)
+
+        return seen, train_controller(evaluate, 12, cfg, seed=seed).member_returns[0]
+
+    (a, ra), (b, rb), (c, _) = run(3), run(3), run(4)
+    assert len(a) == 12 and all(np.array_equal(x, y) and s == t for (x, s), (y, t) in zip(a, b))
+    assert np.array_equal(ra, rb)
+    assert a[0][1] == a[2][1] and a[0][1] != a[1][1]  # members share the generation's tracks, 2 of them
+    assert not np.array_equal(a[0][0], c[0][0]) and a[0][1] != c[0][1]
+
+
+def test_resumed_run_continues_exactly():
+    cfg = ControllerConfig(generations=6, population=8, episodes_per_member=2, mean_episodes=2)
+    states: dict[int, bytes] = {}
+    whole = train_controller(linear_fit, 12, cfg, seed=1,
+                             on_generation=lambda g, state: states.__setitem__(g.generation, state()))
+    assert sorted(states) == list(range(6))
+    first = train_controller(linear_fit, 12, ControllerConfig(**{**cfg.__dict__, "generations": 3}), seed=1)
+    for state in (first.state, states[2]):
+        resumed = train_controller(linear_fit, 12, cfg, seed=1, state=state)
+        for name in ("best", "mean", "cma_mean", "failures", "sigma", "episodes", "env_steps"):
+            np.testing.assert_array_equal(getattr(resumed.generations, name), getattr(whole.generations, name))
+        np.testing.assert_array_equal(resumed.member_returns, whole.member_returns)
+        np.testing.assert_array_equal(resumed.mean, whole.mean)
+        np.testing.assert_array_equal(resumed.best, whole.best)
+    with pytest.raises(ConfigError):  # another population is another run
+        train_controller(linear_fit, 12, ControllerConfig(**{**cfg.__dict__, "population": 10}), seed=1,
+                         state=first.state)
+
+
+def test_a_failing_or_stalled_member_scores_worst():
+    def flaky(params, seed):
+        if params[0] > 0.1:
+            raise RuntimeError("the physics blew up")
+        if params[0] < -0.1:
+            time.sleep(30)  # stalls: the timeout ends it
+        return linear_fit(params, seed)
+
+    cfg = ControllerConfig(generations=2, population=16, episodes_per_member=1, mean_episodes=1,
+                           episode_timeout_s=0.2)
+    records = []
+    t0 = time.perf_counter()
+    result = train_controller(flaky, 12, cfg, seed=0, on_generation=lambda g, state: records.append(g))
+    assert time.perf_counter() - t0 < 10
+    for g in records:
+        failed = np.isnan(g.member_returns[:, 0])
+        assert failed.sum() == g.failures < 16 and len(g.errors) == g.failures
+        assert g.best == np.nanmax(g.member_returns) and np.isfinite(g.cma_mean)  # the mean is 0: it runs
+    errors = [e for g in records for e in g.errors]
+    assert any("physics blew up" in e for e in errors) and any("EpisodeTimeout" in e for e in errors)
+    assert np.isfinite(result.best_score)
+    assert fitness(np.array([1.0, np.nan, 3.0])) == [-1.0, 0.0, -3.0]  # NaN ranks just below the worst
+    assert fitness(np.array([np.nan, np.nan])) == [0.0, 0.0]
+
+
+# -- on CarRacing ------------------------------------------------------------------------------------
+
+def tiny_models(latent: int = 8) -> tuple[dict, dict]:
+    torch.manual_seed(0)
+    return ConvVAE(latent).state_dict(), MDNRNN(latent, hidden=16, mixtures=2).state_dict()
+
+
+def test_stored_frames_encode_as_the_live_encoder_does():
+    vae, _ = tiny_models()
+    raw = np.random.default_rng(0).integers(0, 256, (5, 96, 96, 3), dtype=np.uint8)
+    model = ConvVAE(8)
+    model.load_state_dict(vae)
+    latents = encode_frames(model, vae_frame(raw), batch=2)
+    live = LatentEncoder(vae, 8)
+    np.testing.assert_allclose(latents, np.stack([live(frame) for frame in raw]), atol=1e-5)
+    parts = split_episodes(latents, np.array([0, 0, 1, 1, 1]))
+    assert [len(p) for p in parts] == [2, 3] and np.array_equal(parts[1], latents[2:])
+
+
+def test_rollout_return_plays_a_short_car_racing_episode(one_thread):
+    vae, mdn_weights = tiny_models()
+    env = gym.make(CAR, early_stop=False)
+    encoder, mdn = LatentEncoder(vae, 8), MDNRNN.from_weights(mdn_weights)
+    params = np.random.default_rng(0).normal(scale=0.1, size=controller_size(8, 16))
+    first = rollout_return(env, encoder, mdn, params, seed=5, max_steps=6)
+    assert isinstance(first, float) and first == rollout_return(env, encoder, mdn, params, seed=5, max_steps=6)
+    # the evaluator keeps only the encoder's weights and gives the same return, and the steps
+    evaluator = EpisodeEvaluator(vae, 8, mdn_weights, max_steps=6)
+    assert not any(k.startswith(("decoder", "expand")) for k in evaluator.encoder_weights)
+    assert evaluator(params, 5) == (first, 6)
+
+
+def test_controller_generation_on_car_racing_in_worker_processes(one_thread):
+    vae, mdn_weights = tiny_models()
+    evaluator = EpisodeEvaluator(vae, 8, mdn_weights, max_steps=3)
+    cfg = ControllerConfig(generations=1, population=2, episodes_per_member=1, mean_episodes=1)
+    n = controller_size(8, 16)
+    here = train_controller(evaluator, n, cfg, seed=0)
+    # the evaluator goes to the worker once (install), the tasks carry only (params, seed)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"), initializer=install,
+                             initargs=(evaluator,)) as pool:
+        pooled = train_controller(installed, n, cfg, seed=0, map_fn=pool.map)
+    np.testing.assert_array_equal(pooled.member_returns, here.member_returns)
+    np.testing.assert_array_equal(pooled.mean_returns, here.mean_returns)
+    assert pooled.generations.env_steps.tolist() == here.generations.env_steps.tolist() == [3 * 3]
