@@ -299,7 +299,9 @@ class RunStore:
             yield
         finally:
             stop.set()
-            thread.join()
+            # bounded: a beat waiting on a lock must not hold up an exit (Ctrl-C answers within seconds);
+            # the thread is a daemon, and a late beat only refreshes a heartbeat
+            thread.join(timeout=1.0)
 
     def finish(self, stage_id: str, *, summary: dict | None = None, duration_s: float | None = None) -> None:
         """Mark a stage done; ``duration_s`` defaults to the time since ``start``."""
