@@ -111,7 +111,7 @@ def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | Non
     if layout is None:
         if (name is None) == (map_file is None):
             raise AbshapeError("give --map FILE with --env abshape/FlagCollection-v0 (and only with it)")
-        layout = load_layout(cast(str, map_file or name)).text  # exactly one of them is given: checked above
+        layout = load_layout(cast(str, map_file if map_file is not None else name)).text  # one of them: checked above
     kind = abstraction or ("tiling" if tile is not None else "none")
     return FlagPreset(amdp=KnowledgeAMDPConfig(env=env, layout=layout, abstraction=kind, tile=tile),
                       solve=FLAG_SOLVE, qlambda=QLambdaConfig())
