@@ -476,8 +476,10 @@ def check_contract(invoke, root: Path, args: list[str]) -> None:
         assert store_state(root) == before, args
 
 
+# derandomize: `make test` (and CI) tries the same examples every run, so a red build always names a real
+# bug that reproduces; to search further, set derandomize=False and raise max_examples for a local run
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture],
-                    database=None)
+                    database=None, derandomize=True)
 
 
 @PROPERTY
