@@ -32,7 +32,7 @@ from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, pick, scratch
+from quick import add_quick, outputs, pick
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as
@@ -88,9 +88,7 @@ def main() -> None:
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
     args.episodes = pick(args.episodes, args.quick, 5, None)
-    with scratch(args.quick) as tmp:
-        if tmp is not None:
-            args.store, args.figures, args.json = str(tmp / "store"), str(tmp / "figures"), str(tmp / "chapter3.json")
+    with outputs(args, store="store", figures="figures", json="chapter3.json"):
         reproduce(args)
 
 

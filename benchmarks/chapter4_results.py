@@ -31,7 +31,7 @@ from abshape_cli.results import metrics_frame, plot_stage, upstream
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from machine import describe
-from quick import add_quick, pick, scratch, tiny_control
+from quick import add_quick, outputs, pick, tiny_control
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -125,9 +125,7 @@ def main() -> None:
     args.jobs = pick(args.jobs, args.quick, 1, 2)
     args.episodes = pick(args.episodes, args.quick, 2, None)
     args.extra = pick(args.extra, args.quick, ["MountainCar-v0:omega-0.1"], [])
-    with scratch(args.quick) as tmp:
-        if tmp is not None:
-            args.store, args.figure, args.json = str(tmp / "store"), str(tmp / "figure-4-4"), str(tmp / "chapter4.json")
+    with outputs(args, store="store", figure="figure-4-4", json="chapter4.json"):
         reproduce(parser, args)
 
 

@@ -27,7 +27,7 @@ from abshape_cli.stages import run_stage, train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, pick, scratch
+from quick import add_quick, outputs, pick
 
 
 def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
@@ -53,9 +53,7 @@ def main() -> None:
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "0", "0-2")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
-    with scratch(args.quick) as tmp:
-        if tmp is not None:
-            args.store, args.figures, args.json = str(tmp / "store"), str(tmp / "figures"), str(tmp / "chapter5.json")
+    with outputs(args, store="store", figures="figures", json="chapter5.json"):
         reproduce(args)
 
 

@@ -19,7 +19,7 @@ from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter3_results import variants
 from machine import describe
-from quick import add_quick, pick, scratch
+from quick import add_quick, outputs, pick
 
 
 def main() -> None:
@@ -32,9 +32,7 @@ def main() -> None:
     add_quick(parser)
     args = parser.parse_args()
     args.episodes = pick(args.episodes, args.quick, 5, 10_000)
-    with scratch(args.quick) as tmp:
-        if tmp is not None:
-            args.store, args.figures, args.json = str(tmp / "store"), str(tmp / "figures"), str(tmp / "figure-3-4.json")
+    with outputs(args, store="store", figures="figures", json="figure-3-4.json"):
         reproduce(args)
 
 

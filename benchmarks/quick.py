@@ -31,6 +31,17 @@ def scratch(quick: bool) -> Iterator[Path | None]:
         yield Path(tmp)
 
 
+@contextmanager
+def outputs(args: argparse.Namespace, **names: str) -> Iterator[None]:
+    """With ``--quick``, point ``args``' output paths (attribute → file name) into a temporary directory
+    that is removed afterwards; without it, leave them as they are."""
+    with scratch(args.quick) as tmp:
+        if tmp is not None:
+            for attribute, name in names.items():
+                setattr(args, attribute, str(tmp / name))
+        yield
+
+
 def pick(given, quick: bool, quick_value, full_value):
     """An option's value: the user's if given, else the quick or the full default."""
     if given is not None:

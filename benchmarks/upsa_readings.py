@@ -22,7 +22,7 @@ from abshape_cli.report.statistics import reaching
 from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, variants
-from quick import add_quick, pick, scratch, tiny_control
+from quick import add_quick, outputs, pick, tiny_control
 
 
 def main() -> None:
@@ -40,9 +40,7 @@ def main() -> None:
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-4")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
-    with scratch(args.quick) as tmp:
-        if tmp is not None:
-            args.store, args.json = str(tmp / "store"), str(tmp / "upsa-readings.json")
+    with outputs(args, store="store", json="upsa-readings.json"):
         reproduce(args)
 
 
