@@ -338,7 +338,8 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
                 "reward": "amdp.reward_mode"},
     "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
     "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
-            "device": "device", "vae": None, "profile": None},
+            "device": "device", "vae": None, "profile": None, "generations": "controller.generations",
+            "population": "controller.population", "episodes_per_member": "controller.episodes_per_member"},
 }
 
 
@@ -514,8 +515,11 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           abstraction: Annotated[str | None, typer.Option("--abstraction", rich_help_panel=FLAG, help=ABSTRACTION_HELP)] = None,
           map_file: Annotated[str | None, typer.Option("--map", rich_help_panel=FLAG, help=MAP_HELP)] = None,
           profile: Annotated[str | None, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP + " (default: small)")] = None,
-          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
+          vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae (worldmodels: optional, else its rollouts and VAE are run or reused).")] = None,
           abstract_episodes: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"lpsa: the abstract agent's episodes (default, by profile: {_profiles(lambda p: p.abstract.episodes)}).")] = None,
+          generations: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"worldmodels: CMA-ES generations (default, by profile: {_profiles(lambda p: p.controller.generations)}).")] = None,
+          population: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"worldmodels: CMA-ES population, at least 2 (default, by profile: {_profiles(lambda p: p.controller.population)}; World Models: 64).")] = None,
+          episodes_per_member: Annotated[int | None, typer.Option(rich_help_panel=CAR, help=f"worldmodels: episodes averaged into a member's fitness (default, by profile: {_profiles(lambda p: p.controller.episodes_per_member)}; §5.13.1: 4).")] = None,
           device: Annotated[str | None, typer.Option(rich_help_panel=CAR, help=f"dqn / lpsa: where the CNN ground agent learns: {DEVICE_HELP}")] = None,
           explore_id: Annotated[str | None, typer.Option("--explore", rich_help_panel=BUILT, help="upsa: train on this finished exploration (its AMDP and solve are built or reused).")] = None,
           amdp_id: Annotated[str | None, typer.Option("--amdp", rich_help_panel=BUILT, help="upsa, qlambda: train on this finished AMDP (solved or reused first).")] = None,
@@ -523,7 +527,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           settings: Settings = None, config_file: ConfigFile = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train DQN (plain, UPSA, MRL) on a control task, Q(λ) on Flag Collection (plain, tiles, rooms), or on
-    CarRacing the abstract agent, the CNN DQN and LPSA.
+    CarRacing the abstract agent, the CNN DQN, LPSA and World Models.
 
     Upstream stages (explore → build-amdp → solve) are run or reused first."""
     with user_errors():
@@ -544,7 +548,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                    "explore_action_repeat": explore_action_repeat, "action_repeat": action_repeat, "unseen": unseen,
                    "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
                    "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
-                   "device": device, "profile": profile}
+                   "device": device, "profile": profile, "generations": generations, "population": population,
+                   "episodes_per_member": episodes_per_member}
         if built:  # the environment and the upstream configuration are the stored stage's
             from abshape_cli.store import existing_store, stored_preset
 
@@ -559,9 +564,14 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                           profile=profile or "small")
         recipe = find_method(method).recipe(env)
         keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
+        _check_settings_exist(method, base, options, keys)
         config, sources = configure(base, env, options, keys, config_file, settings)
         _check_method_options(method, recipe, config, options, keys)
         after = None
+        if vae is not None and "vae" not in recipe.inputs:  # a method that trains its own VAE unless given one
+            if built:
+                raise AbshapeError(f"give --vae or --{built[0][0]}, not both (the VAE brings the rollouts it learnt)")
+            built = [("vae", vae)]
         if built:
             kind, sid = built[0]
             fixed = _stages().fixed_sections(method, config, kind)
@@ -570,6 +580,10 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                     raise AbshapeError(f"{source} contradicts --{kind} {sid}: that stage (and those before it) fixed "
                                        f"the {key.split('.')[0]} configuration; drop the option or build a new stage")
             after = (kind, sid)
+            if kind == "vae":
+                from abshape_cli.store import existing_store
+
+                run_store = existing_store(store)
         else:
             from abshape_cli.store import existing_store, open_store, store_exists
 
@@ -590,6 +604,20 @@ OWN_OPTIONS = {"names": "explore.names", "tiling": "amdp", "abstraction": "amdp"
 (``--profile`` chooses every CarRacing setting; ``--vae`` is a method's input)."""
 
 
+def _check_settings_exist(method: str, base, options: dict[str, Any], keys: Mapping[str, str | None]) -> None:
+    """Refuse an option whose setting the method's preset lacks (``--episodes`` for World Models, which
+    counts CMA-ES generations)."""
+    from abshape_cli.config import setting_keys
+
+    valid = set(setting_keys(base))
+    missing = [name for name, value in options.items() if value is not None and keys.get(name) not in (None, *valid)
+               and name in keys]
+    if missing:
+        raise AbshapeError(f"{', '.join(map(_option, missing))} does not apply to --method {method}"
+                           f" ({', '.join(str(keys[name]) for name in missing)} is no setting of it); see its options "
+                           "in abshape train --help")
+
+
 def _check_method_options(method: str, recipe, config, options: dict[str, Any], keys: Mapping[str, str | None]) -> None:
     """Refuse an option that does not apply to ``method`` (``--partitions`` with ``--method dqn``): its setting
     is in none of the preset sections the method's training records or its upstream stages read."""
@@ -600,7 +628,7 @@ def _check_method_options(method: str, recipe, config, options: dict[str, Any], 
 
     def applies(name: str) -> bool:
         if name == "vae":
-            return "vae" in recipe.inputs
+            return "vae" in recipe.inputs or "vae" in recipe.upstream(config)
         key = keys.get(name) or OWN_OPTIONS.get(name)
         return key is None or reads(key, sections)
 
@@ -835,7 +863,7 @@ def _writing(out: Path | None, write: Callable[[], Any]):
                            "write") from None
 
 
-KINDS = ("explore", "amdp", "solve", "vae", "train")
+KINDS = ("explore", "amdp", "solve", "vae", "mdn-rnn", "train")
 """The stored stage kinds (CarRacing's rollouts are explore stages, its abstract agent a train stage)."""
 STATUSES = ("running", "done", "failed", "interrupted", "stale")
 """A stage's statuses (``stale``: running, with a heartbeat too old for its process to be alive)."""

@@ -191,6 +191,79 @@ class VAEConfig:
 
 
 @dataclass(frozen=True)
+class MDNRNNConfig:
+    """World Models' M, the MDN-RNN (:mod:`abshape_cli.abstraction.mdn_rnn`): architecture and training."""
+
+    hidden: int = 256
+    """LSTM units (World Models: ``rnn_size`` 256)."""
+    mixtures: int = 5
+    """Gaussians per latent dimension (World Models: ``num_mixture`` 5)."""
+    sequence_length: int = 32
+    """Transitions per training window. Ours: World Models trains on whole episodes (999 transitions);
+    our rollouts are 100 agent steps, so a window of 32 (ctallec's ``SEQ_LEN``) gives ~70 distinct
+    windows per rollout; shorter episodes are used whole, the rest of the window masked."""
+    batch_size: int = 100
+    """Windows per update (World Models: 100)."""
+    learning_rate: float = 1e-3
+    """Adam step size (World Models: 10⁻³, no decay in its CarRacing run)."""
+    grad_clip: float = 1.0
+    """Each gradient element clipped to ±this (World Models: ``clip_by_value`` at 1.0)."""
+    steps: int = 500
+    """Updates. Ours: World Models' 4 000 steps of 100 × 999 transitions are ~40 passes over its 10 M
+    frames; our paper-profile rollouts hold ~10 000 transitions, which 500 steps of 100 × 32 pass over
+    ~160 times; the loss curve (an artifact) shows whether that is enough."""
+
+    def __post_init__(self) -> None:
+        check(self.hidden >= 1, "MDN-RNN hidden units >= 1", self.hidden)
+        check(self.mixtures >= 1, "MDN-RNN mixtures >= 1", self.mixtures)
+        check(self.sequence_length >= 1, "MDN-RNN sequence length >= 1", self.sequence_length)
+        check(self.batch_size >= 1, "MDN-RNN batch size >= 1", self.batch_size)
+        check(self.learning_rate > 0, "MDN-RNN learning rate > 0", self.learning_rate)
+        check(self.grad_clip > 0, "MDN-RNN gradient clip > 0", self.grad_clip)
+        check(self.steps >= 1, "MDN-RNN steps >= 1", self.steps)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """World Models' C, the linear controller, and its CMA-ES run (:mod:`abshape_cli.agents.world_models`)."""
+
+    generations: int = 1000
+    """CMA-ES generations. Ours: the thesis gives a budget of ~24 h, not a count. A generation of 64
+    members × 4 episodes + the mean's 4 is 260 full episodes (~87 000 agent steps), ~800 CPU-seconds at
+    the ~110 agent steps/s one worker process makes here; 1 000 generations are ~22 h on 10 workers."""
+    population: int = 64
+    """Members per generation (World Models: 64; the thesis does not say)."""
+    episodes_per_member: int = 4
+    """Episodes averaged into a member's fitness (thesis §5.13.1; World Models: 16)."""
+    sigma0: float = 0.1
+    """CMA-ES's initial step size around x₀ = 0 (World Models: ``sigma_init`` 0.1)."""
+    mean_episodes: int = 4
+    """Episodes of the CMA mean scored each generation, on the members' tracks (ours; 0: none). World
+    Models scores its mean every 25 generations; here it is the curve of what CMA-ES has learnt."""
+    diagonal: bool = False
+    """sep-CMA (a diagonal covariance) instead of the full one. Ours: full, as World Models, since C
+    has ~1 000 parameters; the diagonal is for much larger controllers."""
+    max_steps: int | None = None
+    """Agent steps per episode; ``None``: CarRacing's own 1 000-frame limit (334 agent steps at action
+    repeat 3), without the early stop (§5.13.1). A number caps the episodes (the small profile)."""
+    episode_timeout_s: float | None = 300.0
+    """Ours: an episode still running after this many seconds scores as failed. A full episode takes a
+    few seconds on one core; only a stalled rollout reaches 300 s."""
+
+    def __post_init__(self) -> None:
+        check(self.generations >= 1, "CMA-ES generations >= 1", self.generations)
+        check(self.population >= 2, "CMA-ES population >= 2", self.population)
+        check_count(self.generations * (self.population * self.episodes_per_member + self.mean_episodes),
+                    "CMA-ES episodes (generations × (population × episodes per member + mean episodes))")
+        check(self.episodes_per_member >= 1, "episodes per member >= 1", self.episodes_per_member)
+        check(self.sigma0 > 0, "CMA-ES sigma0 > 0", self.sigma0)
+        check(0 <= self.mean_episodes, "CMA mean episodes >= 0", self.mean_episodes)
+        check(self.max_steps is None or self.max_steps >= 1, "max steps >= 1 (or none)", self.max_steps)
+        check(self.episode_timeout_s is None or self.episode_timeout_s > 0, "episode timeout > 0 (or none)",
+              self.episode_timeout_s)
+
+
+@dataclass(frozen=True)
 class ExploreConfig:
     env: str
     partitions: tuple[int, ...]
@@ -385,7 +458,8 @@ class FlagPreset:
 
 @dataclass(frozen=True)
 class LPSAPreset:
-    """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω."""
+    """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω, and World
+    Models' M and C."""
 
     rollouts: RolloutConfig
     vae: VAEConfig
@@ -395,6 +469,11 @@ class LPSAPreset:
     """The ground agent on grey frame stacks (Table 5.2, left column), plain (``dqn``) or shaped (``lpsa``)."""
     omega: float = 2.5e-3
     """Shaping scale ω (Table 5.2)."""
+    mdn: MDNRNNConfig = MDNRNNConfig()
+    """World Models' M, on the rollouts' latents under the VAE (``worldmodels``)."""
+    controller: ControllerConfig = ControllerConfig()
+    """World Models' C and its CMA-ES run (``worldmodels``; ``--episodes`` does not apply, it counts
+    generations: ``--generations``)."""
     device: str = "auto"
     """Where the CNN ground agent (``dqn``, ``lpsa``) learns: ``auto`` (a GPU when there is one), ``cpu``
     or ``cuda``; resolved before a run is recorded. The abstract agent's MLP stays on the CPU."""

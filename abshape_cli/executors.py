@@ -25,6 +25,7 @@ import os
 import queue as queue_module
 import signal
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -353,3 +354,94 @@ def unwrap(error: BaseException) -> BaseException:
     one line; anything else as Ray gives it, with the worker's traceback."""
     cause = getattr(error, "cause", None)
     return cause if isinstance(cause, AbshapeError) else error
+
+
+# -- many small tasks from one driver loop: map over an executor ----------------------------------------
+
+def apply_job(messages, fn: Callable[[Any], Any], index: int, item: Any) -> None:
+    """The task of :class:`TaskMap`: ``fn(item)``, sent back with its place."""
+    messages.put(("value", index, fn(item)))
+
+
+class TaskMap:
+    """``map(fn, items)`` where every item is one task of an executor, for a computation whose driver
+    loop stays in this process (World Models' CMA-ES: each generation's episodes). The results come back
+    in order; this process only gathers them, so the run store stays the driver's alone.
+
+    Never a hang, never a lost task: a task that ended with an error (a worker died, the pool broke), or
+    that is still out when no task has come back for ``task_timeout_s`` (it stalled), is run again once
+    on a fresh executor, and if it fails again its place holds ``failed(error)``. ``fn`` itself should
+    catch its own errors (World Models' episodes score a failure themselves); what reaches here is the
+    infrastructure's. Ctrl-C stops the executor's tasks and goes on to the caller."""
+
+    def __init__(self, start: Callable[[], Executor], failed: Callable[[BaseException], Any], *,
+                 task_timeout_s: float | None = None, retries: int = 1) -> None:
+        self.start, self.failed, self.task_timeout_s, self.retries = start, failed, task_timeout_s, retries
+        self.executor: Executor | None = None
+
+    @property
+    def slots(self) -> int:
+        return self._executor().slots
+
+    def _executor(self) -> Executor:
+        if self.executor is None:
+            self.executor = self.start()
+        return self.executor
+
+    def __call__(self, fn: Callable[[Any], Any], items) -> list[Any]:
+        items = list(items)
+        results: dict[int, Any] = {}
+        errors: dict[int, BaseException] = {}
+        pending = list(range(len(items)))
+        for _ in range(self.retries + 1):
+            errors |= self._run(fn, items, pending, results)
+            pending = [i for i in pending if i not in results]
+            if not pending:
+                break
+            self._restart()  # a broken pool (or a stalled task) takes its executor with it
+        for i in pending:
+            results[i] = self.failed(errors.get(i) or TimeoutError("the task did not finish"))
+        return [results[i] for i in range(len(items))]
+
+    def _run(self, fn, items: list, pending: list[int], results: dict[int, Any]) -> dict[int, BaseException]:
+        executor = self._executor()
+        handles = {executor.submit(apply_job, (fn, i, items[i]), Resources()): i for i in pending}
+        errors: dict[int, BaseException] = {}
+
+        news = [time.monotonic()]  # when a task last came back
+
+        def on_message(message: tuple) -> None:
+            if message[0] == "value":
+                results.setdefault(message[1], message[2])
+
+        def on_done(handle: int, error: BaseException | None) -> None:
+            i = handles.pop(handle)
+            news[0] = time.monotonic()
+            if error is not None and i not in results:
+                errors[i] = error
+
+        timeout = self.task_timeout_s
+        try:
+            while handles:
+                if timeout is not None and time.monotonic() - news[0] > timeout:
+                    for i in handles.values():
+                        errors[i] = TimeoutError(f"no task came back for {timeout:g} s: this one stalled")
+                    break
+                executor.poll(on_message, on_done, 0.2)
+        except BaseException:
+            self.close(stop=True)
+            raise
+        return errors
+
+    def _restart(self) -> None:
+        self.close(stop=True)
+
+    def close(self, stop: bool = False) -> None:
+        """Release the executor (``stop``: stop its tasks now), if one was started."""
+        executor, self.executor = self.executor, None
+        if executor is None:
+            return
+        if stop:
+            executor.stop(lambda message: None)
+        else:
+            executor.close()

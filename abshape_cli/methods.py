@@ -64,6 +64,9 @@ class Method:
     """Environment family → how it trains there."""
     label: Callable[[dict], str] = field(default=lambda config: config["method"])
     """Its legend in figures, from a training stage's configuration."""
+    smoothing: int | None = None
+    """The episodes its reward curve is smoothed over where the thesis fixes it (Fig 5.10's caption: World
+    Models over 20, the other agents over the figure's window, 200); None: the figure's window."""
 
     def recipe(self, env: str) -> Recipe:
         family = env_family(env)
@@ -113,11 +116,16 @@ METHODS: dict[str, Method] = {m.name: m for m in (
         "car": Recipe("train_lpsa", "ground", ("ground", "device", "omega"), _always("abstract-agent"),
                       inputs=("vae",)),
     }),
+    Method("worldmodels", "World Models: the VAE, an MDN-RNN over its latents, a linear controller by CMA-ES "
+                          "(thesis §5.5.1, §5.13.1)", {
+        "car": Recipe("train_world_models", "controller", ("controller",), _always("rollouts", "vae", "mdn-rnn")),
+    }, smoothing=20),
 )}
 
 
 STAGE_SECTIONS = {"explore": "explore", "rollouts": "rollouts", "amdp": "amdp", "knowledge-amdp": "amdp",
-                  "solve": "solve", "vae": "vae", "abstract-agent": "abstract"}
+                  "solve": "solve", "vae": "vae", "abstract-agent": "abstract",
+                  "mdn-rnn": "mdn"}
 """The preset section each upstream stage (:data:`abshape_cli.pipeline.STAGES`) is configured by: here too,
 torch-free, for the CLI's checks (tests/test_reliability.py keeps the two equal)."""
 

@@ -4,7 +4,7 @@ run, owns each stage's identity (:class:`StageKey`) and writes the results; thes
 worker processes, which never touch the store.
 
 UPSA (thesis §4.1): explore → amdp → solve → train. Chapter 3: knowledge-amdp (§3.2) → solve → train.
-Chapter 5: rollouts → vae, then abstract-agent → train (LPSA).
+Chapter 5: rollouts → vae, then abstract-agent → train (LPSA), or mdn-rnn → train (World Models).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -25,13 +26,22 @@ from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage
 from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
 from abshape_cli.abstraction.goal import goal_mask, parse_goal
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
+from abshape_cli.abstraction.mdn_rnn import encode_frames, split_episodes, train_mdn_rnn
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.rollouts import collect
-from abshape_cli.abstraction.vae import train_vae
+from abshape_cli.abstraction.vae import ConvVAE, train_vae
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.dqn import DQNResult, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda
+from abshape_cli.agents.world_models import (
+    ControllerResult,
+    EpisodeEvaluator,
+    MapFn,
+    controller_size,
+    failed_episode,
+    train_controller,
+)
 from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, ExploreConfig, FlagPreset, LPSAPreset, SolveConfig
 from abshape_cli.envs import make_env
 from abshape_cli.envs.car_racing import ground_observations
@@ -119,15 +129,33 @@ class AbstractAgent:
 
 
 @dataclass(frozen=True)
+class RolloutSteps:
+    """What the rollouts record beside their frames: each frame's rollout and the action taken on it."""
+
+    episode: np.ndarray
+    action: np.ndarray
+
+
+@dataclass(frozen=True)
+class MemoryModel:
+    """A trained MDN-RNN: World Models' M."""
+
+    stage_id: str
+    weights: dict
+
+
+@dataclass(frozen=True)
 class Upstream:
     """The finished stages a computation may read; each stage fills in its own field."""
 
     frames: np.ndarray | None = None
+    rollout_steps: RolloutSteps | None = None
     explored: Explored | None = None
     amdp: BuiltAMDP | None = None
     abstraction: Abstraction | None = None
     vae: LatentModel | None = None
     abstract_agent: AbstractAgent | None = None
+    mdn: MemoryModel | None = None
 
     def need(self, name: str):
         value = getattr(self, name)
@@ -290,14 +318,15 @@ def compute_rollouts(preset: LPSAPreset, seed: int, upstream: Upstream, report: 
                      on_episode=_progress(report, f"rollouts seed {seed}", cfg.episodes))
     duration = time.perf_counter() - t0
     out = StageResult(
-        artifacts={"frames.npz": npz_bytes(frames=result.frames, episode=result.episode)},
+        artifacts={"frames.npz": npz_bytes(frames=result.frames, episode=result.episode, action=result.action)},
         metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
                               "time_s": result.episode_time}),
         summary={"frames": int(len(result.frames)), "env_steps": int(result.episode_length.sum()),
                  "steps_per_s": float(result.episode_length.sum() / duration)},
         duration_s=duration,
     )
-    return out, dataclasses.replace(upstream, frames=result.frames)
+    return out, dataclasses.replace(upstream, frames=result.frames,
+                                    rollout_steps=RolloutSteps(result.episode, result.action))
 
 
 def compute_vae(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
@@ -322,6 +351,30 @@ def compute_vae(preset: LPSAPreset, seed: int, upstream: Upstream, report: Repor
         duration_s=time.perf_counter() - t0,
     )
     return out, dataclasses.replace(upstream, vae=LatentModel(stage_id, result.weights, cfg.latent))
+
+
+def compute_mdn_rnn(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                    stage_id: str) -> tuple[StageResult, Upstream]:
+    """World Models' M (§5.5.1): the MDN-RNN on the rollouts' latents (under the VAE) and actions."""
+    cfg, vae, steps = preset.mdn, upstream.need("vae"), upstream.need("rollout_steps")
+    torch.set_num_threads(1)  # a small LSTM: one thread, as the other CPU stages
+    t0 = time.perf_counter()
+    model = ConvVAE(vae.latent)
+    model.load_state_dict(vae.weights)
+    latents = encode_frames(model, upstream.need("frames"))
+    result = train_mdn_rnn(split_episodes(latents, steps.episode), split_episodes(steps.action, steps.episode), cfg,
+                           seed=seed, on_batch=_progress(report, f"mdn-rnn seed {seed}", cfg.steps))
+    seconds = float(result.seconds[-1])
+    out = StageResult(
+        artifacts={"mdn_rnn.pt": torch_bytes(result.weights)},
+        metrics=long_metrics({"loss": result.loss, "time_s": result.seconds}),
+        summary={"steps": cfg.steps, "first_loss_10": float(result.loss[:10].mean()),
+                 "final_loss_10": float(result.loss[-10:].mean()),
+                 "sequences_per_s": cfg.steps * cfg.batch_size / seconds,
+                 "transitions": int(len(latents) - len(np.unique(steps.episode))), "latent": vae.latent},
+        duration_s=time.perf_counter() - t0,
+    )
+    return out, dataclasses.replace(upstream, mdn=MemoryModel(stage_id, result.weights))
 
 
 def compute_abstract_agent(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
@@ -366,9 +419,16 @@ def check_knowledge_amdp(preset: FlagPreset, upstream: Upstream) -> None:
 
 
 def check_vae(preset: LPSAPreset, upstream: Upstream) -> None:
-    if upstream.frames is None:
+    """An exploration without frames (a control task's); none at all yet: the chain's rollouts come first."""
+    if upstream.frames is None and upstream.explored is not None:
         raise AbshapeError("that exploration has no frames: train-vae needs a CarRacing exploration "
                            "(abshape explore --env abshape/CarRacingDiscrete-v0)")
+
+
+def check_mdn_rnn(preset: LPSAPreset, upstream: Upstream) -> None:
+    if upstream.frames is not None and upstream.rollout_steps is None:
+        raise AbshapeError("those rollouts recorded no actions, which the MDN-RNN learns from: run them again "
+                           "(abshape explore --env abshape/CarRacingDiscrete-v0 --force) and train a VAE on them")
 
 
 def _no_check(preset: AnyPreset, upstream: Upstream) -> None:
@@ -405,6 +465,7 @@ STAGES: dict[str, Stage] = {
     "vae": Stage("vae", "vae", lambda preset, seed: {**section_value(preset, "vae"), "seed": seed,
                                                      "device": section_value(preset, "device")},
                  compute_vae, check_vae),
+    "mdn-rnn": Stage("mdn-rnn", "mdn", _seeded("mdn"), compute_mdn_rnn, check_mdn_rnn),
     "abstract-agent": Stage("train", "abstract", lambda preset, seed: train_config("abstract", preset, seed),
                             compute_abstract_agent),
 }
@@ -436,9 +497,9 @@ def _dqn_result(result: DQNResult, extra: dict | None = None) -> StageResult:
 
 
 def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
-    def timed(*args) -> StageResult:
+    def timed(*args, **kwargs) -> StageResult:
         t0 = time.perf_counter()
-        out = train(*args)
+        out = train(*args, **kwargs)
         out.duration_s = time.perf_counter() - t0
         return out
     timed.__name__, timed.__doc__ = train.__name__, train.__doc__
@@ -566,14 +627,97 @@ def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report
     return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, frames=True, device=preset.device)
 
 
+@_timed
+def train_world_models(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                       map_fn: MapFn = map, checkpoint=None) -> StageResult:
+    """World Models' C (§5.5.1, §5.13.1): CMA-ES over the linear controller on [z, h], on the real
+    CarRacing without the early stop. Each episode is one task of ``map_fn`` (``map``: here, one after
+    another; the stages layer passes its executor's, :class:`~abshape_cli.executors.TaskMap`).
+    ``checkpoint`` (``.state``, ``.due()``, ``.save(dict)``): where a generation's end is kept, and the
+    run resumes from (:func:`controller_checkpoint`)."""
+    cfg, vae, mdn = preset.controller, upstream.need("vae"), upstream.need("mdn")
+    torch.set_num_threads(1)
+    hidden = int(mdn.weights["lstm.weight_hh_l0"].shape[1])
+    evaluate = EpisodeEvaluator(vae.weights, vae.latent, mdn.weights, env_id=preset.env, max_steps=cfg.max_steps)
+    tick = _progress(report, f"worldmodels seed {seed}", cfg.generations)
+
+    def on_generation(generation, state) -> None:
+        if tick:
+            tick(generation.generation + 1)
+        if checkpoint is not None and checkpoint.due():
+            checkpoint.save(controller_checkpoint(generation.generation, state()))
+
+    resumed = checkpoint.state if checkpoint is not None else None
+    result = train_controller(evaluate, controller_size(vae.latent, hidden), cfg, seed=seed, map_fn=map_fn,
+                              on_generation=on_generation, state=resumed["cma"] if resumed else None)
+    return _controller_result(result, vae.latent, hidden)
+
+
+def controller_checkpoint(generation: int, state: bytes) -> dict:
+    """What a World Models run keeps at the end of ``generation``: a plain dict, ``cma`` the pickled run
+    (the strategy with its generator, the best member, every generation's scores and returns), from which
+    :func:`~abshape_cli.agents.world_models.train_controller` goes on exactly as if never stopped."""
+    return {"generation": generation, "cma": state}
+
+
+def _controller_result(result: ControllerResult, latent: int, hidden: int) -> StageResult:
+    g = result.generations
+    returns = np.concatenate([np.concatenate([members.ravel(), mean])
+                              for members, mean in zip(result.member_returns, result.mean_returns)])
+    played = result.member_returns[0].size + result.mean_returns[0].size
+    seconds = float(g.time[-1])
+    return StageResult(
+        artifacts={"controller.npz": npz_bytes(best=result.best, mean=result.mean, latent=np.array(latent),
+                                               hidden=np.array(hidden)),
+                   "cma_state.pkl": result.state},
+        metrics=long_metrics({"return": returns, "generation": np.repeat(np.arange(len(g.best)), played),
+                              "generation_best": g.best, "generation_mean": g.mean, "generation_cma_mean": g.cma_mean,
+                              "generation_sigma": g.sigma, "generation_failures": g.failures,
+                              "generation_episodes": g.episodes, "generation_env_steps": g.env_steps,
+                              "generation_time_s": g.time}),
+        summary={"generations": len(g.best), "episodes": int(g.episodes[-1]), "env_steps": int(g.env_steps[-1]),
+                 "train_seconds": seconds, "steps_per_s": float(g.env_steps[-1] / seconds),
+                 "episodes_per_s": float(g.episodes[-1] / seconds), "parameters": int(result.best.size),
+                 "best_score": _finite(result.best_score), "first_generation_best": _finite(g.best[0]),
+                 "final_generation_best": _finite(g.best[-1]), "first_cma_mean": _finite(g.cma_mean[0]),
+                 "final_cma_mean": _finite(g.cma_mean[-1]), "failed_members": int(g.failures.sum())},
+    )
+
+
+def _finite(value: float) -> float | None:
+    """A summary's number, or None where it is NaN (no CMA-mean episodes; every member failed)."""
+    return float(value) if np.isfinite(value) else None
+
+
 TRAIN = {"train_dqn": _one_seed("dqn", None), "train_upsa": _one_seed("upsa", upsa_potential),
          "train_mrl": _one_seed("mrl", mrl_potential), "train_qlambda": train_qlambda_stage,
-         "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn, "train_lpsa": train_lpsa}
+         "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn, "train_lpsa": train_lpsa,
+         "train_world_models": train_world_models}
 """The train functions :data:`abshape_cli.methods.METHODS` names: ``(preset, seed, upstream, report)``."""
 BATCH_TRAIN = {"train_dqn": _seeds("dqn", None), "train_upsa": _seeds("upsa", upsa_potential),
                "train_mrl": _seeds("mrl", mrl_potential)}
 """Those that also train several seeds in one process, bit for bit as one by one:
 ``(preset, seeds, upstreams, report) -> results``."""
+
+
+class DriverTrain(NamedTuple):
+    """A training that is a loop over many small tasks, run in the driver (:func:`abshape_cli.stages.drive`)."""
+
+    train: Callable[..., StageResult]
+    """``(preset, seed, upstream, report, map_fn=...)``: ``map_fn(fn, items)`` runs each item as a task."""
+    task_timeout_s: Callable[..., float | None]
+    """How long one task may take before it counts as stalled."""
+    failed: Callable[[BaseException], object]
+    """The result that stands for a task that never came back."""
+
+
+def _episode_timeout(preset: LPSAPreset) -> float | None:
+    return preset.controller.episode_timeout_s
+
+
+DRIVER_TRAIN = {"train_world_models": DriverTrain(train_world_models, _episode_timeout, failed_episode)}
+"""Those whose training is a loop over many small tasks (World Models' episodes): the stages layer runs
+the loop in the driver and hands the tasks to the executor."""
 
 
 def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,

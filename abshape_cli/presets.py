@@ -13,12 +13,14 @@ from typing import cast
 from abshape_cli.config import (
     AMDPConfig,
     AnyPreset,
+    ControllerConfig,
     ControlPreset,
     DQNConfig,
     ExploreConfig,
     FlagPreset,
     KnowledgeAMDPConfig,
     LPSAPreset,
+    MDNRNNConfig,
     QLambdaConfig,
     RolloutConfig,
     ShapingConfig,
@@ -133,13 +135,24 @@ LPSA_PROFILES: dict[str, LPSAPreset] = {
         # ours: 2×256 for the abstract agent (Fig 5.8 is lost); 100 000 transitions of replay each
         # (the ground agent's frames take 0.92 GB, see agents/frame_replay.py)
         abstract=_table_5_2(hidden=(256, 256), buffer_size=100_000),
-        ground=_table_5_2(buffer_size=100_000)),
+        ground=_table_5_2(buffer_size=100_000),
+        # World Models (§5.5.1, §5.13.1): M as World Models trains it and C by CMA-ES at World Models'
+        # population 64 (the thesis is silent), 4 episodes per member (§5.13.1), full episodes without the
+        # early stop; 1 000 generations are the thesis's ~24 h on ~10 worker processes (config.py)
+        mdn=MDNRNNConfig(), controller=ControllerConfig()),
     # ours: every stage of the pipeline on a 2-core CPU in under 30 minutes; it shows the stages work
     # and what the shaping does early on, not the thesis's scores.
     "small": LPSAPreset(
         rollouts=RolloutConfig(CAR_RACING, episodes=20), vae=VAEConfig(batches=300, snapshots=(50, 150, 300)),
         abstract=_table_5_2(episodes=150, hidden=(256, 256), buffer_size=20_000, learning_starts=1_000),
-        ground=_table_5_2(episodes=60, buffer_size=20_000, learning_starts=1_000, train_frequency=2)),
+        ground=_table_5_2(episodes=60, buffer_size=20_000, learning_starts=1_000, train_frequency=2),
+        # ours: World Models' whole pipeline (rollouts, VAE, M, C) in ~30 minutes on 2 cores: M on batches
+        # of 32 windows for 300 updates (~1 min); C for 30 generations of 16 members × 2 episodes, plus 2 of
+        # the CMA mean, each episode cut at 100 agent steps, the rollouts' length (~1 000 episodes, ~15 min
+        # on 2 workers). It shows every stage working and the fitness rising, not a driving car.
+        mdn=MDNRNNConfig(batch_size=32, steps=300),
+        controller=ControllerConfig(generations=30, population=16, episodes_per_member=2, mean_episodes=2,
+                                    max_steps=100)),
 }
 
 

@@ -29,19 +29,23 @@ from abshape_cli.config import AnyPreset, SolveConfig, apply_settings, override
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import method, train_config
 from abshape_cli.pipeline import (
+    DRIVER_TRAIN,
     STAGES,
     AbstractAgent,
     Abstraction,
     BuiltAMDP,
     Explored,
     LatentModel,
+    MemoryModel,
     Report,
+    RolloutSteps,
     StageKey,
     StageResult,
     Upstream,
     compute,
     flat_potential,
     load_npz,
+    run_chain,
     run_seeds,
 )
 from abshape_cli.store import done_stage, env_name
@@ -61,8 +65,9 @@ def torch_artifact(store: RunStore, stage_id: str, name: str) -> dict:
 def _load_explore(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
     sid = stage["id"]
     if "frames.npz" in {a["name"] for a in store.artifacts(sid)}:  # Chapter 5's rollouts
-        frames = load_npz(store.read_artifact(sid, "frames.npz"), f"frames {sid}")["frames"]
-        return dataclasses.replace(upstream, frames=frames)
+        rollouts = load_npz(store.read_artifact(sid, "frames.npz"), f"frames {sid}")
+        steps = RolloutSteps(rollouts["episode"], rollouts["action"]) if "action" in rollouts else None
+        return dataclasses.replace(upstream, frames=rollouts["frames"], rollout_steps=steps)
     arrays = load_npz(store.read_artifact(sid, "transitions.npz"), f"exploration {sid}")
     partition = UniformPartition.from_dict(json.loads(store.read_artifact(sid, "partition.json"))["abstract"])
     exploration = Exploration(**{k: arrays[k] for k in Exploration._fields})
@@ -93,13 +98,28 @@ def _load_vae(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
     return dataclasses.replace(upstream, vae=model)
 
 
+def _load_mdn_rnn(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
+    """An MDN-RNN and the VAE whose latents it learnt (its parent): what World Models' controller reads."""
+    upstream = _load_vae(store, done_stage(store, stage["parents"][0], "vae"), upstream)
+    model = MemoryModel(stage["id"], torch_artifact(store, stage["id"], "mdn_rnn.pt"))
+    return dataclasses.replace(upstream, mdn=model)
+
+
+def _with_rollouts(store: RunStore, keys: list[StageKey], upstream: Upstream) -> Upstream:
+    """The rollouts under a given or stored VAE, for an MDN-RNN still to train on them (World Models)."""
+    if upstream.frames is not None or not any(key.name == "mdn-rnn" for key in keys) or upstream.vae is None:
+        return upstream
+    rollouts = done_stage(store, store.get(upstream.vae.stage_id)["parents"][0], "explore")
+    return _load_explore(store, rollouts, upstream)
+
+
 def _load_train(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
     agent = AbstractAgent(stage["id"], torch_artifact(store, stage["id"], "q_network.pt"))
     return dataclasses.replace(upstream, abstract_agent=agent)
 
 
 LOADERS = {"explore": _load_explore, "amdp": _load_amdp, "solve": _load_solve, "vae": _load_vae,
-           "train": _load_train}
+           "mdn-rnn": _load_mdn_rnn, "train": _load_train}
 """Stored kind → how a finished stage of it becomes the next stage's :class:`Upstream`."""
 
 PARENT_KIND = {"amdp": "explore", "solve": "amdp", "vae": "explore"}
@@ -230,7 +250,7 @@ def _plan(store: RunStore, keys: list[StageKey], upstream: Upstream, force: bool
     last_done = max((i for i, d in enumerate(done[:-1]) if d), default=-1)
     if last_done >= 0:
         _, upstream = load(store, keys[last_done].id, keys[last_done].kind, upstream)
-    return keys[last_done + 1:], upstream
+    return keys[last_done + 1:], _with_rollouts(store, keys[last_done + 1:], upstream)
 
 
 def check_before(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,
@@ -332,7 +352,9 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         _start(store, key)
 
     chains = list(to_run.values())
-    if choice.name == "local" and ((jobs or 1) <= 1 or len(chains) <= 1):
+    if method(method_name).recipe(preset.env).train in DRIVER_TRAIN:
+        drive(store, training, choice, jobs, report)
+    elif choice.name == "local" and ((jobs or 1) <= 1 or len(chains) <= 1):
         started = [key.id for keys, _ in chains for key in keys]
         try:
             with store.beating(started):
@@ -365,6 +387,37 @@ def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_nam
     run_seeds(chains, method_name, preset, report, batch=batch,
               before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
               on_result=lambda key, result: messages.put(("result", key, result)))
+
+
+def drive(store: RunStore, training: Training, choice: executors.Choice, jobs: int | None,
+          report: Report | None) -> None:
+    """A training that is a loop over many small tasks (:data:`~abshape_cli.pipeline.DRIVER_TRAIN`: World
+    Models' CMA-ES, whose tasks are episodes): every seed's chain runs here, in the driver, one seed after
+    another, and the training's tasks go to the executor (``jobs`` at once) through a
+    :class:`~abshape_cli.executors.TaskMap`. Only this process writes the store, as everywhere."""
+    preset, name = training.preset, training.method
+    train = DRIVER_TRAIN[method(name).recipe(preset.env).train]
+    tasks = executors.TaskMap(lambda: choice.start(jobs), train.failed, task_timeout_s=train.task_timeout_s(preset))
+    chains = list(training.to_run.values())
+    started = [key.id for keys, _ in chains for key in keys]
+
+    def before(key: StageKey, loaded: Upstream) -> None:
+        training.check(key, loaded)
+        _start(store, key)
+
+    try:
+        with store.beating(started):
+            for keys, upstream in chains:
+                loaded = run_chain(keys[:-1], name, preset, upstream, report, before=before,
+                                   on_result=lambda key, result: write_result(store, key, result))
+                before(keys[-1], loaded)
+                seed = keys[-1].seed if keys[-1].seed is not None else 0
+                write_result(store, keys[-1], train.train(preset, seed, loaded, report, map_fn=tasks))
+        tasks.close()
+    except BaseException as error:
+        tasks.close(stop=True)
+        _stopped(store, started, error)
+        raise
 
 
 # -- the driver: one executor session, any number of training requests ---------------------------------

@@ -30,10 +30,9 @@ import numpy as np
 import torch
 
 import abshape_cli  # noqa: F401  (registers abshape/CarRacingDiscrete-v0)
-from abshape_cli.abstraction.mdn_rnn import MDNRNN, MDNRNNConfig, train_mdn_rnn
+from abshape_cli.abstraction.mdn_rnn import MDNRNN, train_mdn_rnn
 from abshape_cli.abstraction.vae import ConvVAE
 from abshape_cli.agents.world_models import (
-    ControllerConfig,
     EpisodeEvaluator,
     Randn,
     controller_size,
@@ -41,6 +40,7 @@ from abshape_cli.agents.world_models import (
     installed,
     train_controller,
 )
+from abshape_cli.config import ControllerConfig, MDNRNNConfig
 from machine import describe
 
 

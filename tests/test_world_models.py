@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import multiprocessing
+import os
+import pickle
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -14,7 +16,6 @@ import torch
 import abshape_cli  # noqa: F401  (registers abshape/CarRacingDiscrete-v0)
 from abshape_cli.abstraction.mdn_rnn import (
     MDNRNN,
-    MDNRNNConfig,
     Mixture,
     Windows,
     encode_frames,
@@ -26,7 +27,6 @@ from abshape_cli.abstraction.mdn_rnn import (
 )
 from abshape_cli.abstraction.vae import ConvVAE
 from abshape_cli.agents.world_models import (
-    ControllerConfig,
     EpisodeEvaluator,
     controller_action,
     controller_size,
@@ -36,6 +36,7 @@ from abshape_cli.agents.world_models import (
     rollout_return,
     train_controller,
 )
+from abshape_cli.config import ControllerConfig, MDNRNNConfig
 from abshape_cli.envs.car_racing import ACTIONS, PEDALS, STEER, vae_frame
 from abshape_cli.errors import ConfigError
 from abshape_cli.shaping.latent import LatentEncoder
@@ -271,3 +272,138 @@ def test_controller_generation_on_car_racing_in_worker_processes(one_thread):
     np.testing.assert_array_equal(pooled.member_returns, here.member_returns)
     np.testing.assert_array_equal(pooled.mean_returns, here.mean_returns)
     assert pooled.generations.env_steps.tolist() == here.generations.env_steps.tolist() == [3 * 3]
+
+
+# -- the population on an executor -------------------------------------------------------------------
+
+def _fail_on_negative(x: int) -> int:
+    if x < 0:
+        raise ValueError("negative")
+    return 2 * x
+
+
+def _die_once(item: tuple[str, int]) -> int:
+    """Kills its worker process the first time it runs (a marker file says it already has)."""
+    marker, x = item
+    if x == 1 and not os.path.exists(marker):
+        open(marker, "w").close()
+        os._exit(1)
+    return x
+
+
+def _stall(x: int) -> int:
+    if x == 1:
+        time.sleep(60)
+    return x
+
+
+def test_task_map_keeps_order_and_scores_a_task_that_keeps_failing():
+    from abshape_cli.executors import InlineExecutor, TaskMap
+
+    starts = []
+    tasks = TaskMap(lambda: starts.append(1) or InlineExecutor(), lambda error: f"failed: {error}")
+    assert tasks(_fail_on_negative, [3, -1, 2]) == [6, "failed: negative", 4]
+    assert len(starts) == 2  # the failed task ran again, once, on a fresh executor
+
+
+def test_task_map_retries_a_crashed_worker_and_never_waits_on_a_stalled_one(tmp_path):
+    from abshape_cli.executors import PoolExecutor, TaskMap
+
+    tasks = TaskMap(lambda: PoolExecutor(2), lambda error: type(error).__name__)
+    marker = str(tmp_path / "died")
+    assert tasks(_die_once, [(marker, 0), (marker, 1), (marker, 2)]) == [0, 1, 2]  # the pool broke, then the retry
+    pool = PoolExecutor(2)
+    assert TaskMap(lambda: pool, str)(_stall, [0, 2, 0, 2]) == [0, 2, 0, 2]  # both workers up (spawned, imported)
+    stalled = TaskMap(lambda: pool, lambda error: type(error).__name__, task_timeout_s=3.0, retries=0)
+    t0 = time.perf_counter()
+    assert stalled(_stall, [0, 1, 2]) == [0, "TimeoutError", 2]
+    assert time.perf_counter() - t0 < 30  # 3 s after the last task came back
+    tasks.close()
+
+
+# -- the stages: rollouts with actions, the mdn-rnn stage, train --method worldmodels -------------------
+
+def test_rollouts_record_the_action_taken_on_each_frame():
+    from abshape_cli.abstraction.rollouts import collect
+    from abshape_cli.config import RolloutConfig
+
+    result = collect(gym.make(CAR, early_stop=False), RolloutConfig(CAR, episodes=2, steps=9, refresh=3), seed=0)
+    assert result.action.shape == result.episode.shape == (len(result.frames),) == (18,)
+    assert result.action.min() >= 0 and result.action.max() < len(ACTIONS)
+    assert len(set(result.action[:3])) == 1  # the first refresh steps push straight on
+
+
+class Keeper:
+    """A training checkpoint as the stages layer hands one over: ``.state``, ``.due()``, ``.save(dict)``;
+    this one is due every generation and stops the run (as a crash would) after ``stop_after`` saves."""
+
+    def __init__(self, state: dict | None = None, stop_after: int | None = None):
+        self.state, self.saved, self.stop_after = state, [], stop_after
+
+    def due(self) -> bool:
+        return True
+
+    def save(self, state: dict) -> None:
+        self.saved.append(pickle.loads(pickle.dumps(state)))  # a plain picklable dict
+        if self.stop_after is not None and len(self.saved) == self.stop_after:
+            raise KeyboardInterrupt
+
+
+def test_a_world_models_run_resumes_from_its_last_generation(one_thread):
+    from abshape_cli.config import override
+    from abshape_cli.pipeline import LatentModel, MemoryModel, Upstream, train_world_models
+    from abshape_cli.presets import lpsa_preset
+
+    vae, mdn_weights = tiny_models()
+    upstream = Upstream(vae=LatentModel("v", vae, 8), mdn=MemoryModel("m", mdn_weights))
+    preset = lpsa_preset("small")
+    preset = override(preset, controller=override(preset.controller, generations=3, population=2,
+                                                  episodes_per_member=1, mean_episodes=1, max_steps=3))
+    whole = train_world_models(preset, 0, upstream, None)
+    stopped = Keeper(stop_after=2)
+    with pytest.raises(KeyboardInterrupt):
+        train_world_models(preset, 0, upstream, None, checkpoint=stopped)
+    assert [s["generation"] for s in stopped.saved] == [0, 1]
+    resumed = Keeper(state=stopped.saved[-1])
+    again = train_world_models(preset, 0, upstream, None, checkpoint=resumed)
+    assert [s["generation"] for s in resumed.saved] == [2]  # only the generation left was played
+    untimed = [[m for m in run.metrics if m["key"] != "generation_time_s"] for run in (again, whole)]
+    assert untimed[0] == untimed[1]  # every episode's return and generation's score, in order
+    assert again.artifacts["controller.npz"] == whole.artifacts["controller.npz"]
+    assert again.summary["episodes"] == whole.summary["episodes"] == 3 * 3
+
+
+TINY_VAE = ["--set", "rollouts.episodes=2", "--set", "rollouts.steps=10", "--set", "vae.batches=2",
+            "--set", "vae.batch_size=8", "--set", "vae.snapshots=1", "--set", "vae.latent=8", "--set", "device=cpu"]
+TINY_WM = ["--env", CAR, "--set", "mdn.steps=3", "--set", "mdn.batch_size=4", "--set", "mdn.hidden=16",
+           "--set", "controller.max_steps=5", "--generations", "2", "--population", "3", "--episodes-per-member", "1",
+           "--set", "controller.mean_episodes=1"]
+
+
+def test_train_worldmodels_from_the_cli(cli, tmp_path):
+    from cli_helpers import STORE, assert_user_error, run_json
+
+    [run] = run_json(cli, "train", "--method", "worldmodels", *TINY_WM, *TINY_VAE)
+    assert run["summary"]["generations"] == 2 and run["summary"]["episodes"] == 2 * (3 + 1)
+    assert run["summary"]["parameters"] == (8 + 16 + 1) * 3 and run["config"]["controller"]["population"] == 3
+    stages = {r["kind"]: r for r in run_json(cli, "runs", "list")}
+    assert set(stages) == {"explore", "vae", "mdn-rnn", "train"}
+    assert run["parents"] == [stages["mdn-rnn"]["id"]] and stages["mdn-rnn"]["parents"] == [stages["vae"]["id"]]
+    shown = run_json(cli, "runs", "show", run["id"])
+    assert {"controller.npz", "cma_state.pkl"} <= {a["name"] for a in shown["artifacts"]}
+    # the same run on 2 worker processes: the same episodes, the same scores; --vae reuses the upstream
+    [pooled] = run_json(cli, "train", "--method", "worldmodels", *TINY_WM, "--vae", stages["vae"]["id"][:8],
+                        "--jobs", "2", "--force")
+    assert pooled["id"] == run["id"] and pooled["summary"]["best_score"] == run["summary"]["best_score"]
+    assert pooled["summary"]["final_cma_mean"] == run["summary"]["final_cma_mean"]
+    code, out, err = cli("plot", "--env", CAR, "--out", "fig510")
+    assert code == 0 and "steps-per-second" in out, err
+    root = tmp_path / STORE
+    for args, message in (
+            (["--population", "1"], "CMA-ES population >= 2"),
+            (["--episodes", "5"], "--episodes does not apply to --method worldmodels"),
+            (["--generations", "0"], "CMA-ES generations >= 1"),
+            (["--vae", stages["vae"]["id"]], "--set rollouts.episodes contradicts --vae")):
+        assert_user_error(cli, root, ["train", "--method", "worldmodels", *TINY_WM, *TINY_VAE, *args], message)
+    assert_user_error(cli, root, ["train", "--method", "lpsa", "--env", CAR, "--vae", stages["vae"]["id"],
+                                  "--generations", "3"], "--generations does not apply to --method lpsa")

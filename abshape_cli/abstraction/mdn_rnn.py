@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -35,6 +34,7 @@ import torch
 from torch import nn
 
 from abshape_cli.abstraction.vae import ConvVAE, to_tensor
+from abshape_cli.config import MDNRNNConfig
 from abshape_cli.envs.car_racing import ACTIONS
 from abshape_cli.errors import check
 
@@ -43,39 +43,6 @@ LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 LSTMState = tuple[torch.Tensor, torch.Tensor]
 """(h, c) of the LSTM, each (1, batch, hidden), as ``nn.LSTM`` takes and returns it."""
-
-
-@dataclass(frozen=True)
-class MDNRNNConfig:
-    """M's architecture and training (to move to :mod:`abshape_cli.config` beside :class:`VAEConfig`)."""
-
-    hidden: int = 256
-    """LSTM units (World Models: ``rnn_size`` 256)."""
-    mixtures: int = 5
-    """Gaussians per latent dimension (World Models: ``num_mixture`` 5)."""
-    sequence_length: int = 32
-    """Transitions per training window. Ours: World Models trains on whole episodes (999 transitions);
-    our rollouts are 100 agent steps, so a window of 32 (ctallec's ``SEQ_LEN``) gives ~70 distinct
-    windows per rollout; shorter episodes are used whole, the rest of the window masked."""
-    batch_size: int = 100
-    """Windows per update (World Models: 100)."""
-    learning_rate: float = 1e-3
-    """Adam step size (World Models: 10⁻³, no decay in its CarRacing run)."""
-    grad_clip: float = 1.0
-    """Each gradient element clipped to ±this (World Models: ``clip_by_value`` at 1.0)."""
-    steps: int = 500
-    """Updates. Ours: World Models' 4 000 steps of 100 × 999 transitions are ~40 passes over its 10 M
-    frames; our paper-profile rollouts hold ~10 000 transitions, which 500 steps of 100 × 32 pass over
-    ~160 times; the loss curve (an artifact) shows whether that is enough."""
-
-    def __post_init__(self) -> None:
-        check(self.hidden >= 1, "MDN-RNN hidden units >= 1", self.hidden)
-        check(self.mixtures >= 1, "MDN-RNN mixtures >= 1", self.mixtures)
-        check(self.sequence_length >= 1, "MDN-RNN sequence length >= 1", self.sequence_length)
-        check(self.batch_size >= 1, "MDN-RNN batch size >= 1", self.batch_size)
-        check(self.learning_rate > 0, "MDN-RNN learning rate > 0", self.learning_rate)
-        check(self.grad_clip > 0, "MDN-RNN gradient clip > 0", self.grad_clip)
-        check(self.steps >= 1, "MDN-RNN steps >= 1", self.steps)
 
 
 class Mixture(NamedTuple):

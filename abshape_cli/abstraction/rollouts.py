@@ -4,7 +4,8 @@ The policy is the one World Models implementations use to collect CarRacing fram
 "favours acceleration"), on our 20 discrete actions: full gas straight for the first 7 agent steps
 (≈ 20 frames) to get the car moving, then every 7 agent steps a new action drawn as 10 % coast, 40 %
 gas (half or full), 20 % steer left, 20 % right, 10 % brake. Each episode starts on a random track
-tile. Every agent step's frame is kept, as the VAE's 64×64×3 uint8 input.
+tile. Every agent step's frame is kept, as the VAE's 64×64×3 uint8 input, with the action taken on it
+(World Models' MDN-RNN learns p(z' | z, a, h) from these pairs).
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ class Rollouts(NamedTuple):
     """(n, 64, 64, 3) uint8."""
     episode: np.ndarray
     """The rollout each frame came from."""
+    action: np.ndarray
+    """The action (0..19) taken on each frame: frame t+1 of a rollout followed action t."""
     episode_return: np.ndarray
     episode_length: np.ndarray
     episode_time: np.ndarray
@@ -49,7 +52,7 @@ def collect(env: gym.Env, cfg: RolloutConfig, *, seed: int,
             on_episode: Callable[[int], None] | None = None) -> Rollouts:
     """Run ``cfg.episodes`` rollouts of the acceleration-favouring random policy on ``env``."""
     rng = random.Random(seed)
-    frames, owner, returns, lengths, times = [], [], [], [], []
+    frames, actions, owner, returns, lengths, times = [], [], [], [], [], []
     t0 = time.perf_counter()
     for episode in range(cfg.episodes):
         obs, _ = env.reset(seed=seed + episode, options={"start_tile": rng.randrange(1 << 30)})
@@ -58,6 +61,7 @@ def collect(env: gym.Env, cfg: RolloutConfig, *, seed: int,
             if step >= cfg.refresh and step % cfg.refresh == 0:
                 action = rng.choice(CHOICES)
             frames.append(obs)
+            actions.append(action)
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             steps += 1
@@ -69,5 +73,6 @@ def collect(env: gym.Env, cfg: RolloutConfig, *, seed: int,
         times.append(time.perf_counter() - t0)
         if on_episode:
             on_episode(episode + 1)
-    return Rollouts(frames=vae_frame(np.stack(frames)), episode=np.array(owner), episode_return=np.array(returns),
+    return Rollouts(frames=vae_frame(np.stack(frames)), episode=np.array(owner),
+                    action=np.array(actions, dtype=np.uint8), episode_return=np.array(returns),
                     episode_length=np.array(lengths), episode_time=np.array(times))

@@ -48,6 +48,7 @@ k + 1 onwards exactly as the uninterrupted run would have.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import pickle
 import signal
@@ -55,7 +56,6 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Any, NamedTuple, cast
 
 import cma
@@ -65,6 +65,7 @@ import torch
 
 from abshape_cli.abstraction.mdn_rnn import MDNRNN, LSTMState, hidden_state, initial_hidden
 from abshape_cli.abstraction.vae import ConvVAE
+from abshape_cli.config import ControllerConfig
 from abshape_cli.envs.car_racing import ACTIONS
 from abshape_cli.errors import AbshapeError, check
 from abshape_cli.shaping.latent import LatentEncoder
@@ -78,44 +79,6 @@ Evaluate = Callable[[np.ndarray, int], float | tuple[float, int]]
 """One episode of the controller ``params`` on the track of the given seed: its return, or its return
 and its agent steps (:class:`EpisodeEvaluator`'s, for the steps per second of Table 5.3)."""
 MapFn = Callable[[Callable[[Any], Any], Iterable[Any]], Iterable[Any]]
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """C's CMA-ES run (to move to :mod:`abshape_cli.config`)."""
-
-    generations: int = 1000
-    """CMA-ES generations. Ours: the thesis gives a budget of ~24 h, not a count. A generation of 64
-    members × 4 episodes + the mean's 4 is 260 full episodes (~87 000 agent steps), ~800 CPU-seconds at
-    the ~110 agent steps/s one worker process makes here; 1 000 generations are ~22 h on 10 workers."""
-    population: int = 64
-    """Members per generation (World Models: 64; the thesis does not say)."""
-    episodes_per_member: int = 4
-    """Episodes averaged into a member's fitness (thesis §5.13.1; World Models: 16)."""
-    sigma0: float = 0.1
-    """CMA-ES's initial step size around x₀ = 0 (World Models: ``sigma_init`` 0.1)."""
-    mean_episodes: int = 4
-    """Episodes of the CMA mean scored each generation, on the members' tracks (ours; 0: none). World
-    Models scores its mean every 25 generations; here it is the curve of what CMA-ES has learnt."""
-    diagonal: bool = False
-    """sep-CMA (a diagonal covariance) instead of the full one. Ours: full, as World Models, since C
-    has ~1 000 parameters; the diagonal is for much larger controllers."""
-    max_steps: int | None = None
-    """Agent steps per episode; ``None``: CarRacing's own 1 000-frame limit (334 agent steps at action
-    repeat 3), without the early stop (§5.13.1). A number caps the episodes (the small profile)."""
-    episode_timeout_s: float | None = 300.0
-    """Ours: an episode still running after this many seconds scores as failed. A full episode takes a
-    few seconds on one core; only a stalled rollout reaches 300 s."""
-
-    def __post_init__(self) -> None:
-        check(self.generations >= 1, "CMA-ES generations >= 1", self.generations)
-        check(self.population >= 2, "CMA-ES population >= 2", self.population)
-        check(self.episodes_per_member >= 1, "episodes per member >= 1", self.episodes_per_member)
-        check(self.sigma0 > 0, "CMA-ES sigma0 > 0", self.sigma0)
-        check(0 <= self.mean_episodes, "CMA mean episodes >= 0", self.mean_episodes)
-        check(self.max_steps is None or self.max_steps >= 1, "max steps >= 1 (or none)", self.max_steps)
-        check(self.episode_timeout_s is None or self.episode_timeout_s > 0, "episode timeout > 0 (or none)",
-              self.episode_timeout_s)
 
 
 # -- C ------------------------------------------------------------------------------------------------
@@ -175,30 +138,54 @@ def rollout(env: gym.Env, encoder: LatentEncoder, mdn: MDNRNN, params: np.ndarra
 class EpisodeEvaluator:
     """``evaluate(params, seed)`` for :func:`train_controller` on CarRacing: one :func:`rollout`, its
     return and agent steps.
-    Picklable (it keeps the encoder's part of the VAE and M's weights, as tensors); each process builds
-    its environment, encoder and MDN-RNN once, on its first call."""
+    Picklable (it keeps the encoder's part of the VAE and M's weights, as numpy arrays), so it travels with
+    every task; each process builds its environment, encoder and MDN-RNN once for the weights it is sent
+    (kept by their digest) and plays its episodes on one torch thread (the tasks are the parallelism)."""
 
     def __init__(self, vae_weights: dict, latent: int, mdn_weights: dict, *, env_id: str = CAR_RACING,
                  max_steps: int | None = None):
-        self.encoder_weights = {k: v for k, v in vae_weights.items() if k.startswith(("encoder.", "mu.", "logvar."))}
-        self.latent, self.mdn_weights, self.env_id, self.max_steps = latent, mdn_weights, env_id, max_steps
-        self._parts: tuple[gym.Env, LatentEncoder, MDNRNN] | None = None
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_parts": None}
+        encoder = {k: v for k, v in vae_weights.items() if k.startswith(("encoder.", "mu.", "logvar."))}
+        self.encoder_weights, self.mdn_weights = _arrays(encoder), _arrays(mdn_weights)
+        self.latent, self.env_id, self.max_steps = latent, env_id, max_steps
+        digest = hashlib.sha256(f"{env_id} {latent}".encode())
+        for weights in (self.encoder_weights, self.mdn_weights):
+            for name, array in sorted(weights.items()):
+                digest.update(name.encode())
+                digest.update(array.tobytes())
+        self.digest = digest.hexdigest()
 
     def parts(self) -> tuple[gym.Env, LatentEncoder, MDNRNN]:
-        if self._parts is None:
+        if self.digest not in _PARTS:
+            torch.set_num_threads(1)
             with torch.random.fork_rng():  # the decoder's throw-away initialisation leaves torch's RNG as it was
-                weights = {**ConvVAE(self.latent).state_dict(), **self.encoder_weights}
+                weights = {**ConvVAE(self.latent).state_dict(), **_tensors(self.encoder_weights)}
             env = gym.make(self.env_id, early_stop=False)  # World Models runs without the early stop (§5.13.1)
-            self._parts = env, LatentEncoder(weights, self.latent), MDNRNN.from_weights(self.mdn_weights)
-        return self._parts
+            _PARTS.clear()  # one run's models per process
+            _PARTS[self.digest] = (env, LatentEncoder(weights, self.latent),
+                                   MDNRNN.from_weights(_tensors(self.mdn_weights)))
+        return _PARTS[self.digest]
 
     def __call__(self, params: np.ndarray, seed: int) -> tuple[float, int]:
         env, encoder, mdn = self.parts()
         return rollout(env, encoder, mdn, params, seed, max_steps=self.max_steps)
 
+
+_PARTS: dict[str, tuple[gym.Env, LatentEncoder, MDNRNN]] = {}
+"""This process's environment, encoder and MDN-RNN, by the digest of the weights they were built from."""
+
+
+def _arrays(weights: dict) -> dict[str, np.ndarray]:
+    return {name: tensor.detach().cpu().numpy().copy() for name, tensor in weights.items()}
+
+
+def _tensors(weights: dict[str, np.ndarray]) -> dict:
+    return {name: torch.from_numpy(array.copy()) for name, array in weights.items()}
+
+
+def failed_episode(error: BaseException) -> tuple[float, int, str]:
+    """What :class:`Guarded` gives for an episode whose task never came back (its worker died, it stalled
+    past the deadline): it scores as failed."""
+    return math.nan, 0, f"{type(error).__name__}: {error}"
 
 _INSTALLED: Evaluate | None = None
 
