@@ -152,8 +152,9 @@ def run_curve(store: RunStore, train: dict, label: str) -> RunCurve:
 
 def episode_curve(store: RunStore, train: dict, label: str | None = None) -> EpisodeCurve:
     seconds = train["duration_s"] + sum(s["duration_s"] for s in upstream(store, train))
+    returns = metrics_frame(store, train["id"])["return"].dropna().to_numpy()  # a failed episode (NaN) left out
     return EpisodeCurve(env=train["config"]["env"], label=label or run_label(train["config"]), seed=train["seed"],
-                        returns=metrics_frame(store, train["id"])["return"].to_numpy(), seconds=seconds)
+                        returns=returns, seconds=seconds, window=METHODS[train["config"]["method"]].smoothing)
 
 
 def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, method: list[str] | None = None,

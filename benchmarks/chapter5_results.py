@@ -1,13 +1,18 @@
-"""Chapter 5's pipeline end to end — rollouts, VAE, abstract agent, DQN and LPSA on CarRacing — with
-Figs 5.5–5.7 (VAE), Fig 5.10 and Table 5.3, and the speed numbers.
+"""Chapter 5's pipeline end to end — rollouts, VAE, abstract agent, DQN, LPSA and World Models (its
+MDN-RNN and CMA-ES controller) on CarRacing — with Figs 5.5–5.7 (VAE), Fig 5.10 and Table 5.3, and the
+speed numbers.
 
 Profiles (abshape_cli/presets.py): ``small`` runs everything on a 2-core CPU in under 30 minutes; it
 shows that each stage works and what the shaping does early on, not the thesis's scores. ``paper`` is
 Table 5.2 (8 000 episodes per agent) for a GPU machine. Reports, per agent: episodes, agent steps,
 best and final 10-episode mean return, agent steps per second (Table 5.3); and the VAE's loss and
-batches per second. Run: `make results-ch5` (small), or
+batches per second; for World Models also the generations, the first and last generation's best and CMA
+mean, and the MDN-RNN's loss. Fig 5.10 smooths World Models over 20 episodes, the others over
+``--window`` (the thesis's caption: 200). ``--methods`` runs some of the agents (each with the rollouts
+and VAE). Run: `make results-ch5` (small), or
 `python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
-small profile shrunk to 2 rollouts, 3 VAE batches of 8 and 2 episodes per agent, 1 seed, into a temporary store).
+small profile shrunk to 2 rollouts, 3 VAE batches of 8, 2 episodes per agent and 2 generations of 3
+controllers, 1 seed, into a temporary store).
 """
 
 from __future__ import annotations
@@ -36,7 +41,10 @@ def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
     agent = dict(episodes=2, learning_starts=16, batch_size=8, buffer_size=1_000)
     return override(config, rollouts=override(config.rollouts, episodes=2, steps=10),
                     vae=override(config.vae, batch_size=8, batches=3, snapshots=(1, 3)),
-                    abstract=override(config.abstract, **agent), ground=override(config.ground, **agent))
+                    abstract=override(config.abstract, **agent), ground=override(config.ground, **agent),
+                    mdn=override(config.mdn, batch_size=4, steps=3),
+                    controller=override(config.controller, generations=2, population=3, episodes_per_member=1,
+                                        mean_episodes=1, max_steps=5))
 
 
 def main() -> None:
@@ -46,7 +54,9 @@ def main() -> None:
     parser.add_argument("--seeds", default=None, help="[0-2] (--quick: 0)")
     parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--device", default="auto", help="for the VAE and the CNN ground agents")
-    parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200)")
+    parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200; World Models: 20)")
+    parser.add_argument("--methods", default="abstract,dqn,lpsa,worldmodels", help="the agents to train (lpsa "
+                        "reuses abstract's agents when both run)")
     parser.add_argument("--figures", default="docs/figures/chapter5")
     parser.add_argument("--json", default="docs/results/chapter5-small.json")
     add_quick(parser)
@@ -82,10 +92,11 @@ def reproduce(args: argparse.Namespace) -> None:
     print(f"rollouts: {explored['summary']} ({wall['rollouts']:.0f} s)\nvae: {vae['summary']} ({wall['vae']:.0f} s)")
 
     ids, agents = [], {}
-    for method in ("abstract", "dqn", "lpsa"):  # lpsa reuses the abstract agents trained just before
+    for method in args.methods.split(","):  # lpsa reuses the abstract agents trained just before
         t0 = time.perf_counter()
         inputs = {name: vae["id"] for name in method_entry(method).recipe(CAR_RACING).inputs}  # abstract, lpsa
-        runs = train_stage(store, method, preset, seeds, inputs=inputs, jobs=args.jobs)
+        after = ("vae", vae["id"]) if method == "worldmodels" else None  # its own chain, on the same VAE
+        runs = train_stage(store, method, preset, seeds, inputs=inputs, after=after, jobs=args.jobs)
         wall[method] = time.perf_counter() - t0
         ids += [r["id"] for r in runs]
         rows = []
@@ -95,6 +106,8 @@ def reproduce(args: argparse.Namespace) -> None:
             rows.append({"id": run["id"], "episodes": len(returns), "env_steps": run["summary"]["env_steps"],
                          "best_mean_10": float(means.max()), "final_mean_10": float(means[-1]),
                          "mean_return": float(returns.mean()), "steps_per_s": run["summary"]["steps_per_s"]})
+            if method == "worldmodels":
+                rows[-1] |= {"summary": run["summary"], "mdn_rnn": store.get(run["parents"][0])["summary"]}
         agents[method] = rows
     report["agents"], report["wall_s"] = agents, wall
     print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "

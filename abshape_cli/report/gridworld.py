@@ -26,6 +26,8 @@ class EpisodeCurve:
     returns: np.ndarray
     seconds: float
     """Wall time of the run: building and solving its AMDP plus all its episodes (Fig 3.4)."""
+    window: int | None = None
+    """Its own smoothing where the thesis fixes it (Fig 5.10: World Models over 20); None: the figure's."""
 
 
 def _draw_map(ax, layout: Layout, title: str) -> None:
@@ -67,20 +69,23 @@ def _label_order(label: str) -> tuple:
 
 def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = None) -> list[Path]:
     """Figs 3.3 and 5.10: per environment, reward per episode smoothed over ``window`` episodes
-    (default: episodes/10, as Fig 3.3) with a 95 % CI band, and unsmoothed."""
+    (default: episodes/10, as Fig 3.3; a curve's own ``window`` where it has one) with a 95 % CI band, and
+    unsmoothed. Each curve runs over its own episodes (the fewest of its seeds'): Fig 5.10 plots reward
+    against elapsed episodes, and World Models plays many more than the DQN agents."""
     envs = sorted({c.env for c in curves})
     fig, axes = plt.subplots(len(envs), 2, figsize=(15, 4.4 * len(envs)), constrained_layout=True, squeeze=False)
     for (smoothed_ax, raw_ax), env in zip(axes, envs):
         runs = [c for c in curves if c.env == env]
-        episodes = min(len(c.returns) for c in runs)
-        window = window or max(episodes // 10, 1)
-        x = np.arange(1, episodes + 1)
+        window = window or max(min(len(c.returns) for c in runs) // 10, 1)
         for i, label in enumerate(sorted({c.label for c in runs}, key=_label_order)):
             group = [c for c in runs if c.label == label]
+            episodes = min(len(c.returns) for c in group)
+            x = np.arange(1, episodes + 1)
+            own = group[0].window or window
             seeds = ",".join(str(c.seed) for c in sorted(group, key=lambda c: c.seed))
-            name = f"{label} (n={len(group)}; seeds {seeds})"
+            name = f"{label} (n={len(group)}; seeds {seeds}{f'; smoothed over {own}' if own != window else ''})"
             colour = f"C{i % 10}"
-            mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], window) for c in group]))
+            mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], own) for c in group]))
             smoothed_ax.plot(x, mean, color=colour, label=name)
             smoothed_ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
             raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour, linewidth=0.5)
