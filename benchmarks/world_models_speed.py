@@ -7,9 +7,11 @@ of the controller.
   the rate leaves out the first update.
 - **C**: one CMA-ES generation of ``train_controller`` on ``abshape/CarRacingDiscrete-v0`` without the
   early stop, with an untrained VAE (latent 128) and MDN-RNN (256 units), every episode capped at
-  ``--steps`` agent steps, through a process pool of 1 and of 2 workers (``install`` as initializer,
-  one torch thread each), and in this process (``map``). Each pool runs a first generation to warm its
-  workers up; the timing is the second. Efficiency = rate(2) / (2 × rate(1)).
+  ``--steps`` agent steps, each episode one task of an executor as ``train --method worldmodels --jobs N``
+  runs them (``executors.TaskMap``: the evaluator travels with every task, each worker builds its models
+  once): in this process (``--jobs 1``) and on a pool of 1 and of 2 worker processes (one torch thread
+  each). Each runs a first generation to warm up; the timing is the second. Efficiency = rate(2) / (2 ×
+  rate(1)).
 - **CMA-ES**: seconds per ``ask`` + ``tell`` (population 64, dummy fitness) for C's sizes: 867 (World
   Models' z 32 + h 256, 3 outputs), 1 155 (z 128, 3 outputs), 7 700 (z 128, 20 logits), full and
   diagonal (sep-CMA) covariance; the full 7 700 (a 0.47 GB covariance) only without ``--quick``.
@@ -21,10 +23,8 @@ small batches, 20-step episodes, a population of 4.
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import torch
@@ -36,11 +36,11 @@ from abshape_cli.agents.world_models import (
     EpisodeEvaluator,
     Randn,
     controller_size,
-    install,
-    installed,
+    failed_episode,
     train_controller,
 )
 from abshape_cli.config import ControllerConfig, MDNRNNConfig
+from abshape_cli.executors import InlineExecutor, PoolExecutor, TaskMap
 from machine import describe
 
 
@@ -60,17 +60,12 @@ def controller_rate(evaluator: EpisodeEvaluator, cfg: ControllerConfig,
     changes less."""
     n = controller_size(evaluator.latent, 256)
     two = ControllerConfig(**{**cfg.__dict__, "generations": 2})
-    cpu = float("nan")
-    if workers is None:
-        install(evaluator)
-        train_controller(installed, n, ControllerConfig(**{**cfg.__dict__, "generations": 1}), seed=1)  # warm-up
-        t0 = time.process_time()
-        result = train_controller(installed, n, two, seed=0)
-        cpu = (time.process_time() - t0) / float(result.generations.episodes[-1])
-    else:
-        context = multiprocessing.get_context("forkserver")
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=install, initargs=(evaluator, 1)) as pool:
-            result = train_controller(installed, n, two, seed=0, map_fn=pool.map)
+    tasks = TaskMap(lambda: InlineExecutor() if workers is None else PoolExecutor(workers), failed_episode,
+                    task_timeout_s=cfg.episode_timeout_s)
+    t0 = time.process_time()
+    result = train_controller(evaluator, n, two, seed=0, map_fn=tasks)
+    tasks.close()
+    cpu = (time.process_time() - t0) / float(result.generations.episodes[-1]) if workers is None else float("nan")
     g = result.generations
     assert (g.failures == 0).all(), "an episode failed"
     seconds = float(g.time[1] - g.time[0])
@@ -125,7 +120,7 @@ def main() -> None:
           "| agent steps/s | parallel efficiency | CPU s per episode |")
     print("|---|---:|---:|---:|---:|")
     here, here_steps, cpu = controller_rate(evaluator, cfg, None)
-    print(f"| this process (map) | {here:.2f} | {here_steps:.0f} | | {cpu:.2f} |")
+    print(f"| this process (--jobs 1) | {here:.2f} | {here_steps:.0f} | | {cpu:.2f} |")
     one, one_steps, _ = controller_rate(evaluator, cfg, 1)
     print(f"| 1 worker process | {one:.2f} | {one_steps:.0f} | | |")
     two, two_steps, _ = controller_rate(evaluator, cfg, 2)

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import pickle
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import gymnasium as gym
 import numpy as np
@@ -30,9 +28,8 @@ from abshape_cli.agents.world_models import (
     EpisodeEvaluator,
     controller_action,
     controller_size,
+    failed_episode,
     fitness,
-    install,
-    installed,
     rollout_return,
     train_controller,
 )
@@ -265,10 +262,12 @@ def test_controller_generation_on_car_racing_in_worker_processes(one_thread):
     cfg = ControllerConfig(generations=1, population=2, episodes_per_member=1, mean_episodes=1)
     n = controller_size(8, 16)
     here = train_controller(evaluator, n, cfg, seed=0)
-    # the evaluator goes to the worker once (install), the tasks carry only (params, seed)
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("forkserver"), initializer=install,
-                             initargs=(evaluator,)) as pool:
-        pooled = train_controller(installed, n, cfg, seed=0, map_fn=pool.map)
+    # each episode a task of a worker process, the evaluator sent with it (as train --jobs N does)
+    from abshape_cli.executors import PoolExecutor, TaskMap
+
+    tasks = TaskMap(lambda: PoolExecutor(1), failed_episode)
+    pooled = train_controller(evaluator, n, cfg, seed=0, map_fn=tasks)
+    tasks.close()
     np.testing.assert_array_equal(pooled.member_returns, here.member_returns)
     np.testing.assert_array_equal(pooled.mean_returns, here.mean_returns)
     assert pooled.generations.env_steps.tolist() == here.generations.env_steps.tolist() == [3 * 3]

@@ -34,12 +34,13 @@ return over ``episodes_per_member`` = 4 episodes (thesis §5.13.1; World Models:
   global one, so a generation depends on the seed alone and the generator travels with the state.
 
 **Parallel evaluation.** Every episode of every member (and of the mean) is one task
-``(params, track seed)``, handed to ``map_fn`` — ``map`` in this process, or a process pool's ``map``
-(:func:`install` as the pool's initializer and :func:`installed` as ``evaluate`` keep the VAE and
-MDN-RNN weights out of every task). A task whose episode raises, returns a non-finite value or runs
-past ``episode_timeout_s`` (SIGALRM, in a worker's main thread) scores NaN and its member ranks below
-every other; nothing waits on it. If ``map_fn`` itself fails (a worker process died), the error
-propagates; the state of the last finished generation (``on_generation``) resumes the run.
+``(params, track seed)``, handed to ``map_fn`` — ``map`` in this process, or an executor's
+(:class:`abshape_cli.executors.TaskMap`, as ``train --method worldmodels --jobs N`` runs it; the
+:class:`EpisodeEvaluator` travels with each task and every worker builds its models once). A task whose
+episode raises, returns a non-finite value or runs past ``episode_timeout_s`` (SIGALRM, in the main
+thread of the process that plays it) scores NaN and its member ranks below every other; nothing waits
+on it. A task that never comes back (its worker died, it stalled where no signal reaches) is the
+``map_fn``'s to retry or score (``TaskMap`` runs it once more, then gives :func:`failed_episode`).
 
 **Resume.** ``ControllerResult.state`` (and ``on_generation``'s second argument) is a pickle of the
 cma strategy, its generator and the history: ``train_controller(..., state=...)`` runs generation
@@ -184,26 +185,8 @@ def _tensors(weights: dict[str, np.ndarray]) -> dict:
 
 def failed_episode(error: BaseException) -> tuple[float, int, str]:
     """What :class:`Guarded` gives for an episode whose task never came back (its worker died, it stalled
-    past the deadline): it scores as failed."""
+    with no task back for the timeout): it scores as failed."""
     return math.nan, 0, f"{type(error).__name__}: {error}"
-
-_INSTALLED: Evaluate | None = None
-
-
-def install(evaluate: Evaluate, threads: int | None = 1) -> None:
-    """A process pool's initializer: keep ``evaluate`` in the worker (sent once, not with every task),
-    with ``threads`` torch threads; then pass :func:`installed` as ``train_controller``'s ``evaluate``."""
-    global _INSTALLED
-    _INSTALLED = evaluate
-    if threads is not None:
-        torch.set_num_threads(threads)
-
-
-def installed(params: np.ndarray, seed: int) -> float | tuple[float, int]:
-    """The ``evaluate`` that :func:`install` put in this process."""
-    if _INSTALLED is None:
-        raise RuntimeError("no evaluator installed in this process: pass install as the pool's initializer")
-    return _INSTALLED(params, seed)
 
 
 # -- one task, guarded ---------------------------------------------------------------------------------
