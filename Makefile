@@ -66,6 +66,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/car_racing_speed.py --quick
 	$(BIN)/python benchmarks/lpsa_speed.py --quick
 	$(BIN)/python benchmarks/world_models_speed.py --quick
+	$(BIN)/python benchmarks/checkpoint_cost.py --quick
 	$(BIN)/python benchmarks/chapter3_results.py --quick
 	$(BIN)/python benchmarks/figure_3_4.py --quick
 	$(BIN)/python benchmarks/chapter4_results.py --quick

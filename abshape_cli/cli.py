@@ -147,6 +147,7 @@ Force = Annotated[bool, typer.Option("--force", help="Rerun the stage even if a 
 Env = Annotated[str, typer.Option("--env", help="Environment id: a thesis domain, a Flag Collection map, CarRacing, "
                                                 "or any Gymnasium task with a Box observation and discrete actions.")]
 Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default: 0).")]
+CheckpointEvery = Annotated[float, typer.Option("--checkpoint-every", min=0.0, metavar="SECONDS", help="DQN trainings: save a checkpoint at the first episode end after this many seconds (and never sooner than 20× a checkpoint's own cost); a rerun after Ctrl-C or a crash continues from the last one, to the same result. 0: every episode.")]
 Partitions = Annotated[str | None, typer.Option("--partitions", help=PARTITIONS_HELP)]
 ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help=EXPLORE_PARTITIONS_HELP)]
 NAMES_HELP = "Names of the state's dimensions for goal expressions, e.g. x,v (default: the thesis domain's, or x0,x1,…)."
@@ -496,6 +497,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
           ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)] = None,
           batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train several seeds in one process, one batched update for all (bit for bit the same runs, several times faster); with --jobs, one batch per worker.")] = True,
+          checkpoint_every: CheckpointEvery = 60.0,
           episodes: Annotated[int | None, typer.Option(help=EPISODES_HELP)] = None,
           omega: Annotated[float | None, typer.Option(help=OMEGA_HELP)] = None,
           partitions: Annotated[str | None, typer.Option("--partitions", rich_help_panel=CONTROL, help=PARTITIONS_HELP)] = None,
@@ -580,8 +582,9 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         with progress_bars(as_json) as report:
             result = _stages().train_stage(run_store, method, config, chosen, inputs={"vae": vae}, after=after,
                                            jobs=jobs, batch_seeds=batch_seeds, force=force,
-                                           allow_flat_potential=allow_flat_potential,
-                                           report=report, executor=executor, ray_address=ray_address)
+                                           allow_flat_potential=allow_flat_potential, report=report,
+                                           executor=executor, ray_address=ray_address,
+                                           checkpoint_every=checkpoint_every)
     show(result, as_json)
 
 
@@ -639,6 +642,7 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
           ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)] = None,
           jobs: Annotated[int | None, typer.Option(help=JOBS_HELP)] = None,
           batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train a point's seeds batched, as train does (one batch per task).")] = True,
+          checkpoint_every: CheckpointEvery = 60.0,
           allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="upsa, qlambda: train even when a solved AMDP's values are all equal.")] = False,
           dry_run: Annotated[bool, typer.Option("--dry-run", help="List every stage the sweep would run and every one it would reuse; write nothing.")] = False,
           profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
@@ -673,7 +677,8 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
         with progress_bars(as_json or dry_run, prune=True) as report:
             records = _stages().sweep(run_store, points, chosen, inputs={"vae": vae}, executor=executor,
                                       ray_address=ray_address, jobs=jobs, batch_seeds=batch_seeds,
-                                      allow_flat_potential=allow_flat_potential, dry_run=dry_run, report=report)
+                                      allow_flat_potential=allow_flat_potential, dry_run=dry_run, report=report,
+                                      checkpoint_every=checkpoint_every)
     _show_sweep(records, as_json, dry_run)
 
 
@@ -906,7 +911,7 @@ def runs_list(kind: Annotated[str | None, typer.Option(help=f"Only stages of thi
     prefix = short_ids(list(everything))
     envs = short_envs([r["env"] for r in records if r["env"]])
     rows = [(prefix[r["id"]], local_time(r["created"], "%m-%d %H:%M"), r["kind"], r["method"], envs.get(r["env"], ""),
-             _cell(r["seed"]), r["status"], _seconds(r["duration_s"]), "\n".join(prefix.get(p, p) for p in r["parents"]))
+             _cell(r["seed"]), _status(r), _seconds(r["duration_s"]), "\n".join(prefix.get(p, p) for p in r["parents"]))
             for r in records]
     out = Console()
     if _width(rows) <= out.width:
@@ -914,6 +919,14 @@ def runs_list(kind: Annotated[str | None, typer.Option(help=f"Only stages of thi
     else:  # a narrow terminal: the lineage is in `runs show`
         out.print(_list_table([row[:-1] for row in rows], parents=False))
         out.print("parents: abshape runs show ID, or a wider terminal")
+
+
+def _status(record: dict) -> str:
+    """A stage's status, and for a training stage with a checkpoint how far it got: a rerun continues there."""
+    progress = record.get("progress")
+    if record["status"] == "done" or not progress:
+        return record["status"]
+    return f"{record['status']}, episode {progress['episode']} of {progress['episodes']}"
 
 
 def chain_env(record: dict, stages: dict[str, dict]) -> str:

@@ -30,6 +30,7 @@ from abshape_cli.abstraction.rollouts import collect
 from abshape_cli.abstraction.vae import train_vae
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.agents.batched_dqn import train_dqn_batched
+from abshape_cli.agents.checkpoint import Checkpoint
 from abshape_cli.agents.dqn import DQNResult, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda
 from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, ExploreConfig, FlagPreset, LPSAPreset, SolveConfig
@@ -466,10 +467,12 @@ Shaper = Callable[[ControlPreset, Upstream], AMDPPotential | MRLPotential]
 
 
 def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream], report: Report | None,
-                  label: str, potential_of: Shaper | None = None) -> list[StageResult]:
+                  checkpoints: list[Checkpoint | None], label: str,
+                  potential_of: Shaper | None = None) -> list[StageResult]:
     """The MLP DQN on a control task for each seed, shaped by its own ``potential_of(preset, upstream)``
-    when given. One seed trains alone (:func:`train_dqn`); several train together, one batched update
-    for all (:func:`train_dqn_batched`: bit for bit the same runs, at a fraction of the cost)."""
+    when given, each continuing from its checkpoint. One seed trains alone (:func:`train_dqn`); several
+    train together, one batched update for all (:func:`train_dqn_batched`: bit for bit the same runs, at
+    a fraction of the cost)."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     potentials = [potential_of(preset, upstream) if potential_of else None for upstream in upstreams]
@@ -480,14 +483,14 @@ def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstr
             env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega, shape_on=preset.shaping.shape_on))
     progress = [_progress(report, f"{label} seed {seed}", preset.dqn.episodes) for seed in seeds]
     if len(seeds) == 1:
-        results = [train_dqn(envs[0], preset.dqn, seed=seeds[0], on_episode=progress[0])]
+        results = [train_dqn(envs[0], preset.dqn, seed=seeds[0], on_episode=progress[0], checkpoint=checkpoints[0])]
     else:
         def on_episode(i: int, done: int) -> None:
             tick = progress[i]
             if tick is not None:
                 tick(done)
 
-        results = train_dqn_batched(envs, preset.dqn, seeds=seeds, on_episode=on_episode)
+        results = train_dqn_batched(envs, preset.dqn, seeds=seeds, on_episode=on_episode, checkpoints=checkpoints)
     share = (time.perf_counter() - t0) / len(seeds)  # a batched seed's duration: its share of the batch
     batch = {"batch_seeds": len(seeds)} if len(seeds) > 1 else {}
     outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)
@@ -498,15 +501,16 @@ def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstr
 
 
 def _one_seed(label: str, potential_of: Shaper | None) -> Callable[..., StageResult]:
-    def train(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
-        return train_control(preset, [seed], [upstream], report, label, potential_of)[0]
+    def train(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None,
+              checkpoint: Checkpoint | None = None) -> StageResult:
+        return train_control(preset, [seed], [upstream], report, [checkpoint], label, potential_of)[0]
     return train
 
 
 def _seeds(label: str, potential_of: Shaper | None) -> Callable[..., list[StageResult]]:
-    def train(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream],
-              report: Report | None) -> list[StageResult]:
-        return train_control(preset, seeds, upstreams, report, label, potential_of)
+    def train(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream], report: Report | None,
+              checkpoints: list[Checkpoint | None]) -> list[StageResult]:
+        return train_control(preset, seeds, upstreams, report, checkpoints, label, potential_of)
     return train
 
 
@@ -533,70 +537,86 @@ def train_qlambda_stage(preset: FlagPreset, seed: int, upstream: Upstream, repor
     )
 
 
-def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, *, frames: bool,
-             device: str) -> StageResult:
+def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, checkpoint: Checkpoint | None, *,
+             frames: bool, device: str) -> StageResult:
     torch.set_num_threads(1)
-    result = train_dqn(env, cfg, seed=seed, frames=frames, device=device,
+    result = train_dqn(env, cfg, seed=seed, frames=frames, device=device, checkpoint=checkpoint,
                        on_episode=_progress(report, f"{label} seed {seed}", cfg.episodes))
     return _dqn_result(result)
 
 
 @_timed
-def train_abstract(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+def train_abstract(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                   checkpoint: Checkpoint | None = None) -> StageResult:
     """Chapter 5's abstract agent: a DQN on the last 4 latent means (§5.11), on the CPU."""
     vae = upstream.need("vae")
     env = LatentObservations(make_env(preset.env), LatentEncoder(vae.weights, vae.latent))
-    return _car_dqn(env, preset.abstract, seed, "abstract", report, frames=False, device="cpu")
+    return _car_dqn(env, preset.abstract, seed, "abstract", report, checkpoint, frames=False, device="cpu")
 
 
 @_timed
-def train_cnn_dqn(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+def train_cnn_dqn(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                  checkpoint: Checkpoint | None = None) -> StageResult:
     """Chapter 5's ground agent, unshaped: the CNN DQN on grey frame stacks (§5.12.1)."""
     env = ground_observations(make_env(preset.env))
-    return _car_dqn(env, preset.ground, seed, "dqn", report, frames=True, device=preset.device)
+    return _car_dqn(env, preset.ground, seed, "dqn", report, checkpoint, frames=True, device=preset.device)
 
 
 @_timed
-def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+               checkpoint: Checkpoint | None = None) -> StageResult:
     """LPSA (§5.12): the CNN DQN shaped by V(z) = max_a Q_abstract(z, a) over the VAE's latents."""
     vae, agent = upstream.need("vae"), upstream.need("abstract_agent")
     weights = [w.numpy() for w in agent.weights.values()]
     env = LatentShaping(make_env(preset.env), LatentEncoder(vae.weights, vae.latent), weights,
                         gamma=preset.ground.gamma, omega=preset.omega)
-    return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, frames=True, device=preset.device)
+    return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, checkpoint, frames=True,
+                    device=preset.device)
 
 
 TRAIN = {"train_dqn": _one_seed("dqn", None), "train_upsa": _one_seed("upsa", upsa_potential),
          "train_mrl": _one_seed("mrl", mrl_potential), "train_qlambda": train_qlambda_stage,
          "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn, "train_lpsa": train_lpsa}
-"""The train functions :data:`abshape_cli.methods.METHODS` names: ``(preset, seed, upstream, report)``."""
+"""The train functions :data:`abshape_cli.methods.METHODS` names: ``(preset, seed, upstream, report)``, and
+for those in :data:`RESUMABLE` a fifth, the seed's :class:`Checkpoint` (continue from it, save new ones)."""
+RESUMABLE = {"train_dqn", "train_upsa", "train_mrl", "train_abstract", "train_cnn_dqn", "train_lpsa"}
+"""The DQN trainings, hours long at the paper's budgets. Q(λ)'s runs on the Flag Collection maps take
+seconds to a few minutes: a rerun computes them again."""
 BATCH_TRAIN = {"train_dqn": _seeds("dqn", None), "train_upsa": _seeds("upsa", upsa_potential),
                "train_mrl": _seeds("mrl", mrl_potential)}
 """Those that also train several seeds in one process, bit for bit as one by one:
-``(preset, seeds, upstreams, report) -> results``."""
+``(preset, seeds, upstreams, report, checkpoints) -> results``."""
+
+Checkpoints = Callable[[StageKey], Checkpoint]
+"""A training stage's checkpoint (its state to continue from, where to save new ones), given by the caller
+that knows where they are kept (the run store, or a driver's)."""
 
 
 def compute(key: StageKey, method_name: str, preset: AnyPreset, upstream: Upstream,
-            report: Report | None) -> tuple[StageResult, Upstream]:
-    """Compute one stage of a chain: an upstream stage, or the method's training."""
+            report: Report | None, checkpoints: Checkpoints | None = None) -> tuple[StageResult, Upstream]:
+    """Compute one stage of a chain: an upstream stage, or the method's training (continuing from its
+    checkpoint, where it has one)."""
     seed = key.seed if key.seed is not None else 0
     if key.name == "train":
-        recipe = method(method_name).recipe(preset.env)
-        return TRAIN[recipe.train](preset, seed, upstream, report), upstream
+        train = method(method_name).recipe(preset.env).train
+        if checkpoints and train in RESUMABLE:
+            return TRAIN[train](preset, seed, upstream, report, checkpoints(key)), upstream
+        return TRAIN[train](preset, seed, upstream, report), upstream
     return STAGES[key.name].compute(preset, seed, upstream, report, key.id)
 
 
 def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstream: Upstream,
               report: Report | None = None, *,
               before: Callable[[StageKey, Upstream], None] | None = None,
-              on_result: Callable[[StageKey, StageResult], None] | None = None) -> Upstream:
+              on_result: Callable[[StageKey, StageResult], None] | None = None,
+              checkpoints: Checkpoints | None = None) -> Upstream:
     """Compute ``keys`` in order, each stage reading what the ones before it produced, and return what
     the last one produced. ``before`` is called as each stage is about to start (the driver checks it and
     records it running), ``on_result`` as it finishes (the driver records it done at once)."""
     for key in keys:
         if before:
             before(key, upstream)
-        result, upstream = compute(key, method_name, preset, upstream, report)
+        result, upstream = compute(key, method_name, preset, upstream, report, checkpoints)
         if on_result:
             on_result(key, result)
     return upstream
@@ -605,22 +625,25 @@ def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstrea
 def run_seeds(chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
               report: Report | None, *, batch: bool,
               before: Callable[[StageKey, Upstream], None] | None = None,
-              on_result: Callable[[StageKey, StageResult], None] | None = None) -> None:
+              on_result: Callable[[StageKey, StageResult], None] | None = None,
+              checkpoints: Checkpoints | None = None) -> None:
     """Several seeds' remaining stages. With ``batch`` (and a method that has a seed-batched form), each
     seed's upstream stages run first, then one batched training for all of them; else chain by chain."""
     train = BATCH_TRAIN.get(method(method_name).recipe(preset.env).train) if batch else None
     batched = [(keys, upstream) for keys, upstream in chains if keys and keys[-1].name == "train"]
     if train is None or len(batched) < 2:
         for keys, upstream in chains:
-            run_chain(keys, method_name, preset, upstream, report, before=before, on_result=on_result)
+            run_chain(keys, method_name, preset, upstream, report, before=before, on_result=on_result,
+                      checkpoints=checkpoints)
         return
     ready = [(keys[-1], run_chain(keys[:-1], method_name, preset, upstream, report, before=before,
-                                  on_result=on_result)) for keys, upstream in batched]
+                                  on_result=on_result, checkpoints=checkpoints)) for keys, upstream in batched]
     for key, upstream in ready:
         if before:
             before(key, upstream)
     results = train(preset, [key.seed if key.seed is not None else 0 for key, _ in ready],
-                    [upstream for _, upstream in ready], report)
+                    [upstream for _, upstream in ready], report,
+                    [checkpoints(key) if checkpoints else None for key, _ in ready])
     for (key, _), result in zip(ready, results):
         if on_result:
             on_result(key, result)

@@ -25,6 +25,7 @@ from abshape_cli.abstraction.exploration import Exploration
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.vae import pick_device
+from abshape_cli.agents.checkpoint import Checkpoint, decode
 from abshape_cli.config import AnyPreset, SolveConfig, apply_settings, override
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import method, train_config
@@ -33,6 +34,7 @@ from abshape_cli.pipeline import (
     AbstractAgent,
     Abstraction,
     BuiltAMDP,
+    Checkpoints,
     Explored,
     LatentModel,
     Report,
@@ -46,6 +48,9 @@ from abshape_cli.pipeline import (
 )
 from abshape_cli.store import done_stage, env_name
 from registry import RunStore
+
+CHECKPOINT_EVERY_S = 60.0
+"""Our choice: a training stage interrupted loses at most about a minute (and an episode) of work."""
 
 # -- reading upstream stages ------------------------------------------------------------------------
 
@@ -141,8 +146,25 @@ def write_result(store: RunStore, key: StageKey, result: StageResult) -> None:
     store.finish(key.id, summary=result.summary, duration_s=result.duration_s)
 
 
-def _start(store: RunStore, key: StageKey) -> str:
+def _start(store: RunStore, key: StageKey, force: bool = False) -> str:
+    """Record ``key`` running; ``force`` (compute it again) drops the checkpoint a new attempt would
+    otherwise continue from."""
+    if force:
+        store.drop_checkpoint(key.id)
     return store.start(key.kind, key.config, key.parents, seed=key.seed)
+
+
+def _checkpoint_state(data: bytes | None, key: StageKey) -> dict | None:
+    return decode(data, f"the checkpoint of stage {key.id}") if data else None
+
+
+def store_checkpoints(store: RunStore, every_s: float) -> Checkpoints:
+    """Training checkpoints kept in the run store: a stage continues from its last one, and saves a new one
+    at the first episode end after every ``every_s`` seconds (:mod:`abshape_cli.agents.checkpoint`)."""
+    def of(key: StageKey) -> Checkpoint:
+        return Checkpoint(_checkpoint_state(store.checkpoint(key.id), key),
+                          lambda data, progress: store.put_checkpoint(key.id, data, progress), every_s)
+    return of
 
 
 def run_stage(store: RunStore, name: str, preset: AnyPreset, seed: int | None = None, *, parent: str | None = None,
@@ -261,6 +283,8 @@ class Training:
     plans: dict[int, tuple[list[StageKey], Upstream]]
     force: bool = False
     allow_flat_potential: bool = False
+    checkpoint_every: float = CHECKPOINT_EVERY_S
+    """Seconds between a training stage's checkpoints (at least; see :class:`Checkpoint`)."""
     tag: str = ""
     """What its progress bars begin with (a sweep's point: ``MountainCar shaping.omega=0.1``)."""
 
@@ -311,13 +335,15 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
                 inputs: dict[str, str | None] | None = None, after: tuple[str, str] | None = None,
                 jobs: int | None = 1, batch_seeds: bool = True, force: bool = False,
                 allow_flat_potential: bool = False, report: Report | None = None, executor: str = "local",
-                ray_address: str | None = None) -> list[dict]:
+                ray_address: str | None = None, checkpoint_every: float = CHECKPOINT_EVERY_S) -> list[dict]:
     """Train ``method_name`` for each seed, running (or reusing) the upstream stages it needs.
     ``inputs`` names the stored stages the method reads (``{"vae": id}``); ``after`` = ``(kind, id)``
     starts every seed's chain after a stored stage the user built (``train --solve ID``).
 
     Each stage is checked and recorded ``running`` as it starts and ``done`` the moment it finishes, so
     an interrupted chain keeps every stage that finished; Ctrl-C marks the running ones ``interrupted``.
+    A training stage saves a checkpoint every ``checkpoint_every`` seconds (at an episode's end) and a
+    rerun continues from the last one, to the same result as an uninterrupted run.
     With ``batch_seeds`` a method that has a seed-batched form trains its seeds together (in ``jobs``
     batches, one per worker), bit for bit as one by one. ``executor``: ``local`` (this process with one
     job, else ``jobs`` worker processes) or ``ray`` (:mod:`abshape_cli.executors`; ``jobs`` None: the
@@ -325,11 +351,12 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
     choice = executors.choose(executor, ray_address)  # Ray asked for and missing: one line, nothing written
     training = plan_training(store, method_name, preset, seeds, inputs=inputs, after=after, force=force,
                              allow_flat_potential=allow_flat_potential)
+    training.checkpoint_every = checkpoint_every
     method_name, preset, to_run = training.method, training.preset, training.to_run
 
     def before(key: StageKey, loaded: Upstream) -> None:
         training.check(key, loaded)
-        _start(store, key)
+        _start(store, key, force)
 
     chains = list(to_run.values())
     if choice.name == "local" and ((jobs or 1) <= 1 or len(chains) <= 1):
@@ -337,7 +364,8 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         try:
             with store.beating(started):
                 run_seeds(chains, method_name, preset, report, batch=batch_seeds, before=before,
-                          on_result=lambda key, result: write_result(store, key, result))
+                          on_result=lambda key, result: write_result(store, key, result),
+                          checkpoints=store_checkpoints(store, checkpoint_every))
         except BaseException as error:
             _stopped(store, started, error)
             raise
@@ -347,12 +375,14 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
 
 
 def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
-             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1, tag: str = "") -> None:
+             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1, tag: str = "",
+             saved: dict[str, bytes] | None = None, checkpoint_every: float = CHECKPOINT_EVERY_S) -> None:
     """A task's share (:mod:`abshape_cli.executors`): some seeds' remaining stages (batched together when
     ``batch``), computed without the store, on ``threads`` torch threads. Progress (every 1 %, the same
-    messages on every run: Ray replays a retried task's stream) and each finished stage's result go to
-    the driver through ``messages`` as they happen; ``code_version`` is the driver's: a worker started
-    after abshape's source changed must not store under old ids."""
+    messages on every run: Ray replays a retried task's stream), each training checkpoint and each
+    finished stage's result go to the driver through ``messages`` as they happen; ``saved`` holds the
+    checkpoints (by stage id) the trainings continue from. ``code_version`` is the driver's: a worker
+    started after abshape's source changed must not store under old ids."""
     if code_version != CODE_VERSION:
         raise AbshapeError("abshape's source changed while this command was running (or a worker runs other code "
                            "than the driver); run it again")
@@ -362,9 +392,13 @@ def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_nam
         if done == total or done % max(1, total // 100) == 0:
             messages.put_nowait(("progress", f"{tag}: {label}" if tag else label, done, total))
 
+    def checkpoints(key: StageKey) -> Checkpoint:
+        return Checkpoint(_checkpoint_state((saved or {}).get(key.id), key),
+                          lambda data, progress: messages.put(("checkpoint", key, data, progress)), checkpoint_every)
+
     run_seeds(chains, method_name, preset, report, batch=batch,
               before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
-              on_result=lambda key, result: messages.put(("result", key, result)))
+              on_result=lambda key, result: messages.put(("result", key, result)), checkpoints=checkpoints)
 
 
 # -- the driver: one executor session, any number of training requests ---------------------------------
@@ -479,14 +513,16 @@ class _Session:
 
     def _submit(self, task: _Task) -> None:
         ids = [key.id for key in task.keys]
+        training = task.training
         for key in task.keys:
-            _start(self.store, key)
+            _start(self.store, key, training.force)
         self.started += ids
         task.beat.enter_context(self.store.beating(ids))
-        training = task.training
+        saved = {key.id: data for key in task.keys if key.name == "train"
+                 and (data := self.store.checkpoint(key.id)) is not None}
         needs = executors.resources(training.method, training.preset)
         args = (task.chains, training.method, training.preset, CODE_VERSION, self.batch,
-                training.allow_flat_potential, needs.threads, training.tag)
+                training.allow_flat_potential, needs.threads, training.tag, saved, training.checkpoint_every)
         self.running[self.executor.submit(seed_job, args, needs)] = task
 
     def _on_message(self, message: tuple) -> None:
@@ -499,6 +535,10 @@ class _Session:
             self.claimed.pop(key.id, None)
             if self.report and self.overall:
                 self.report(self.overall, len(self.written), self.total)
+        elif message[0] == "checkpoint":
+            key, data, progress = message[1:]
+            if key.id not in self.written:
+                self.store.put_checkpoint(key.id, data, progress)
         elif self.report:
             self.report(*message[1:])
 
@@ -561,7 +601,8 @@ def sweep_points(requests: list[tuple[str, AnyPreset]], grid: dict[str, list]) -
 def sweep(store: RunStore, points: list[SweepPoint], seeds: list[int], *,
           inputs: dict[str, str | None] | None = None, executor: str = "local", ray_address: str | None = None,
           jobs: int | None = None, batch_seeds: bool = True, allow_flat_potential: bool = False,
-          dry_run: bool = False, report: Report | None = None) -> list[dict]:
+          dry_run: bool = False, report: Report | None = None,
+          checkpoint_every: float = CHECKPOINT_EVERY_S) -> list[dict]:
     """Train every point (:func:`sweep_points`) for every seed in one executor session, reusing the
     stages already in the store (an interrupted sweep continues where it stopped) and computing a stage
     the points share once. Every point is checked and planned before anything is written; ``dry_run``
@@ -571,6 +612,8 @@ def sweep(store: RunStore, points: list[SweepPoint], seeds: list[int], *,
     choice = executors.choose(executor, ray_address)
     trainings = [plan_training(store, point.method, point.preset, seeds, inputs=inputs,
                                allow_flat_potential=allow_flat_potential) for point in points]
+    for training in trainings:
+        training.checkpoint_every = checkpoint_every
     envs = {point.preset.env for point in points}
     for point, training in zip(points, trainings):  # a bar per stage: "Catcher shaping.omega=0.1: upsa seed 0"
         where = [env_name(point.preset.env)] if len(envs) > 1 else []

@@ -37,6 +37,7 @@ import sqlite_utils
 
 DB_NAME = "index.db"
 ARTIFACT_DIR = "artifacts"
+CHECKPOINT_DIR = "checkpoints"
 ID_LENGTH = 16
 # A running stage whose heartbeat is older than this is shown as "stale": its process has most
 # likely died. Writers beat every few seconds, so a minute leaves a wide margin.
@@ -82,6 +83,11 @@ MIGRATIONS: tuple[str, ...] = (
         value REAL
     );
     CREATE INDEX metrics_stage ON metrics(stage_id, key, step);
+    """,
+    # a running stage's checkpoint: how far it got (JSON, the caller's) and the checkpoint file's sha256
+    """
+    ALTER TABLE stages ADD COLUMN progress TEXT;
+    ALTER TABLE stages ADD COLUMN checkpoint_sha256 TEXT;
     """,
 )
 
@@ -304,7 +310,8 @@ class RunStore:
             thread.join(timeout=1.0)
 
     def finish(self, stage_id: str, *, summary: dict | None = None, duration_s: float | None = None) -> None:
-        """Mark a stage done; ``duration_s`` defaults to the time since ``start``."""
+        """Mark a stage done (its checkpoint is no longer needed); ``duration_s`` defaults to the time since
+        ``start``."""
         now = time.time()
         row = self.get(stage_id)
         duration = now - row["started"] if duration_s is None else duration_s
@@ -313,6 +320,41 @@ class RunStore:
             {"status": "done", "finished": now, "heartbeat": now, "duration_s": duration,
              "summary": canonical_json(summary or {})},
         )
+        self.drop_checkpoint(stage_id)
+
+    # -- checkpoints: a running stage's resumable state, kept across attempts until it is done ---------
+
+    def _checkpoint_path(self, stage_id: str) -> Path:
+        return self.root / CHECKPOINT_DIR / f"{stage_id}.ckpt"
+
+    def put_checkpoint(self, stage_id: str, data: bytes, progress: dict) -> None:
+        """Keep ``data`` as the stage's checkpoint (replacing the last one, atomically) and ``progress``
+        (how far it got) in its row. ``start`` keeps both, so a new attempt can continue from them."""
+        _atomic_write(self._checkpoint_path(stage_id), data)
+        self.db.table("stages").update(stage_id, {"progress": canonical_json(progress),
+                                                  "checkpoint_sha256": hashlib.sha256(data).hexdigest()})
+
+    def checkpoint(self, stage_id: str) -> bytes | None:
+        """The stage's last checkpoint, checked against its sha256, or None."""
+        row = self._row(stage_id)
+        if row is None or row["checkpoint_sha256"] is None:
+            return None
+        path = self._checkpoint_path(stage_id)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            data = b""
+        if hashlib.sha256(data).hexdigest() != row["checkpoint_sha256"]:
+            raise CorruptArtifact(f"checkpoint {path} of stage {stage_id} is missing or damaged; rerun the same "
+                                  "command with --force to start that stage again")
+        return data
+
+    def drop_checkpoint(self, stage_id: str) -> None:
+        if self.read_only:
+            return
+        with self.db.conn:
+            self.db.execute("UPDATE stages SET progress = NULL, checkpoint_sha256 = NULL WHERE id = ?", [stage_id])
+        self._checkpoint_path(stage_id).unlink(missing_ok=True)
 
     def fail(self, stage_id: str, error: str, *, status: str = "failed") -> None:
         """Mark a stage ``failed`` (or ``interrupted``: stopped by the user, to be continued by a rerun)."""
@@ -340,6 +382,8 @@ class RunStore:
         row = dict(row)
         row["config"] = json.loads(row["config"])
         row["summary"] = json.loads(row["summary"]) if row["summary"] else None
+        row["progress"] = json.loads(row["progress"]) if row["progress"] else None
+        del row["checkpoint_sha256"]  # the store's own check
         if row["status"] == "running" and time.time() - row["heartbeat"] > STALE_AFTER_S:
             row["status"] = "stale"
         row["parents"] = self.parents(row["id"])

@@ -5,7 +5,7 @@ import time
 import pytest
 
 from registry import CorruptArtifact, RunStore, UnknownStage
-from registry.store import STALE_AFTER_S, derive_id
+from registry.store import MIGRATIONS, STALE_AFTER_S, derive_id
 
 
 def test_a_stage_row_is_whole(fresh_store):
@@ -104,8 +104,40 @@ def test_beating_refreshes_the_heartbeat(tmp_path):
 def test_schema_is_migrated_once_and_reopens(tmp_path):
     RunStore(tmp_path / "s", code_version="t").close()
     store = RunStore(tmp_path / "s", code_version="t")
-    assert store.db.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert store.db.execute("PRAGMA user_version").fetchone()[0] == len(MIGRATIONS)
     assert store.db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_a_store_of_the_first_schema_is_migrated_with_its_stages(tmp_path):
+    """A store written before checkpoints existed (schema 1) opens, keeps its stages, and takes checkpoints."""
+    conn = sqlite3.connect(tmp_path / "index.db")
+    conn.executescript(MIGRATIONS[0] + ";PRAGMA user_version = 1;")
+    conn.execute("INSERT INTO stages (id, kind, config, status, code_version, host, created, started, heartbeat) "
+                 "VALUES ('a1', 'train', '{}', 'done', 't', 'h', 0, 0, 0)")
+    conn.commit()
+    conn.close()
+    store = RunStore(tmp_path, code_version="t")
+    assert store.get("a1")["status"] == "done" and store.get("a1")["progress"] is None
+    store.put_checkpoint("a1", b"state", {"episode": 3, "episodes": 10})
+    assert store.checkpoint("a1") == b"state" and store.get("a1")["progress"] == {"episode": 3, "episodes": 10}
+
+
+def test_checkpoints_outlive_a_restart_and_go_when_the_stage_is_done(fresh_store):
+    """A new attempt (start) keeps the last checkpoint to continue from; finishing drops it; a damaged one is
+    a one-line error that says how to recover."""
+    sid = fresh_store.start("train", {"seed": 0})
+    assert fresh_store.checkpoint(sid) is None
+    fresh_store.put_checkpoint(sid, b"one", {"episode": 1, "episodes": 4})
+    fresh_store.put_checkpoint(sid, b"two", {"episode": 2, "episodes": 4})
+    fresh_store.fail(sid, "interrupted by the user", status="interrupted")
+    assert fresh_store.start("train", {"seed": 0}) == sid
+    assert fresh_store.checkpoint(sid) == b"two" and fresh_store.get(sid)["progress"]["episode"] == 2
+    (fresh_store.root / "checkpoints" / f"{sid}.ckpt").write_bytes(b"tw0")
+    with pytest.raises(CorruptArtifact, match="--force"):
+        fresh_store.checkpoint(sid)
+    fresh_store.finish(sid)
+    assert fresh_store.checkpoint(sid) is None and fresh_store.get(sid)["progress"] is None
+    assert not (fresh_store.root / "checkpoints" / f"{sid}.ckpt").exists()
 
 
 def _writer(path, worker, n):

@@ -14,8 +14,9 @@ with its own potential), replay, ε schedule by episode, warm-up and update freq
 masked on termination only (a truncation bootstraps), gradient-norm clip, soft target update after each
 update, and Adam: the fused kernel ``torch.optim.Adam(fused=True)`` runs, on per-seed views of the stacks
 with per-seed step counts (:class:`BatchedLearner` also updates any subset of seeds, each at its own
-count). Each env steps on its own; all seeds still playing step in lockstep, so they share the step count
-that decides when to update; a seed that has played its episodes leaves the stacks, the others go on.
+count). Each env steps on its own; all seeds still playing step in lockstep, each updating when its own step
+count says so (the same for all, unless some resumed from checkpoints taken at different points); a seed
+that has played its episodes leaves the stacks, the others go on.
 
 Bit for bit: a batched seed *is* the ``train_dqn`` run with that seed. Same initial weights (q_network
 after ``torch.manual_seed(seed)``), the same ``default_rng(seed)`` drawn in the same order for ε and
@@ -40,7 +41,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from abshape_cli.agents.dqn import DQNResult, Episodes, epsilon_at, greedy_action, q_network
+from abshape_cli.agents.checkpoint import Checkpoint, restore_env
+from abshape_cli.agents.dqn import DQNResult, Episodes, epsilon_at, greedy_action, q_network, training_state
+from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check
 
@@ -73,9 +76,23 @@ class BatchedLearner:
     @classmethod
     def from_networks(cls, networks: list[list[torch.Tensor]], keys: list[str]) -> BatchedLearner:
         """Stack S seeds' parameter lists (W1, b1, W2, b2, …); targets start as copies, Adam at zero."""
-        params = [torch.stack([net[i].detach() for net in networks]).contiguous() for i in range(len(keys))]
-        return cls(params, [p.clone() for p in params], [torch.zeros_like(p) for p in params],
-                   [torch.zeros_like(p) for p in params], [0] * len(networks), keys)
+        return cls.from_states([{"online": net, "target": net, "adam_step": 0,
+                                 "exp_avg": [torch.zeros_like(p) for p in net],
+                                 "exp_avg_sq": [torch.zeros_like(p) for p in net]} for net in networks], keys)
+
+    @classmethod
+    def from_states(cls, states: list[dict], keys: list[str]) -> BatchedLearner:
+        """Stack S seeds' learner states (:func:`~abshape_cli.agents.dqn.learner_state`'s layout)."""
+        def stack(name: str) -> list[torch.Tensor]:
+            return [torch.stack([state[name][i].detach() for state in states]).contiguous() for i in range(len(keys))]
+        return cls(stack("online"), stack("target"), stack("exp_avg"), stack("exp_avg_sq"),
+                   [state["adam_step"] for state in states], keys)
+
+    def seed_state(self, s: int) -> dict:
+        """Seed ``s``'s learner state, as :func:`~abshape_cli.agents.dqn.learner_state` gives a single one's."""
+        return {"online": [p[s].clone() for p in self.params], "target": [p[s].clone() for p in self.target],
+                "adam_step": self.counts[s], "exp_avg": [m[s].clone() for m in self.exp_avg],
+                "exp_avg_sq": [v[s].clone() for v in self.exp_avg_sq]}
 
     def select(self, keep: list[int]) -> BatchedLearner:
         """The learner of the seeds at positions ``keep`` only (copies; values unchanged)."""
@@ -238,19 +255,39 @@ class _Replay:
                                for s in seeds])
         return tuple(torch.from_numpy(a.reshape(-1, *a.shape[2:]).take(flat, axis=0).reshape(
             len(seeds), batch_size, *a.shape[2:]))
-            for a in (self.obs, self.action, self.reward, self.next_obs, self.terminated))
+            for a in _fields(self))
+
+    def state(self, s: int) -> dict:
+        """Seed ``s``'s replay as :meth:`ReplayBuffer.state` gives a single one's (views: encode them at once)."""
+        return {"size": self.size[s], "position": self.position[s],
+                **{key: a[s, :self.size[s]] for key, a in zip(Batch._fields, _fields(self))}}
+
+    def load_state(self, s: int, state: dict) -> None:
+        self.size[s], self.position[s] = state["size"], state["position"]
+        for key, a in zip(Batch._fields, _fields(self)):
+            a[s, :self.size[s]] = state[key]
+
+
+def _fields(replay: _Replay) -> tuple[np.ndarray, ...]:
+    return replay.obs, replay.action, replay.reward, replay.next_obs, replay.terminated
 
 
 def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
-                      on_episode: Callable[[int, int], None] | None = None) -> list[DQNResult]:
-    """``train_dqn(envs[i], cfg, seed=seeds[i])`` for every i, in one process with one batched update
-    per step for all seeds that update. ``on_episode(i, episodes_done)`` after each of seed i's episodes.
-    Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the seed's share of the wall
-    clock since this call began: each step's seconds split evenly among the seeds playing it, so a
-    batched seed's time is what it cost, comparable with a single-seed run's."""
+                      on_episode: Callable[[int, int], None] | None = None,
+                      checkpoints: list[Checkpoint | None] | None = None) -> list[DQNResult]:
+    """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i])`` for every i, in one process
+    with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
+    each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
+    seed's share of the wall clock: each step's seconds split evenly among the seeds playing it, so a
+    batched seed's time is what it cost, comparable with a single-seed run's.
+
+    Each seed resumes from its own checkpoint (the layout ``train_dqn`` writes, so either trainer resumes
+    either's) and saves its own at its episode ends; seeds resumed at different points have different
+    step counts, and each updates when its own count says so."""
     check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
           (len(envs), len(seeds)))
     n_seeds = len(seeds)
+    checkpoints = checkpoints or [None] * n_seeds
     obs_shape = cast(gym.spaces.Box, envs[0].observation_space).shape
     n_actions = int(cast(gym.spaces.Discrete, envs[0].action_space).n)
     for env in envs:
@@ -261,21 +298,37 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     n_inputs = int(np.prod(obs_shape))
     nets = [initial_network(n_inputs, n_actions, cfg, seed) for seed in seeds]
     keys = list(nets[0].state_dict())
-    learner = BatchedLearner.from_networks([list(net.parameters()) for net in nets], keys)
     rngs = [np.random.default_rng(seed) for seed in seeds]
     replay = _Replay(n_seeds, cfg.buffer_size, obs_shape, rngs)
     metrics = [{key: np.zeros(cfg.episodes) for key in Episodes._fields} for _ in seeds]
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
+    episode, steps, seconds = [0] * n_seeds, [0] * n_seeds, [0.0] * n_seeds
+    learner_states = []
+    for s, (net, checkpoint) in enumerate(zip(nets, checkpoints)):
+        saved = checkpoint.state if checkpoint else None
+        if saved is None:
+            params = list(net.parameters())
+            learner_states.append({"online": params, "target": params, "adam_step": 0,
+                                   "exp_avg": [torch.zeros_like(p) for p in params],
+                                   "exp_avg_sq": [torch.zeros_like(p) for p in params]})
+            continue
+        episode[s], steps[s], seconds[s] = saved["episode"], saved["steps"], saved["seconds"]
+        learner_states.append(saved["learner"])
+        replay.load_state(s, saved["replay"])
+        rngs[s].bit_generator.state = saved["rng"]
+        for key in Episodes._fields:
+            metrics[s][key][:episode[s]] = saved["metrics"][key]
+        restore_env(envs[s], saved["env"])
+        obs[s], _ = envs[s].reset()
+    learner = BatchedLearner.from_states(learner_states, keys)
     results: dict[int, DQNResult] = {}  # by seed position, filled as each seed plays its last episode
 
     active = list(range(n_seeds))  # seeds still playing, in the order of the learner's stacks
     weights = [learner.numpy_weights(k) for k in range(n_seeds)]
-    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
-    episode = [0] * n_seeds
-    epsilon = [epsilon_at(0, cfg) for _ in seeds]
+    epsilon = [epsilon_at(episode[s], cfg) for s in range(n_seeds)]
     learner_return = [0.0] * n_seeds
     losses: list[list[float]] = [[] for _ in seeds]
-    steps = 0  # every seed still playing has taken this many steps: they step in lockstep
-    seconds, last = [0.0] * n_seeds, time.perf_counter()  # each seed's share of the wall clock
+    last = time.perf_counter()  # each seed's share of the wall clock goes into seconds
     while active:
         ended = []
         for k, s in enumerate(active):
@@ -289,15 +342,25 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             replay.add(s, obs[s], action, reward, next_obs, terminated)
             obs[s] = next_obs
             learner_return[s] += reward
+            steps[s] += 1
             if terminated or truncated:
                 ended.append((k, s, info))
-        steps += 1
-        # train_dqn's condition on its step count, the same for all: every active seed updates, or none
-        if steps >= cfg.learning_starts and steps % cfg.train_frequency == 0:
-            b_obs, b_action, b_reward, b_next_obs, b_terminated = replay.sample(active, cfg.batch_size)
-            seed_losses = learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg).tolist()
-            for k, s in enumerate(active):
-                losses[s].append(seed_losses[k])
+        # train_dqn's condition on each seed's own step count (the same for all unless some resumed)
+        updating = [k for k, s in enumerate(active)
+                    if steps[s] >= cfg.learning_starts and steps[s] % cfg.train_frequency == 0]
+        if updating:
+            sampled = replay.sample([active[k] for k in updating], cfg.batch_size)
+            if len(updating) == len(active):
+                batch, positions = sampled, None
+            else:  # the other seeds' rows are computed on zeros and discarded
+                batch = tuple(torch.zeros((len(active), *t.shape[1:]), dtype=t.dtype).index_copy_(
+                    0, torch.tensor(updating), t) for t in sampled)
+                positions = tuple(updating)
+            b_obs, b_action, b_reward, b_next_obs, b_terminated = batch
+            seed_losses = learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg,
+                                         seeds=positions).tolist()
+            for k in updating:
+                losses[active[k]].append(seed_losses[k])
         now = time.perf_counter()
         for s in active:
             seconds[s] += (now - last) / len(active)
@@ -310,6 +373,10 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             for key, value in zip(Episodes._fields, row):
                 metrics[s][key][episode[s]] = value
             episode[s] += 1
+            checkpoint = checkpoints[s]
+            if checkpoint and episode[s] < cfg.episodes and checkpoint.due():
+                checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], learner.seed_state(k),
+                                               replay.state(s), rngs[s], metrics[s], envs[s]))
             if on_episode:
                 on_episode(s, episode[s])
             if episode[s] == cfg.episodes:

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from abshape_cli.agents.checkpoint import Checkpoint, env_state, generator_state, restore_env
 from abshape_cli.agents.frame_replay import FrameReplay
 from abshape_cli.agents.ground_network import ground_greedy_action, ground_network, ground_q_values
 from abshape_cli.agents.replay import Batch, ReplayBuffer
@@ -137,13 +138,41 @@ def epsilon_at(episode: int, cfg: DQNConfig) -> float:
     return cfg.epsilon_start + fraction * (cfg.epsilon_end - cfg.epsilon_start)
 
 
+def learner_state(learner: QLearner) -> dict:
+    """The learner's part of a checkpoint: both networks, and Adam's step count and moments per parameter
+    (the layout :mod:`~abshape_cli.agents.batched_dqn` saves a seed in, so either trainer resumes either's)."""
+    state = [learner.optimizer.state.get(p, {}) for p in learner.online_params]
+    step = int(state[0]["step"].item()) if state[0] else 0
+    return {"online": [p.detach().cpu().clone() for p in learner.online_params],
+            "target": [p.detach().cpu().clone() for p in learner.target_params],
+            "adam_step": step,
+            "exp_avg": [s["exp_avg"].cpu().clone() if s else torch.zeros_like(p.cpu())
+                        for s, p in zip(state, learner.online_params)],
+            "exp_avg_sq": [s["exp_avg_sq"].cpu().clone() if s else torch.zeros_like(p.cpu())
+                           for s, p in zip(state, learner.online_params)]}
+
+
+def load_learner_state(learner: QLearner, state: dict) -> None:
+    with torch.no_grad():
+        for params, saved in ((learner.online_params, state["online"]), (learner.target_params, state["target"])):
+            for p, value in zip(params, saved):
+                p.copy_(value)
+    if state["adam_step"]:
+        for p, m, v in zip(learner.online_params, state["exp_avg"], state["exp_avg_sq"]):
+            # fused Adam keeps its step as a float32 tensor beside the parameter
+            learner.optimizer.state[p] = {"step": torch.tensor(float(state["adam_step"]), device=p.device),
+                                          "exp_avg": m.to(p.device).clone(), "exp_avg_sq": v.to(p.device).clone()}
+
+
 def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
-              frames: bool = False, device: str = "cpu") -> DQNResult:
+              frames: bool = False, device: str = "cpu", checkpoint: Checkpoint | None = None) -> DQNResult:
     """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
     ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
     network, and a replay that stores each frame once. ``device``: where that network learns (the replay
     stays in host memory; each batch goes over as uint8). The MLP agents stay on the CPU: they act on
-    one observation per step, and a GPU round trip costs more than their whole forward pass."""
+    one observation per step, and a GPU round trip costs more than their whole forward pass.
+    ``checkpoint``: continue from its state, and save new ones at episode ends as it asks
+    (:mod:`~abshape_cli.agents.checkpoint`); the run's metrics are the uninterrupted run's."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -164,9 +193,19 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             return greedy_action(weights, obs)
 
     metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
-    t0, steps = time.perf_counter(), 0
+    start, steps, elapsed = 0, 0, 0.0
     obs, _ = env.reset(seed=seed)
-    for episode in range(cfg.episodes):
+    saved = checkpoint.state if checkpoint else None
+    if saved is not None:  # continue where the checkpoint was taken: the end of episode saved["episode"]
+        start, steps, elapsed = saved["episode"], saved["steps"], saved["seconds"]
+        load_learner_state(learner, saved["learner"])
+        buffer.load_state(saved["replay"])
+        rng.bit_generator.state = saved["rng"]
+        for key in Episodes._fields:
+            metrics[key][:start] = saved["metrics"][key]
+        restore_env(env, saved["env"])
+    t0 = time.perf_counter() - elapsed
+    for episode in range(start, cfg.episodes):
         if episode:
             obs, _ = env.reset()
         buffer.start_episode(obs)
@@ -192,7 +231,18 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
                float(np.mean(losses)) if losses else float("nan"))
         for key, value in zip(Episodes._fields, row):
             metrics[key][episode] = value
+        if checkpoint and episode + 1 < cfg.episodes and checkpoint.due():
+            checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0,
+                                           learner_state(learner), buffer.state(), rng, metrics, env))
         if on_episode:
             on_episode(episode + 1)
     state = {key: value.cpu() for key, value in learner.online.state_dict().items()}
     return DQNResult(q_network=state, episodes=Episodes(**metrics))
+
+
+def training_state(episode: int, episodes: int, steps: int, seconds: float, learner: dict, replay: dict,
+                   rng: np.random.Generator, metrics: dict[str, np.ndarray], env: gym.Env) -> dict:
+    """A seed's checkpoint after ``episode`` of its ``episodes`` (both trainers write this layout)."""
+    return {"episode": episode, "episodes": episodes, "steps": steps, "seconds": seconds, "learner": learner,
+            "replay": replay, "rng": generator_state(rng), "env": env_state(env),
+            "metrics": {key: values[:episode].copy() for key, values in metrics.items()}}

@@ -14,6 +14,8 @@ import numpy as np
 
 from abshape_cli.agents.replay import Batch
 
+_ARRAYS = ("frames", "action", "reward", "terminated", "first")
+
 
 class FrameReplay:
     def __init__(self, capacity: int, frame_shape: tuple[int, ...], rng: np.random.Generator, stack: int = 4):
@@ -29,7 +31,19 @@ class FrameReplay:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.frames, self.action, self.reward, self.terminated, self.first))
+        return sum(getattr(self, key).nbytes for key in _ARRAYS)
+
+    def state(self) -> dict:
+        """The stored frames and the ring's position, for a checkpoint (the generator is saved apart)."""
+        n = min(self.total, self.capacity)
+        return {"total": self.total, "episode_first": self._episode_first,
+                **{key: getattr(self, key)[:n] for key in _ARRAYS}}
+
+    def load_state(self, state: dict) -> None:
+        self.total, self._episode_first = state["total"], state["episode_first"]
+        n = min(self.total, self.capacity)
+        for key in _ARRAYS:
+            getattr(self, key)[:n] = state[key]
 
     def start_episode(self, obs: np.ndarray) -> None:
         """Keep the newest frame of the reset observation (a stack)."""

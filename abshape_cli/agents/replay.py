@@ -39,6 +39,16 @@ class ReplayBuffer:
         self.position = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def state(self) -> dict:
+        """The stored transitions and the ring's position, for a checkpoint (the generator is saved apart)."""
+        return {"size": self.size, "position": self.position,
+                **{key: getattr(self, key)[:self.size] for key in Batch._fields}}
+
+    def load_state(self, state: dict) -> None:
+        self.size, self.position = state["size"], state["position"]
+        for key in Batch._fields:
+            getattr(self, key)[:self.size] = state[key]
+
     def sample(self, batch_size: int) -> Batch:
         idx = self.rng.integers(self.size, size=batch_size)
         return Batch(self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx])

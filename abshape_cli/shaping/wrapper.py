@@ -86,3 +86,11 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.potential.end_episode()
         info["raw_reward"], info["shaping"] = reward, shaping
         return obs, reward + shaping, terminated, truncated, info
+
+    def checkpoint_state(self) -> dict:
+        """What carries over to the next episode: the potential (UPSA revises it, MRL learns it)."""
+        return {"potential": self.potential}
+
+    def restore_state(self, state: dict) -> None:
+        """Back to a :meth:`checkpoint_state`, in place: whoever holds the potential sees the restored one."""
+        vars(self.potential).update(vars(state["potential"]))
