@@ -208,7 +208,11 @@ def _interrupt_during_training(tmp_path, extra: list[str]) -> tuple[int, float, 
     process = subprocess.Popen([os.path.join(os.path.dirname(sys.executable), "abshape"), "train", "--method", "upsa",
                                 "--store", str(store), "--episodes", "500", "--explore-episodes", "3",
                                 "--partitions", "10,10", "--explore-partitions", "3,3", "--allow-flat-potential",
-                                "--json", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                "--json", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               # a Ctrl-C at a terminal reaches a foreground process; a test suite started in
+                               # the background of a script (as CI may be) runs with SIGINT ignored, and every
+                               # child inherits that: give the child the default disposition a terminal's has
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline:
         time.sleep(0.5)
@@ -232,9 +236,6 @@ def _interrupt_during_training(tmp_path, extra: list[str]) -> tuple[int, float, 
     return process.returncode, seconds, err, statuses
 
 
-# slow: it passes on its own and with any part of the suite tried, but inside a whole `make test` run in a
-# fresh clone the child ignored SIGINT for 60 s (twice); until that is understood it runs in `make test-slow`
-@pytest.mark.slow
 @pytest.mark.parametrize("extra", [["--seed", "0"], ["--seeds", "0-1", "--jobs", "2"]], ids=["serial", "two-jobs"])
 def test_ctrl_c_keeps_finished_stages_and_marks_the_running_ones_interrupted(tmp_path, extra):
     """Issue 18: exit 130 within 2 s; exploration, AMDP and solve stay done; training is `interrupted`."""
