@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import pickle
 import time
 
 import gymnasium as gym
@@ -332,23 +331,8 @@ def test_rollouts_record_the_action_taken_on_each_frame():
     assert len(set(result.action[:3])) == 1  # the first refresh steps push straight on
 
 
-class Keeper:
-    """A training checkpoint as the stages layer hands one over: ``.state``, ``.due()``, ``.save(dict)``;
-    this one is due every generation and stops the run (as a crash would) after ``stop_after`` saves."""
-
-    def __init__(self, state: dict | None = None, stop_after: int | None = None):
-        self.state, self.saved, self.stop_after = state, [], stop_after
-
-    def due(self) -> bool:
-        return True
-
-    def save(self, state: dict) -> None:
-        self.saved.append(pickle.loads(pickle.dumps(state)))  # a plain picklable dict
-        if self.stop_after is not None and len(self.saved) == self.stop_after:
-            raise KeyboardInterrupt
-
-
 def test_a_world_models_run_resumes_from_its_last_generation(one_thread):
+    from abshape_cli.agents.checkpoint import Checkpoint, decode
     from abshape_cli.config import override
     from abshape_cli.pipeline import LatentModel, MemoryModel, Upstream, train_world_models
     from abshape_cli.presets import lpsa_preset
@@ -359,13 +343,22 @@ def test_a_world_models_run_resumes_from_its_last_generation(one_thread):
     preset = override(preset, controller=override(preset.controller, generations=3, population=2,
                                                   episodes_per_member=1, mean_episodes=1, max_steps=3))
     whole = train_world_models(preset, 0, upstream, None)
-    stopped = Keeper(stop_after=2)
+    saved: list[tuple[bytes, dict]] = []
+
+    def crash_after_two(data: bytes, progress: dict) -> None:
+        saved.append((data, progress))
+        if len(saved) == 2:
+            raise KeyboardInterrupt  # as if the run were stopped after its second generation
+
     with pytest.raises(KeyboardInterrupt):
-        train_world_models(preset, 0, upstream, None, checkpoint=stopped)
-    assert [s["generation"] for s in stopped.saved] == [0, 1]
-    resumed = Keeper(state=stopped.saved[-1])
-    again = train_world_models(preset, 0, upstream, None, checkpoint=resumed)
-    assert [s["generation"] for s in resumed.saved] == [2]  # only the generation left was played
+        train_world_models(preset, 0, upstream, None, Checkpoint(None, crash_after_two, every_s=0))
+    assert [progress for _, progress in saved] == [{"episode": 1, "episodes": 3}, {"episode": 2, "episodes": 3}]
+    state = decode(saved[-1][0], "the checkpoint")
+    assert state["generation"] == 1 and isinstance(state["cma"], bytes)
+    later: list[dict] = []
+    again = train_world_models(preset, 0, upstream, None,
+                               Checkpoint(state, lambda data, progress: later.append(progress), every_s=0))
+    assert later == [{"episode": 3, "episodes": 3}]  # only the generation left was played
     untimed = [[m for m in run.metrics if m["key"] != "generation_time_s"] for run in (again, whole)]
     assert untimed[0] == untimed[1]  # every episode's return and generation's score, in order
     assert again.artifacts["controller.npz"] == whole.artifacts["controller.npz"]
