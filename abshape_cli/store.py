@@ -53,7 +53,7 @@ def env_name(env: str) -> str:
 
 
 def _a(kind: str) -> str:
-    return f"an {kind}" if kind[:1] in "aeiou" else f"a {kind}"
+    return f"an {kind}" if kind[:1] in "aeiou" or kind == "mdn-rnn" else f"a {kind}"  # "an em-dee-en"
 
 
 def done_stage(store: RunStore, stage_id: str, kind: str) -> dict:

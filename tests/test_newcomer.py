@@ -42,7 +42,8 @@ EXPECTED = {
               "Mountain Car 50,50", "Catcher 20,10,20,10", "Catcher 10,5,10,5",  # partitions (Table 4.1)
               'Mountain Car "position > 0.5"', "Mountain Car mean-return", "Catcher 16",  # goal, reward, repeat
               "Flag Collection 20", "CarRacing 0.0025", "default: --revise", "default: worst", "default: auto",
-              "default: upsa", "e.g. [dqn] learning_rate = 3e-4", *STORE_DEFAULTS],
+              "default: upsa", "e.g. [dqn] learning_rate = 3e-4", "small 30 / paper 1000", "small 16 / paper 64",
+              "small 2 / paper 4", *STORE_DEFAULTS],
     "explore": [*_per_domain(lambda p: p.explore.episodes), "Puddle World 1000", "Catcher 500", "small 20 / paper 100",
                 "Mountain Car 50,50", "Mountain Car 5,5", "Mountain Car 64", "default: 0.1",
                 "default: MountainCar-v0", "default: small", *STORE_DEFAULTS],
@@ -52,7 +53,7 @@ EXPECTED = {
                   f"paper {LPSA_PROFILES['paper'].vae.batches}", "default: auto", *STORE_DEFAULTS],
     "plot": ["figures/mountaincar-curves", "figures/maps", "default: 25", "default: curves", *STORE_DEFAULTS],
     "runs export": ["./export-<id>", *STORE_DEFAULTS],
-    "runs list": ["explore, amdp, solve, vae, train", *STORE_DEFAULTS],
+    "runs list": ["explore, amdp, solve, vae, mdn-rnn, train", *STORE_DEFAULTS],
 }
 
 
@@ -211,7 +212,8 @@ def test_kind_messages_take_the_right_article(cli, tmp_path):
     explored = run_json(cli, "explore", *SMALL, "--episodes", "2")
     assert_user_error(cli, tmp_path / STORE, ["solve", "--amdp", explored["id"]],
                       "is an explore stage, not an amdp stage")
-    assert_user_error(cli, tmp_path / STORE, ["runs", "list", "--kind", "vaes"], "explore, amdp, solve, vae, train")
+    assert_user_error(cli, tmp_path / STORE, ["runs", "list", "--kind", "vaes"],
+                      "explore, amdp, solve, vae, mdn-rnn, train")
 
 
 def test_metrics_csv_writes_whole_numbers_as_integers(cli, tmp_path):
