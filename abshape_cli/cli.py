@@ -157,7 +157,7 @@ ConfigFile = Annotated[Path | None, typer.Option("--config", help="A TOML file o
 
 TILING_HELP = "Flag Collection: k×k tiles as the abstraction (thesis §3.2)."
 ABSTRACTION_HELP = "Flag Collection: tiling or rooms (the map's hand labels); default: none (unshaped), or tiling with --tiling."
-PROFILE_HELP = "CarRacing: small (a 2-core CPU, < 30 min) or paper (Table 5.2)."
+PROFILE_HELP = "CarRacing: small (a 2-core CPU, < 30 min) or paper (Table 5.2; World Models: its ~24 h budget)."
 MAP_HELP = "A map file of your own (with --env abshape/FlagCollection-v0); the format: docs/environments.md."
 Tiling = Annotated[int | None, typer.Option("--tiling", help=TILING_HELP)]
 Abstraction = Annotated[str | None, typer.Option("--abstraction", help=ABSTRACTION_HELP)]
@@ -470,8 +470,8 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
     show(result, as_json)
 
 
-JOBS_HELP = ("Tasks at once for several seeds: worker processes (default: 1), or with --executor ray Ray tasks "
-             "(default: the cluster's CPUs).")
+JOBS_HELP = ("Tasks at once for several seeds (worldmodels: for a generation's episodes): worker processes "
+             "(default: 1), or with --executor ray Ray tasks (default: the cluster's CPUs).")
 EXECUTOR_HELP = ("Where the seeds run: local (this machine) or ray (a Ray cluster: --ray-address or $RAY_ADDRESS; "
                  "neither: a Ray instance on this machine; needs pip install 'abshape\\[ray]'). Only this process "
                  "writes the store either way.")
