@@ -399,3 +399,32 @@ def test_train_worldmodels_from_the_cli(cli, tmp_path):
         assert_user_error(cli, root, ["train", "--method", "worldmodels", *TINY_WM, *TINY_VAE, *args], message)
     assert_user_error(cli, root, ["train", "--method", "lpsa", "--env", CAR, "--vae", stages["vae"]["id"],
                                   "--generations", "3"], "--generations does not apply to --method lpsa")
+
+
+def test_an_interrupted_worldmodels_training_continues_from_its_stored_cma_state(tmp_path, one_thread):
+    from abshape_cli import CODE_VERSION
+    from abshape_cli.config import apply_settings
+    from abshape_cli.presets import lpsa_preset
+    from abshape_cli.stages import train_stage
+    from registry import RunStore
+
+    settings = dict(pair.split("=") for pair in TINY_VAE[1::2] + TINY_WM[3::2] if "=" in pair)
+    preset = apply_settings(lpsa_preset("small"), {**settings, "controller.generations": "3",
+                                                   "controller.population": "2"})
+
+    def stop_at_generation_two(label: str, done: int, total: int) -> None:
+        if label.startswith("worldmodels") and done == 3:
+            raise KeyboardInterrupt  # generation 2 played, its checkpoint not yet saved: 0 and 1's are
+
+    whole = train_stage(RunStore(tmp_path / "a", code_version=CODE_VERSION), "worldmodels", preset, [0])[0]
+    store = RunStore(tmp_path / "b", code_version=CODE_VERSION)
+    with pytest.raises(KeyboardInterrupt):
+        train_stage(store, "worldmodels", preset, [0], report=stop_at_generation_two, checkpoint_every=0)
+    [stopped] = store.stages(kind="train")
+    assert stopped["status"] == "interrupted" and store.checkpoint(stopped["id"]) is not None
+    played: list[int] = []
+    [again] = train_stage(store, "worldmodels", preset, [0], checkpoint_every=0,
+                          report=lambda label, done, total: played.append(done) if "worldmodels" in label else None)
+    assert played == [3] and again["id"] == whole["id"] == stopped["id"]  # only generation 2 played again
+    for key in ("best_score", "final_cma_mean", "episodes", "env_steps"):
+        assert again["summary"][key] == whole["summary"][key]
