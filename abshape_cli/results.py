@@ -23,6 +23,7 @@ from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.report.world_models import GenerationCurve
 from abshape_cli.store import done_stage, env_name
 from registry import RunStore
 
@@ -155,6 +156,13 @@ def episode_curve(store: RunStore, train: dict, label: str | None = None) -> Epi
     returns = metrics_frame(store, train["id"])["return"].dropna().to_numpy()  # a failed episode (NaN) left out
     return EpisodeCurve(env=train["config"]["env"], label=label or run_label(train["config"]), seed=train["seed"],
                         returns=returns, seconds=seconds, window=METHODS[train["config"]["method"]].smoothing)
+
+
+def generation_curve(store: RunStore, train: dict) -> GenerationCurve:
+    """A World Models run's scores per generation (best member, members' mean, CMA mean)."""
+    m = metrics_frame(store, train["id"])
+    columns = {name: m[f"generation_{name}"].dropna().to_numpy() for name in ("best", "mean", "cma_mean")}
+    return GenerationCurve(seed=train["seed"], **columns)
 
 
 def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, method: list[str] | None = None,

@@ -27,7 +27,8 @@ from abshape_cli.envs import CAR_RACING
 from abshape_cli.methods import method as method_entry
 from abshape_cli.presets import lpsa_preset
 from abshape_cli.report.statistics import trailing_means
-from abshape_cli.results import metrics_frame, plot_stage
+from abshape_cli.report.world_models import plot_generations
+from abshape_cli.results import generation_curve, metrics_frame, plot_stage
 from abshape_cli.stages import run_stage, train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
@@ -109,6 +110,9 @@ def reproduce(args: argparse.Namespace) -> None:
             if method == "worldmodels":
                 rows[-1] |= {"summary": run["summary"], "mdn_rnn": store.get(run["parents"][0])["summary"]}
         agents[method] = rows
+        if method == "worldmodels":
+            plot_generations([generation_curve(store, run) for run in runs], figures / "world-models-generations",
+                             f"World Models, {args.profile} profile")
     report["agents"], report["wall_s"] = agents, wall
     print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
           "| agent steps/s (Table 5.3) |\n|---|---|---|---|---|---|---|")
