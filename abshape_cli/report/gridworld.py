@@ -89,7 +89,9 @@ def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = No
             smoothed_ax.plot(x, mean, color=colour, label=name)
             smoothed_ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
             raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour, linewidth=0.5)
-        smoothed_ax.set_title(f"{env}: smoothed (trailing mean of {window} episodes), mean ± 95 % CI")
+        windows = {c.window or window for c in runs}
+        smoothing = f"{window} episodes" if windows == {window} else f"{window} episodes, or as the legend says"
+        smoothed_ax.set_title(f"{env}: smoothed (trailing mean of {smoothing}), mean ± 95 % CI")
         raw_ax.set_title(f"{env}: unsmoothed, mean across seeds")
         for ax in (smoothed_ax, raw_ax):
             ax.set_xlabel("episode")
