@@ -762,12 +762,15 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
          window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
          figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
+         stats: Annotated[bool, typer.Option("--stats", help="Also print each curve's statistics over its seeds: mean ± 95 % t interval, interquartile mean and probability of improvement over the baseline, with stratified bootstrap 95 % intervals (docs/statistics.md).")] = False,
+         baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: dqn where present, else the first group).")] = None,
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
     """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.
 
     One curve per configuration (everything but the seed) and code version: runs that differ in any
-    value are never averaged together; the legend names the values in which the curves differ."""
+    value are never averaged together; the legend names the values in which the curves differ. With
+    --stats, a table of each curve's best 100-episode mean and mean return over the run."""
     with user_errors():
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
@@ -775,9 +778,13 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
         from abshape_cli.envs import env_family
 
         _check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where, "label": label,
-                                       "merge_versions": merge_versions or None, "tiling": tiling,
-                                       "abstraction": abstraction, "map_file": map_file, "store": store})
+                                       "merge_versions": merge_versions or None, "stats": stats or None,
+                                       "baseline": baseline, "tiling": tiling, "abstraction": abstraction,
+                                       "map_file": map_file, "store": store})
+        if baseline is not None and not stats:
+            raise AbshapeError("--baseline chooses the group --stats compares with; add --stats")
         groups: list = []
+        statistics: list[dict] | None = None
         if figure == "maps":
             from abshape_cli import results
 
@@ -797,18 +804,50 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
             from abshape_cli.store import existing_store
 
             run_store = existing_store(store, read_only=True)
-            paths, groups = _writing(out, lambda: results.plot_stage(
-                run_store, run_ids, env, out, window, figure, method=method, where=filters, label_keys=label,
-                merge_versions=merge_versions))
+            groups = results.plotted_groups(run_store, run_ids, env, figure, method=method, where=filters,
+                                            label_keys=label, merge_versions=merge_versions)
+            if stats:
+                statistics = results.group_statistics(run_store, groups, baseline)
+            paths = _writing(out, lambda: results.draw_groups(run_store, groups, out, window, figure))
     if as_json:
-        typer.echo(json.dumps({"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}, indent=2))
+        answer = {"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}
+        typer.echo(json.dumps(answer if statistics is None else {**answer, "statistics": statistics}, indent=2))
     else:
         typer.echo("\n".join([*(f"{g.label}: n={len(g.runs)}, seeds {','.join(map(str, g.seeds))}" for g in groups),
                               *(f"wrote {p}" for p in paths)]))
+        if statistics is not None:
+            _print_statistics(statistics)
+
+
+def _print_statistics(statistics: list[dict]) -> None:
+    """``plot --stats``: a rich table per group, a row per score."""
+    from rich.markup import escape
+
+    from abshape_cli.results import SCORES
+
+    def interval(estimate: dict | None, digits: int) -> str:
+        if estimate is None or estimate["value"] is None:
+            return "—"
+        if estimate["low"] is None:
+            return f"{estimate['value']:.{digits}f}"
+        return f"{estimate['value']:.{digits}f} [{estimate['low']:.{digits}f}, {estimate['high']:.{digits}f}]"
+
+    for row in statistics:
+        seeds = ",".join(map(str, row["seeds"]))
+        table = Table(title=escape(f"{row['label']} on {row['env']}: {len(row['seeds'])} seeds ({seeds}); 95 % intervals"),
+                      title_justify="left")
+        for column in ("score", "mean ± t", "IQM [bootstrap]", f"P(> {row['baseline']}) [bootstrap]"):
+            table.add_column(escape(column))
+        for key, name in SCORES.items():
+            score = row["scores"][key]
+            spread = "" if score["half_width"] is None else f" ± {score['half_width']:.1f}"
+            table.add_row(name, f"{score['mean']:.1f}{spread}", escape(interval(score["iqm"], 1)),
+                          escape(interval(score["improvement"], 2)))
+        Console().print(table)
 
 
 FIGURE_OPTIONS = {"maps": (), "partition": ("env", "tiling", "abstraction", "map_file"),
-                  "curves": ("run_ids", "env", "method", "where", "label", "merge_versions", "store")}
+                  "curves": ("run_ids", "env", "method", "where", "label", "merge_versions", "stats", "baseline", "store")}
 """The options each ``plot --figure`` reads (``timing`` as ``curves``); every other one is refused."""
 
 

@@ -23,6 +23,7 @@ from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
+from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
 from abshape_cli.store import done_stage, env_name
 from registry import RunStore
 
@@ -212,28 +213,94 @@ def default_figure(env: str | None, figure: str) -> Path:
     return Path("figures") / (f"{env_name(env).lower()}-{figure}" if env else figure)
 
 
-def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path | None, window: int,
-               figure: str = "curves", *, method: list[str] | None = None, where: dict[str, str] | None = None,
-               label_keys: list[str] | None = None, merge_versions: bool = False) -> tuple[list[Path], list[RunGroup]]:
-    """``curves``: Fig 4.4 for control runs, Fig 3.3 for Q(λ) runs, Fig 5.10 for CarRacing; ``timing``:
-    Fig 3.4. One curve per :class:`RunGroup`; runs of different families have different axes, so one
-    figure holds one family. ``out`` None: :func:`default_figure`. Returns the files written and the
-    groups drawn."""
+def plotted_groups(store: RunStore, run_ids: list[str] | None, env: str | None, figure: str = "curves", *,
+                   method: list[str] | None = None, where: dict[str, str] | None = None,
+                   label_keys: list[str] | None = None, merge_versions: bool = False) -> list[RunGroup]:
+    """The groups of runs one ``figure`` draws, one curve each (:func:`group_runs`); runs of different
+    families have different axes, so one figure holds one family."""
     if figure not in ("curves", "timing"):
         raise AbshapeError(f"unknown figure '{figure}'; choose one of: {', '.join(FIGURES)}")
     runs = select_runs(store, run_ids, env, method=method, where=where)
-    if out is None:
-        envs = sorted({run["config"]["env"] for run in runs})
-        out = default_figure(envs[0] if len(envs) == 1 else None, figure)
     families = sorted({env_family(run["config"]["env"]) for run in runs})
     if len(families) > 1:
         raise AbshapeError(f"these runs are of different kinds ({', '.join(families)}) with different axes; "
                            "plot them apart with --env")
-    draw, kinds = FAMILY_FIGURES[families[0]]
-    if figure not in kinds:
+    if figure not in FAMILY_FIGURES[families[0]][1]:
         raise AbshapeError(f"--figure {figure} is Fig 3.4, for Q(λ) runs on Flag Collection")
-    groups = group_runs(runs, label_keys=label_keys, merge_versions=merge_versions)
-    return draw(store, groups, out, window, figure), groups
+    return group_runs(runs, label_keys=label_keys, merge_versions=merge_versions)
+
+
+def draw_groups(store: RunStore, groups: list[RunGroup], out: Path | None, window: int,
+                figure: str = "curves") -> list[Path]:
+    """Draw :func:`plotted_groups`' groups; ``out`` None: :func:`default_figure`. Returns the files written."""
+    if out is None:
+        envs = sorted({g.config["env"] for g in groups})
+        out = default_figure(envs[0] if len(envs) == 1 else None, figure)
+    draw, _ = FAMILY_FIGURES[env_family(groups[0].config["env"])]
+    return draw(store, groups, out, window, figure)
+
+
+def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path | None, window: int,
+               figure: str = "curves", *, method: list[str] | None = None, where: dict[str, str] | None = None,
+               label_keys: list[str] | None = None, merge_versions: bool = False) -> tuple[list[Path], list[RunGroup]]:
+    """``curves``: Fig 4.4 for control runs, Fig 3.3 for Q(λ) runs, Fig 5.10 for CarRacing; ``timing``:
+    Fig 3.4. One curve per :class:`RunGroup`. Returns the files written and the groups drawn."""
+    groups = plotted_groups(store, run_ids, env, figure, method=method, where=where, label_keys=label_keys,
+                            merge_versions=merge_versions)
+    return draw_groups(store, groups, out, window, figure), groups
+
+
+# -- statistics of the groups (``plot --stats``) -------------------------------------------------------
+
+SCORES = {"best_mean_100": "best 100-episode mean", "mean_return": "mean return over the run"}
+"""The per-seed scores ``plot --stats`` summarises: the best trailing 100-episode mean (the whole run's
+mean where a run has fewer episodes) and the mean of every training episode's return (the area under
+the reward-per-episode curve, divided by the episodes)."""
+
+
+def run_scores(store: RunStore, run: dict) -> dict[str, float]:
+    """A training run's :data:`SCORES`, from its unshaped returns."""
+    returns = metrics_frame(store, run["id"])["return"].to_numpy()
+    return {"best_mean_100": float(trailing_means(returns, 100).max()), "mean_return": float(returns.mean())}
+
+
+def baseline_groups(groups: list[RunGroup], baseline: str | None = None) -> dict[str, RunGroup]:
+    """Environment → the group the others are compared with there: the one labelled or of the method
+    ``baseline``, else the DQN group (the plain ``dqn`` one if there are several), else the first."""
+    chosen = {}
+    for env in dict.fromkeys(g.config["env"] for g in groups):
+        mine = [g for g in groups if g.config["env"] == env]
+        if baseline is not None:
+            named = [g for g in mine if g.label == baseline] or [g for g in mine if g.config["method"] == baseline]
+            if not named:
+                raise AbshapeError(f"--baseline {baseline} names no group on {env}; give one of: "
+                                   + ", ".join(g.label for g in mine))
+        else:
+            named = [g for g in mine if g.label == "dqn"] or [g for g in mine if g.config["method"] == "dqn"] or mine
+        chosen[env] = named[0]
+    return chosen
+
+
+def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | None = None) -> list[dict]:
+    """Per group and :data:`SCORES` entry: mean ± the half-width of its 95 % t interval, the interquartile
+    mean with its bootstrap 95 % interval, and P(a run of the group scores higher than one of the
+    environment's baseline group, :func:`baseline_groups`) with its interval (None for the baseline itself)."""
+    bases = baseline_groups(groups, baseline)
+    scores = {id(g): [run_scores(store, run) for run in g.runs] for g in groups}
+    table = []
+    for group in groups:
+        base = bases[group.config["env"]]
+        row: dict = {"label": group.label, "env": group.config["env"], "method": group.config["method"],
+                     "seeds": group.seeds, "baseline": base.label, "scores": {}}
+        for key in SCORES:
+            mine = np.array([s[key] for s in scores[id(group)]])
+            theirs = np.array([s[key] for s in scores[id(base)]])
+            mean, half = (float(v[0]) for v in mean_ci(mine[:, None]))
+            improvement = None if group is base else probability_of_improvement((mine, theirs)).as_json()
+            row["scores"][key] = {"mean": mean, "half_width": half if np.isfinite(half) else None,
+                                  "iqm": iqm(mine).as_json(), "improvement": improvement}
+        table.append(row)
+    return table
 
 
 def steps_table(groups: list[RunGroup], out: Path) -> Path:

@@ -11,10 +11,11 @@ UPSA they include exploration (the curve's offset).
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import stats
 
 
@@ -154,14 +155,14 @@ def _bootstrap(statistic: Callable[..., np.ndarray], samples: list[np.ndarray], 
     return Estimate(value, float(ci.low), float(ci.high))
 
 
-def iqm(*tasks, seed: int = BOOTSTRAP_SEED) -> Estimate:
+def iqm(*tasks: ArrayLike, seed: int = BOOTSTRAP_SEED) -> Estimate:
     """The interquartile mean of the per-seed scores of one or more tasks taken together (each argument
     one task's scores; missing ones, nan, left out), with its stratified bootstrap 95 % interval. Scores
     of several tasks are pooled as they are, so give them on a common scale."""
     return _bootstrap(lambda *s: interquartile_mean(np.concatenate(s, axis=-1)), [_finite(t) for t in tasks], seed)
 
 
-def probability_of_improvement(*pairs: tuple[Sequence[float], Sequence[float]], seed: int = BOOTSTRAP_SEED) -> Estimate:
+def probability_of_improvement(*pairs: tuple[ArrayLike, ArrayLike], seed: int = BOOTSTRAP_SEED) -> Estimate:
     """P(X > Y): the chance that a run of method X scores higher than a run of method Y on the same
     task, ties counting a half, averaged over the tasks; each argument is one task's (X's scores, Y's
     scores). With its stratified bootstrap 95 % interval. 0.5 is no difference; it needs no common scale

@@ -1,0 +1,67 @@
+"""``abshape plot --stats``: per group, mean ± t, IQM and P(improvement over the baseline), each with its interval."""
+
+import numpy as np
+import pytest
+
+from abshape_cli import CODE_VERSION
+from cli_helpers import STORE, assert_user_error, run_json
+from registry import RunStore
+
+DQN = [[-12.0, -10.0, -8.0], [-11.0, -11.0, -11.0], [-30.0, -10.0, -5.0], [-9.0, -9.0, -9.0]]
+MRL = [[0.0, 1.0, 2.0], [3.0, 3.0, 3.0], [-1.0, 0.0, 1.0], [5.0, 6.0, 7.0]]
+"""Returns per seed: every MRL run beats every DQN run."""
+
+
+def _store(root, runs: dict[str, list[list[float]]]) -> None:
+    """A store holding finished training runs with the given returns (no training: the numbers are known)."""
+    store = RunStore(root, code_version=CODE_VERSION)
+    for method, seeds in runs.items():
+        for seed, returns in enumerate(seeds):
+            sid = store.start("train", {"method": method, "env": "CartPole-v1", "seed": seed}, seed=seed)
+            store.add_metrics(sid, [{"step": i, "key": key, "value": value} for i, r in enumerate(returns)
+                                    for key, value in (("return", r), ("time_s", i + 1.0), ("env_steps", 10 * i))])
+            store.finish(sid, duration_s=len(returns))
+    store.close()
+
+
+@pytest.fixture
+def two_methods(tmp_path):
+    _store(tmp_path / STORE, {"dqn": DQN, "mrl": MRL})
+    return tmp_path / STORE
+
+
+def test_stats_give_mean_iqm_and_improvement_over_dqn(cli, two_methods):
+    answer = run_json(cli, "plot", "--stats", "--out", "f", "--window", "1")
+    rows = {row["label"]: row for row in answer["statistics"]}
+    assert set(rows) == {"dqn", "mrl"} and all(row["baseline"] == "dqn" for row in rows.values())
+    assert rows["mrl"]["seeds"] == [0, 1, 2, 3]
+    mrl = rows["mrl"]["scores"]
+    # a run of 3 episodes: its best 100-episode mean is its whole mean: 1, 3, 0, 6
+    assert mrl["best_mean_100"]["mean"] == pytest.approx(2.5)
+    sd = np.std([1.0, 3.0, 0.0, 6.0], ddof=1)
+    assert mrl["best_mean_100"]["half_width"] == pytest.approx(3.182446 * sd / 2, rel=1e-5)  # t(0.975, 3)
+    assert mrl["best_mean_100"]["iqm"]["value"] == pytest.approx(2.0)  # the middle two of 0, 1, 3, 6
+    assert mrl["best_mean_100"]["improvement"] == {"value": 1.0, "low": 1.0, "high": 1.0}
+    assert mrl["mean_return"]["improvement"]["value"] == 1.0
+    assert rows["dqn"]["scores"]["mean_return"]["improvement"] is None  # the baseline itself
+    low, high = (mrl["mean_return"]["iqm"][k] for k in ("low", "high"))
+    assert low <= mrl["mean_return"]["iqm"]["value"] <= high
+    assert run_json(cli, "plot", "--stats", "--out", "f", "--window", "1")["statistics"] == answer["statistics"]
+
+
+def test_baseline_by_method_or_label_and_the_table(cli, two_methods):
+    rows = run_json(cli, "plot", "--stats", "--baseline", "mrl", "--out", "f", "--window", "1")["statistics"]
+    dqn = next(row for row in rows if row["label"] == "dqn")
+    assert dqn["baseline"] == "mrl" and dqn["scores"]["best_mean_100"]["improvement"]["value"] == 0.0
+    code, out, err = cli("plot", "--stats", "--out", "f", "--window", "1")
+    assert code == 0, err
+    assert "mrl on CartPole-v1: 4 seeds (0,1,2,3)" in out and "IQM [bootstrap]" in out
+    assert "1.00 [1.00, 1.00]" in out and "P(> dqn)" in out
+
+
+def test_baseline_mistakes_are_one_line_errors(cli, two_methods, tmp_path):
+    assert_user_error(cli, two_methods, ["plot", "--stats", "--baseline", "upsa", "--out", "f"],
+                      "--baseline upsa names no group on CartPole-v1; give one of: dqn, mrl")
+    assert not list(tmp_path.glob("f.*"))  # refused before drawing
+    assert_user_error(cli, two_methods, ["plot", "--baseline", "dqn", "--out", "f"], "add --stats")
+    assert_user_error(cli, two_methods, ["plot", "--figure", "maps", "--stats"], "--stats")
