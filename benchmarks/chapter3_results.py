@@ -5,11 +5,15 @@ For each map, shaping scale ω and abstraction it trains (or reuses, from the ru
 reports: the mean return over the whole run (area under the reward-per-episode curve, divided by the
 episodes), the trailing 100-episode mean at the end, the episode at which that mean first comes within
 5 % of the map's optimal return, and the wall time of a run (AMDP built and solved, then every episode;
-Fig 3.4), each as mean ± 95 % CI (Student t). The optimal return is computed by breadth-first search
+Fig 3.4), each as mean ± 95 % CI (Student t); and the interquartile mean of the mean return over the
+run with the probability that a seed beats a seed of unshaped Q(λ) on it, each with its stratified
+bootstrap 95 % interval (docs/statistics.md). The optimal return is computed by breadth-first search
 over (cell, flags) states. ω = 20 is the thesis's (§3.4); ω = 1 is ours, measured beside it.
 
 Run: `make results-ch3`, or e.g. `python benchmarks/chapter3_results.py --maps Standard --seeds 0-2`
 (`--quick`, for CI: Standard and Open, 2 seeds × 5 episodes, into a temporary store).
+`--tables-from docs/results/chapter3.json` prints the tables again from the stored per-seed numbers,
+without a store or any training.
 """
 
 from __future__ import annotations
@@ -26,13 +30,13 @@ from abshape_cli.config import override, parse_seeds
 from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
 from abshape_cli.presets import flag_preset
 from abshape_cli.report.gridworld import plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.report.statistics import trailing_means
+from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import episode_curve
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, outputs, pick
+from quick import add_quick, add_tables_from, outputs, pick
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as
@@ -72,6 +76,37 @@ def variants(name: str, omegas: list[float]):
             yield f"{k}×{k} tiles", omega, override(flag_preset(env, tile=k), omega=omega)
 
 
+UNSHAPED = "Q(λ)"
+"""The row every shaped one is compared with."""
+
+
+def print_header(name: str, optimum: float) -> None:
+    print(f"\n### {name} (optimal return {optimum:g})\n")
+    print("| ω | abstraction | mean return over the run | final 100-episode mean | episode within 5 % of "
+          "optimal (seeds) | run time incl. AMDP + solve (s) | IQM of the mean return over the run | "
+          f"P(mean return over the run > {UNSHAPED}'s) |")
+    print("|---|---|---|---|---|---|---|---|")
+
+
+def print_row(key: str, numbers: dict, unshaped: dict) -> None:
+    """A map's row for one abstraction (``key``: ``Q(λ)``, ``rooms ω=20``, ``3×3 tiles ω=1``), its
+    improvement measured against the ``unshaped`` row's numbers."""
+    label, _, omega = key.partition(" ω=")
+    hits = [e for e in numbers["episode_reached"] if e is not None]
+    improvement = "—" if key == UNSHAPED else \
+        probability_of_improvement((numbers["mean_return"], unshaped["mean_return"])).text(2)
+    print(f"| {omega or '—'} | {label} | {ci(numbers['mean_return'])} | {ci(numbers['final_mean_100'])} | "
+          f"{ci(hits)} ({len(hits)} of {len(numbers['episode_reached'])}) | {ci(numbers['seconds'])} | "
+          f"{iqm(numbers['mean_return']).text()} | {improvement} |", flush=True)
+
+
+def print_tables(report: dict) -> None:
+    for name, rows in report["maps"].items():
+        print_header(name, rows["optimal_return"])
+        for key, numbers in rows["runs"].items():
+            print_row(key, numbers, rows["runs"][UNSHAPED])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
@@ -82,8 +117,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=None, help="Episodes per run [preset: 1000] (--quick: 5)")
     parser.add_argument("--figures", default="docs/figures")
     parser.add_argument("--json", default="docs/results/chapter3.json")
+    add_tables_from(parser)
     add_quick(parser)
     args = parser.parse_args()
+    if args.tables_from:
+        print_tables(json.loads(Path(args.tables_from).read_text()))
+        return
     args.maps = pick(args.maps, args.quick, "Standard,Open", ",".join(MAPS))
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
@@ -102,10 +141,7 @@ def reproduce(args: argparse.Namespace) -> None:
     for name in args.maps.split(","):
         optimum = optimal_return(load_layout(name))
         rows = report["maps"][name] = {"optimal_return": optimum, "runs": {}}
-        print(f"\n### {name} (optimal return {optimum:g})\n")
-        print("| ω | abstraction | mean return over the run | final 100-episode mean | episode within 5 % of "
-              "optimal (seeds) | run time incl. AMDP + solve (s) |")
-        print("|---|---|---|---|---|---|")
+        print_header(name, optimum)
         for label, omega, config in variants(name, omegas):
             config = override(config, qlambda=override(config.qlambda, episodes=args.episodes))
             runs = train_stage(store, "qlambda", config, seeds, jobs=args.jobs)
@@ -120,11 +156,9 @@ def reproduce(args: argparse.Namespace) -> None:
                        "seconds": [c.seconds for c in group],
                        "env_steps": [r["summary"]["env_steps"] for r in runs],
                        "steps_per_s": [r["summary"]["steps_per_s"] for r in runs]}
-            rows["runs"][f"{label} ω={omega:g}" if omega is not None else label] = numbers
-            hits = [e for e in reached if e is not None]
-            print(f"| {'—' if omega is None else f'{omega:g}'} | {label} | {ci(numbers['mean_return'])} | "
-                  f"{ci(numbers['final_mean_100'])} | {ci(hits)} ({len(hits)} of {len(reached)}) | "
-                  f"{ci(numbers['seconds'])} |", flush=True)
+            key = f"{label} ω={omega:g}" if omega is not None else label
+            rows["runs"][key] = numbers
+            print_row(key, numbers, rows["runs"][UNSHAPED])  # Q(λ) comes first (variants())
     paths = plot_maps({name: load_layout(name) for name in MAPS}, figures / "figure-3-1")
     standard = load_layout("Standard")
     paths += plot_partition(standard, tile_partition(standard, 7), "Standard: 7×7 tiles", figures / "figure-3-2")

@@ -6,12 +6,16 @@ return to the domain's threshold, the wall-clock time and environment steps unti
 exploration, AMDP building and solving), the best 100-episode mean, and the area under the
 reward-against-time curve up to the fastest method's finish (mean return over that time), each as
 mean ± 95 % CI (Student t) over the seeds; then §4.6's claims as differences of those per-seed numbers
-between methods, with Welch 95 % intervals. Thresholds are ours: Mountain Car's −110 is the usual
-"solved" mark; Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
+between methods, with Welch 95 % intervals; and the interquartile mean of the early return and of the
+best mean with the probability of improvement over DQN, each with its stratified bootstrap 95 %
+interval (docs/statistics.md). Thresholds are ours: Mountain Car's −110 is the usual "solved" mark;
+Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
 
 Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
 `python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`
 (`--quick`, for CI: every domain, method and an extra UPSA variant at a few episodes, into a temporary store).
+`--tables-from docs/results/chapter4.json` prints the tables again from the stored per-seed numbers,
+without a store or any training.
 """
 
 from __future__ import annotations
@@ -26,12 +30,12 @@ import numpy as np
 from abshape_cli.config import ControlPreset, override, parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.curves import mean_ci, step_at
-from abshape_cli.report.statistics import difference, reaching
+from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, reaching
 from abshape_cli.results import metrics_frame, plot_stage, upstream
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from machine import describe
-from quick import add_quick, outputs, pick, tiny_control
+from quick import add_quick, add_tables_from, outputs, pick, tiny_control
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -106,6 +110,65 @@ def print_comparisons(envs: dict) -> None:
             print(f"| {env} | {a.upper()} − {b.upper()} | " + " | ".join(cells) + " |")
 
 
+ROBUST = {"mean_return_until_cut": "early return", "best_mean": "best 100-episode mean"}
+"""The per-seed numbers whose IQM and probability of improvement over DQN the last table gives."""
+
+
+def row_label(key: str) -> str:
+    """A method key as the tables name it: ``UPSA``, ``UPSA omega-0.1``."""
+    method, _, variant = key.partition(" ")
+    return f"{method.upper()} {variant}".strip()
+
+
+def print_domain(env: str, domain: dict) -> None:
+    """A domain's table: each method's seeds reaching the threshold and its per-seed numbers, mean ± t."""
+    print(f"\n### {env} (threshold {domain['threshold']:g}, time axis cut at {domain['cut_s']:.0f} s)\n")
+    print("| method | seeds reaching | time to reach (s) | env steps to reach | best 100-episode mean | "
+          "mean return until the cut (AUC / time) | time for all episodes (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for key, data in domain["methods"].items():
+        rows = data["runs"]
+        print(f"| {row_label(key)} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
+              f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
+              f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
+              f"{ci([r['finish_s'] for r in rows])} |", flush=True)
+
+
+def print_robust(envs: dict) -> None:
+    """Per domain and method: the interquartile mean of each :data:`ROBUST` number and the probability
+    that a seed of the method beats a seed of DQN on it, with stratified bootstrap 95 % intervals; then
+    P(improvement) over all the domains together (each domain's resampled on its own)."""
+    print("\n### Interquartile mean and probability of improvement over DQN (stratified bootstrap 95 % CI)\n")
+    print("| domain | method | " + " | ".join(f"IQM {name} | P({name} > DQN's)" for name in ROBUST.values()) + " |")
+    print("|---|---|" + "---|---|" * len(ROBUST))
+
+    def scores(env: str, key: str, metric: str):
+        return [r[metric] for r in envs[env]["methods"][key]["runs"]]
+
+    for env, domain in envs.items():
+        for key in domain["methods"]:
+            cells = []
+            for metric in ROBUST:
+                p = probability_of_improvement((scores(env, key, metric), scores(env, "dqn", metric)))
+                cells += [iqm(scores(env, key, metric)).text(), "—" if key == "dqn" else p.text(2)]
+            print(f"| {env} | {row_label(key)} | " + " | ".join(cells) + " |")
+    if len(envs) > 1:
+        for key in [k for k in METHODS if k != "dqn" and all(k in d["methods"] for d in envs.values())]:
+            cells = []
+            for metric in ROBUST:
+                pairs = [(scores(env, key, metric), scores(env, "dqn", metric)) for env in envs]
+                p = probability_of_improvement(*pairs)
+                cells += ["—", p.text(2)]
+            print(f"| all {len(envs)} domains | {key.upper()} | " + " | ".join(cells) + " |")
+
+
+def print_tables(report: dict) -> None:
+    for env, domain in report["envs"].items():
+        print_domain(env, domain)
+    print_comparisons(report["envs"])
+    print_robust(report["envs"])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", default="abshape-runs")
@@ -119,8 +182,12 @@ def main() -> None:
                              "(--quick: MountainCar-v0:omega-0.1)")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
+    add_tables_from(parser)
     add_quick(parser)
     args = parser.parse_args()
+    if args.tables_from:
+        print_tables(json.loads(Path(args.tables_from).read_text()))
+        return
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
     args.episodes = pick(args.episodes, args.quick, 2, None)
@@ -165,18 +232,9 @@ def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None
                              "finish_s": float(c["seconds"][-1]), "explore_s": c["explore_s"],
                              "coverage": c["coverage"]})
             domain["methods"][key]["runs"] = rows
-        print(f"\n### {env} (threshold {THRESHOLDS[env]:g}, time axis cut at {t_end:.0f} s)\n")
-        print("| method | seeds reaching | time to reach (s) | env steps to reach | best 100-episode mean | "
-              "mean return until the cut (AUC / time) | time for all episodes (s) |")
-        print("|---|---|---|---|---|---|---|")
-        for key, data in domain["methods"].items():
-            rows = data["runs"]
-            method, _, variant = key.partition(" ")
-            print(f"| {method.upper()} {variant} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
-                  f"{ci([r['seconds'] for r in rows])} | {ci([r['env_steps'] for r in rows])} | "
-                  f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
-                  f"{ci([r['finish_s'] for r in rows])} |", flush=True)
+        print_domain(env, domain)
     print_comparisons(report["envs"])
+    print_robust(report["envs"])
     paths, _ = plot_stage(store, ids, None, Path(args.figure), 25)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2, default=float))

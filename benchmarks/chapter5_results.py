@@ -4,10 +4,14 @@ Figs 5.5–5.7 (VAE), Fig 5.10 and Table 5.3, and the speed numbers.
 Profiles (abshape_cli/presets.py): ``small`` runs everything on a 2-core CPU in under 30 minutes; it
 shows that each stage works and what the shaping does early on, not the thesis's scores. ``paper`` is
 Table 5.2 (8 000 episodes per agent) for a GPU machine. Reports, per agent: episodes, agent steps,
-best and final 10-episode mean return, agent steps per second (Table 5.3); and the VAE's loss and
-batches per second. Run: `make results-ch5` (small), or
+best and final 10-episode mean return, agent steps per second (Table 5.3), the interquartile mean of
+the mean return over the run and the probability that a seed beats a seed of the unshaped DQN on it,
+each with its stratified bootstrap 95 % interval (docs/statistics.md); and the VAE's loss and batches
+per second. Run: `make results-ch5` (small), or
 `python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
 small profile shrunk to 2 rollouts, 3 VAE batches of 8 and 2 episodes per agent, 1 seed, into a temporary store).
+`--tables-from docs/results/chapter5-small.json` prints the agents' table again from the stored
+per-seed numbers, without a store or any training.
 """
 
 from __future__ import annotations
@@ -21,13 +25,13 @@ from abshape_cli.config import LPSAPreset, override, parse_seeds
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.methods import method as method_entry
 from abshape_cli.presets import lpsa_preset
-from abshape_cli.report.statistics import trailing_means
+from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import metrics_frame, plot_stage
 from abshape_cli.stages import run_stage, train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, outputs, pick
+from quick import add_quick, add_tables_from, outputs, pick
 
 
 def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
@@ -37,6 +41,21 @@ def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
     return override(config, rollouts=override(config.rollouts, episodes=2, steps=10),
                     vae=override(config.vae, batch_size=8, batches=3, snapshots=(1, 3)),
                     abstract=override(config.abstract, **agent), ground=override(config.ground, **agent))
+
+
+def print_agents(agents: dict[str, list[dict]]) -> None:
+    """Per agent: its per-seed numbers, mean ± t; the IQM of the mean return over the run and
+    P(its mean return > the unshaped DQN's), with stratified bootstrap 95 % intervals."""
+    print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
+          "| agent steps/s (Table 5.3) | IQM of the mean return over the run | P(mean return over the run > "
+          "DQN's) |\n|---|---|---|---|---|---|---|---|---|")
+    dqn = [r["mean_return"] for r in agents["dqn"]]
+    for method, rows in agents.items():
+        returns = [r["mean_return"] for r in rows]
+        improvement = "—" if method == "dqn" else probability_of_improvement((returns, dqn)).text(2)
+        print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | {ci(returns)} | "
+              f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
+              f"{ci([r['steps_per_s'] for r in rows])} | {iqm(returns).text()} | {improvement} |")
 
 
 def main() -> None:
@@ -49,8 +68,12 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=10, help="smoothing of Fig 5.10 (thesis: 200)")
     parser.add_argument("--figures", default="docs/figures/chapter5")
     parser.add_argument("--json", default="docs/results/chapter5-small.json")
+    add_tables_from(parser)
     add_quick(parser)
     args = parser.parse_args()
+    if args.tables_from:
+        print_agents(json.loads(Path(args.tables_from).read_text())["agents"])
+        return
     args.seeds = pick(args.seeds, args.quick, "0", "0-2")
     args.jobs = pick(args.jobs, args.quick, 1, 2)
     with outputs(args, store="store", figures="figures", json="chapter5.json"):
@@ -97,13 +120,7 @@ def reproduce(args: argparse.Namespace) -> None:
                          "mean_return": float(returns.mean()), "steps_per_s": run["summary"]["steps_per_s"]})
         agents[method] = rows
     report["agents"], report["wall_s"] = agents, wall
-    print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
-          "| agent steps/s (Table 5.3) |\n|---|---|---|---|---|---|---|")
-    for method, rows in agents.items():
-        print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | "
-              f"{ci([r['mean_return'] for r in rows])} | "
-              f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
-              f"{ci([r['steps_per_s'] for r in rows])} |")
+    print_agents(agents)
     paths, _ = plot_stage(store, ids, CAR_RACING, figures / "figure-5-10", args.window)
     print("\nwall times (s):", {k: round(v) for k, v in wall.items()}, "\nfigures:", *paths)
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

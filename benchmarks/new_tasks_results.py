@@ -4,10 +4,13 @@ Each task runs through the same path as ``abshape train --env <id> --partitions 
 preset of ours (``abshape_cli.presets.task_preset``: every value chosen before any run on these tasks)
 plus the three things only the user can give, the partitions and the goal. Nothing here was tuned on
 the seeds it reports. Writes docs/figures/new-tasks.{png,pdf} and docs/results/new-tasks.json, and
-prints the markdown table of docs/results-new-tasks.md.
+prints the markdown table of docs/results-new-tasks.md: per task and method the means and interquartile
+means (stratified bootstrap 95 % intervals) of the per-seed numbers, and UPSA against DQN as a Welch
+interval and as the probability of improvement (docs/statistics.md).
 
     python benchmarks/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2
     python benchmarks/new_tasks_results.py --quick          # a few episodes, a temporary store
+    python benchmarks/new_tasks_results.py --tables-from docs/results/new-tasks.json  # no store, no training
 """
 
 from __future__ import annotations
@@ -22,10 +25,11 @@ import numpy as np
 from abshape_cli import CODE_VERSION
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.presets import preset
-from abshape_cli.report.statistics import difference, trailing_means
+from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import metrics_frame, plot_stage
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from quick import add_tables_from
 
 TASKS = {
     # Acrobot's height −cos θ1 − cos(θ1 + θ2) > 1 is its own termination condition, written on the
@@ -70,7 +74,11 @@ def main() -> None:
     parser.add_argument("--figure", default="docs/figures/new-tasks")
     parser.add_argument("--json", default="docs/results/new-tasks.json")
     parser.add_argument("--quick", action="store_true", help="3 episodes, 2 seeds, a temporary store (CI)")
+    add_tables_from(parser)
     args = parser.parse_args()
+    if args.tables_from:
+        print_table(json.loads(Path(args.tables_from).read_text()))
+        return
     with tempfile.TemporaryDirectory() as scratch:
         if args.quick:
             args.store, args.seeds, args.episodes, args.explore_episodes, args.jobs = f"{scratch}/store", "0-1", 3, 3, 1
@@ -100,17 +108,32 @@ def run(args) -> None:
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(report, indent=2))
     print(f"code version {CODE_VERSION}; seeds {args.seeds}; wrote {', '.join(map(str, paths))}, {args.json}")
-    print("| task | method | mean return, all episodes | best 100-episode mean | final 100-episode mean |")
-    print("|---|---|---|---|---|")
+    print_table(report)
+
+
+SCORES = ("mean_return", "best_mean_100")
+"""The per-seed numbers whose IQM and probability of improvement the table gives."""
+
+
+def print_table(report: dict) -> None:
+    """Per task and method the mean of each per-seed number (and the IQM of :data:`SCORES`, with its
+    stratified bootstrap 95 % interval); then UPSA − DQN (Welch 95 %) and P(UPSA > DQN) [bootstrap 95 %]."""
+    print("| task | method | mean return, all episodes | best 100-episode mean | final 100-episode mean | "
+          "IQM of the mean return [95 % CI] | IQM of the best 100-episode mean [95 % CI] |")
+    print("|---|---|---|---|---|---|---|")
     for env, task in report["tasks"].items():
         for m in METHODS:
             rows = task[m]["runs"]
-            cells = [np.mean([r[k] for r in rows]) for k in ("mean_return", "best_mean_100", "final_mean_100")]
-            print(f"| {env} | {m} | " + " | ".join(f"{c:.1f}" for c in cells) + " |")
+            cells = [f"{np.mean([r[k] for r in rows]):.1f}" for k in ("mean_return", "best_mean_100", "final_mean_100")]
+            cells += [iqm([r[k] for r in rows]).text() for k in SCORES]
+            print(f"| {env} | {m} | " + " | ".join(cells) + " |")
         d = task["upsa_minus_dqn"]
         print(f"| {env} | UPSA − DQN (Welch 95 %) | {d['mean_return']['difference']:+.1f} ± "
               f"{d['mean_return']['half_width']:.1f} | {d['best_mean_100']['difference']:+.1f} ± "
-              f"{d['best_mean_100']['half_width']:.1f} | |")
+              f"{d['best_mean_100']['half_width']:.1f} | | | |")
+        p = [probability_of_improvement(([r[k] for r in task["upsa"]["runs"]], [r[k] for r in task["dqn"]["runs"]]))
+             for k in SCORES]
+        print(f"| {env} | P(UPSA > DQN) [bootstrap 95 %] | {p[0].text(2)} | {p[1].text(2)} | | | |")
 
 
 if __name__ == "__main__":

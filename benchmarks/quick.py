@@ -1,6 +1,7 @@
 """``--quick`` for the results scripts: the same code path end to end at tiny budgets, into a temporary run
 store whose directory also takes every figure and json, so a smoke run (``make benchmarks-smoke``) never
-touches docs/ or a real store. Its numbers mean nothing."""
+touches docs/ or a real store. Its numbers mean nothing. And ``--tables-from``: a results script's tables
+printed again from the per-seed numbers of its stored json, with no store and no training."""
 
 from __future__ import annotations
 
@@ -18,6 +19,11 @@ QUICK_HELP = ("Smoke run (seconds): tiny budgets, into a temporary store; figure
 
 def add_quick(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help=QUICK_HELP)
+
+
+def add_tables_from(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tables-from", metavar="JSON", help="print the tables again from this script's stored "
+                        "json (its per-seed numbers): no store, no training")
 
 
 @contextmanager
