@@ -81,8 +81,8 @@ def difference(a, b, level: float = 0.95) -> Difference:
 # -- the interquartile mean and the probability of improvement (Agarwal et al. 2021) -------------------
 
 RESAMPLES = 10_000
-"""Bootstrap resamples per interval (ours): the 2.5 % and 97.5 % quantiles of 10 000 resamples move by
-well under the tables' rounding from one generator seed to another."""
+"""Bootstrap resamples per interval (ours): from one generator seed to another the 2.5 % and 97.5 %
+quantiles of 10 000 resamples move by about 1 % of the interval's width (docs/statistics.md)."""
 BOOTSTRAP_SEED = 0
 """The bootstrap's generator seed: the same scores give the same interval on every run."""
 
