@@ -45,14 +45,17 @@ def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
 
 def print_agents(agents: dict[str, list[dict]]) -> None:
     """Per agent: its per-seed numbers, mean ± t; the IQM of the mean return over the run and
-    P(its mean return > the unshaped DQN's), with stratified bootstrap 95 % intervals."""
+    P(its mean return > the unshaped DQN's), with stratified bootstrap 95 % intervals. P only where the
+    agent trained as many episodes as DQN (not the abstract agent's 150 against 60): a mean over a
+    longer run is not comparable."""
     print("\n| agent | runs | agent steps | mean return over the run | best 10-episode mean | final 10-episode mean "
           "| agent steps/s (Table 5.3) | IQM of the mean return over the run | P(mean return over the run > "
           "DQN's) |\n|---|---|---|---|---|---|---|---|---|")
     dqn = [r["mean_return"] for r in agents["dqn"]]
     for method, rows in agents.items():
         returns = [r["mean_return"] for r in rows]
-        improvement = "—" if method == "dqn" else probability_of_improvement((returns, dqn)).text(2)
+        comparable = method != "dqn" and {r["episodes"] for r in rows} == {r["episodes"] for r in agents["dqn"]}
+        improvement = probability_of_improvement((returns, dqn)).text(2) if comparable else "—"
         print(f"| {method} | {len(rows)} | {ci([r['env_steps'] for r in rows])} | {ci(returns)} | "
               f"{ci([r['best_mean_10'] for r in rows])} | {ci([r['final_mean_10'] for r in rows])} | "
               f"{ci([r['steps_per_s'] for r in rows])} | {iqm(returns).text()} | {improvement} |")
