@@ -763,7 +763,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
          figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
          stats: Annotated[bool, typer.Option("--stats", help="Also print each curve's statistics over its seeds: mean ± 95 % t interval, interquartile mean and probability of improvement over the baseline, with stratified bootstrap 95 % intervals (docs/statistics.md).")] = False,
-         baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: dqn where present, else the first group).")] = None,
+         baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: the unshaped learner, DQN or Q(λ), where present, else the first group).")] = None,
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
     """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.

@@ -264,9 +264,14 @@ def run_scores(store: RunStore, run: dict) -> dict[str, float]:
     return {"best_mean_100": float(trailing_means(returns, 100).max()), "mean_return": float(returns.mean())}
 
 
+UNSHAPED = ("dqn", "Q(λ)")
+"""The labels of the unshaped learners (DQN; Q(λ) without an abstraction): the default baselines."""
+
+
 def baseline_groups(groups: list[RunGroup], baseline: str | None = None) -> dict[str, RunGroup]:
     """Environment → the group the others are compared with there: the one labelled or of the method
-    ``baseline``, else the DQN group (the plain ``dqn`` one if there are several), else the first."""
+    ``baseline``, else the unshaped learner's group (the one labelled plainly ``dqn`` or ``Q(λ)`` if there
+    are several), else the first."""
     chosen = {}
     for env in dict.fromkeys(g.config["env"] for g in groups):
         mine = [g for g in groups if g.config["env"] == env]
@@ -276,7 +281,8 @@ def baseline_groups(groups: list[RunGroup], baseline: str | None = None) -> dict
                 raise AbshapeError(f"--baseline {baseline} names no group on {env}; give one of: "
                                    + ", ".join(g.label for g in mine))
         else:
-            named = [g for g in mine if g.label == "dqn"] or [g for g in mine if g.config["method"] == "dqn"] or mine
+            named = [g for g in mine if g.label in UNSHAPED] or \
+                [g for g in mine if run_label(g.config) in UNSHAPED] or mine
         chosen[env] = named[0]
     return chosen
 

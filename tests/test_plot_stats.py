@@ -12,12 +12,14 @@ MRL = [[0.0, 1.0, 2.0], [3.0, 3.0, 3.0], [-1.0, 0.0, 1.0], [5.0, 6.0, 7.0]]
 """Returns per seed: every MRL run beats every DQN run."""
 
 
-def _store(root, runs: dict[str, list[list[float]]]) -> None:
-    """A store holding finished training runs with the given returns (no training: the numbers are known)."""
+def _store(root, runs: dict[str, list[list[float]]], configs: dict[str, dict] | None = None) -> None:
+    """A store holding finished training runs with the given returns (no training: the numbers are known);
+    ``runs`` maps a method (or a key of ``configs``, a configuration) to each seed's returns."""
     store = RunStore(root, code_version=CODE_VERSION)
-    for method, seeds in runs.items():
+    for key, seeds in runs.items():
+        config = (configs or {}).get(key, {"method": key, "env": "CartPole-v1"})
         for seed, returns in enumerate(seeds):
-            sid = store.start("train", {"method": method, "env": "CartPole-v1", "seed": seed}, seed=seed)
+            sid = store.start("train", {**config, "seed": seed}, seed=seed)
             store.add_metrics(sid, [{"step": i, "key": key, "value": value} for i, r in enumerate(returns)
                                     for key, value in (("return", r), ("time_s", i + 1.0), ("env_steps", 10 * i))])
             store.finish(sid, duration_s=len(returns))
@@ -65,3 +67,13 @@ def test_baseline_mistakes_are_one_line_errors(cli, two_methods, tmp_path):
     assert not list(tmp_path.glob("f.*"))  # refused before drawing
     assert_user_error(cli, two_methods, ["plot", "--baseline", "dqn", "--out", "f"], "add --stats")
     assert_user_error(cli, two_methods, ["plot", "--figure", "maps", "--stats"], "--stats")
+
+
+def test_unshaped_q_lambda_is_the_default_baseline_of_flag_collection_runs(cli, tmp_path):
+    def q(amdp: dict) -> dict:
+        return {"method": "qlambda", "env": "abshape/FlagCollection-Standard-v0", "amdp": amdp}
+    configs = {"tiles": q({"abstraction": "tiling", "tile": 3}), "unshaped": q({"abstraction": "none", "tile": None})}
+    _store(tmp_path / STORE, {"tiles": MRL, "unshaped": DQN}, configs)
+    rows = run_json(cli, "plot", "--stats", "--out", "f", "--window", "1")["statistics"]
+    assert [(row["label"], row["baseline"]) for row in rows] == [("3×3 tiles", "Q(λ)"), ("Q(λ)", "Q(λ)")]
+    assert rows[0]["scores"]["mean_return"]["improvement"]["value"] == 1.0
