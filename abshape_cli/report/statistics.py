@@ -143,8 +143,8 @@ def _bootstrap(statistic: Callable[..., np.ndarray], samples: list[np.ndarray], 
     """``statistic(*samples)`` with the 95 % percentile interval of a stratified bootstrap: each sample
     (one method's seeds on one task) is resampled with replacement on its own, so every resample keeps
     each task's and each method's number of seeds. Percentile, not BCa: BCa's jackknife acceleration
-    is unstable at 3–10 seeds and for a statistic that jumps as ranks swap, and the percentile interval
-    is the one Agarwal et al. report."""
+    is unstable at 3–10 seeds and for a statistic that jumps as ranks swap (and undefined where every
+    resample gives the same value); the percentile interval is also rliable's default."""
     if any(len(s) == 0 for s in samples):
         return Estimate(float("nan"), float("nan"), float("nan"))
     value = float(statistic(*samples))
