@@ -292,15 +292,18 @@ def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | No
     mean with its bootstrap 95 % interval, and P(a run of the group scores higher than one of the
     environment's baseline group, :func:`baseline_groups`) with its interval (None for the baseline itself)."""
     bases = baseline_groups(groups, baseline)
-    scores = {id(g): [run_scores(store, run) for run in g.runs] for g in groups}
+    scores = {run["id"]: run_scores(store, run) for group in groups for run in group.runs}
+
+    def of(group: RunGroup, key: str) -> np.ndarray:
+        return np.array([scores[run["id"]][key] for run in group.runs])
+
     table = []
     for group in groups:
         base = bases[group.config["env"]]
         row: dict = {"label": group.label, "env": group.config["env"], "method": group.config["method"],
                      "seeds": group.seeds, "baseline": base.label, "scores": {}}
         for key in SCORES:
-            mine = np.array([s[key] for s in scores[id(group)]])
-            theirs = np.array([s[key] for s in scores[id(base)]])
+            mine, theirs = of(group, key), of(base, key)
             mean, half = (float(v[0]) for v in mean_ci(mine[:, None]))
             improvement = None if group is base else probability_of_improvement((mine, theirs)).as_json()
             row["scores"][key] = {"mean": mean, "half_width": half if np.isfinite(half) else None,
