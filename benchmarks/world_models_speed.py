@@ -11,7 +11,7 @@ of the controller.
   runs them (``executors.TaskMap``: the evaluator travels with every task, each worker builds its models
   once): in this process (``--jobs 1``) and on a pool of 1 and of 2 worker processes (one torch thread
   each). Each runs a first generation to warm up; the timing is the second. Efficiency = rate(2) / (2 ×
-  rate(1)).
+  rate(1)). Also the size of the evaluator every task carries, and the time to pickle it.
 - **CMA-ES**: seconds per ``ask`` + ``tell`` (population 64, dummy fitness) for C's sizes: 867 (World
   Models' z 32 + h 256, 3 outputs), 1 155 (z 128, 3 outputs), 7 700 (z 128, 20 logits), full and
   diagonal (sep-CMA) covariance; the full 7 700 (a 0.47 GB covariance) only without ``--quick``.
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pickle
 import time
 
 import numpy as np
@@ -125,6 +126,10 @@ def main() -> None:
     print(f"| 1 worker process | {one:.2f} | {one_steps:.0f} | | |")
     two, two_steps, _ = controller_rate(evaluator, cfg, 2)
     print(f"| 2 worker processes | {two:.2f} | {two_steps:.0f} | {two / (2 * one):.2f} | |")
+    t0 = time.perf_counter()
+    sent = pickle.dumps(evaluator)
+    print(f"(the evaluator each task carries: {len(sent) / 1e6:.1f} MB, pickled in "
+          f"{(time.perf_counter() - t0) * 1e3:.1f} ms)")
     print(f"(load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}; on a machine busy with "
           "other work the efficiency measures the contention, not the code)")
 
