@@ -624,14 +624,18 @@ def _check_settings_exist(method: str, base, options: dict[str, Any], keys: Mapp
 def _check_method_options(method: str, recipe, config, options: dict[str, Any], keys: Mapping[str, str | None]) -> None:
     """Refuse an option that does not apply to ``method`` (``--partitions`` with ``--method dqn``): its setting
     is in none of the preset sections the method's training records or its upstream stages read."""
+    from abshape_cli.config import setting_keys
     from abshape_cli.envs import env_family as env_family_of
     from abshape_cli.methods import read_sections, reads
 
     sections = read_sections(recipe, config)
+    valid = set(setting_keys(config))
 
     def applies(name: str) -> bool:
         if name == "vae":
             return "vae" in recipe.inputs or "vae" in recipe.upstream(config)
+        if keys.get(name) is not None and keys[name] not in valid:  # --episodes for World Models' generations
+            return False
         key = keys.get(name) or OWN_OPTIONS.get(name)
         return key is None or reads(key, sections)
 

@@ -395,7 +395,9 @@ def test_train_worldmodels_from_the_cli(cli, tmp_path):
             (["--population", "1"], "CMA-ES population >= 2"),
             (["--episodes", "5"], "--episodes does not apply to --method worldmodels"),
             (["--generations", "0"], "CMA-ES generations >= 1"),
-            (["--vae", stages["vae"]["id"]], "--set rollouts.episodes contradicts --vae")):
+            (["--vae", stages["vae"]["id"]], "--set rollouts.episodes contradicts --vae"),
+            (["--vae", stages["vae"]["id"], "--explore", stages["explore"]["id"]], "give --vae or --explore"),
+            (["--device", "cpu"], "its options there are: --vae, --profile, --generations")):
         assert_user_error(cli, root, ["train", "--method", "worldmodels", *TINY_WM, *TINY_VAE, *args], message)
     assert_user_error(cli, root, ["train", "--method", "lpsa", "--env", CAR, "--vae", stages["vae"]["id"],
                                   "--generations", "3"], "--generations does not apply to --method lpsa")
