@@ -92,6 +92,12 @@ MIGRATIONS: tuple[str, ...] = (
 )
 
 
+READABLE_FROM = 1
+"""The oldest schema a read-only store is read in without migrating: the later migrations only add columns,
+which reading takes as empty. (A read-only open cannot migrate; a user upgrading abshape can still list and
+plot a colleague's store.)"""
+
+
 class StoreError(Exception):
     """A problem the user can fix: the message says what to do."""
 
@@ -212,7 +218,7 @@ class RunStore:
         if version > len(MIGRATIONS):
             raise sqlite3.DatabaseError(f"its schema version {version} is newer than this code's "
                                         f"{len(MIGRATIONS)}; upgrade abshape")
-        if version < len(MIGRATIONS):
+        if version < (READABLE_FROM if self.read_only else len(MIGRATIONS)):
             raise sqlite3.DatabaseError("its schema is older than this code's; open it once for writing to "
                                         "migrate it")
         for table in ("stages", "lineage", "artifacts", "metrics"):
@@ -337,7 +343,7 @@ class RunStore:
     def checkpoint(self, stage_id: str) -> bytes | None:
         """The stage's last checkpoint, checked against its sha256, or None."""
         row = self._row(stage_id)
-        if row is None or row["checkpoint_sha256"] is None:
+        if row is None or row.get("checkpoint_sha256") is None:
             return None
         path = self._checkpoint_path(stage_id)
         try:
@@ -382,8 +388,9 @@ class RunStore:
         row = dict(row)
         row["config"] = json.loads(row["config"])
         row["summary"] = json.loads(row["summary"]) if row["summary"] else None
-        row["progress"] = json.loads(row["progress"]) if row["progress"] else None
-        del row["checkpoint_sha256"]  # the store's own check
+        # absent from a schema-1 store read without migrating: no checkpoints there
+        row["progress"] = json.loads(row["progress"]) if row.get("progress") else None
+        row.pop("checkpoint_sha256", None)  # the store's own check
         if row["status"] == "running" and time.time() - row["heartbeat"] > STALE_AFTER_S:
             row["status"] = "stale"
         row["parents"] = self.parents(row["id"])

@@ -116,6 +116,10 @@ def test_a_store_of_the_first_schema_is_migrated_with_its_stages(tmp_path):
                  "VALUES ('a1', 'train', '{}', 'done', 't', 'h', 0, 0, 0)")
     conn.commit()
     conn.close()
+    reader = RunStore(tmp_path, code_version="t", read_only=True)  # read as it is, not migrated
+    assert reader.get("a1")["progress"] is None and reader.checkpoint("a1") is None
+    assert reader.db.execute("PRAGMA user_version").fetchone()[0] == 1
+    reader.close()
     store = RunStore(tmp_path, code_version="t")
     assert store.get("a1")["status"] == "done" and store.get("a1")["progress"] is None
     store.put_checkpoint("a1", b"state", {"episode": 3, "episodes": 10})
