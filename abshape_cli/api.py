@@ -36,6 +36,7 @@ from abshape_cli.envs import EnvSpec, env_spec
 from abshape_cli.errors import AbshapeError
 from abshape_cli.presets import preset, task_preset
 from abshape_cli.shaping import AMDPPotential, MRLPotential, Potential, PotentialShaping
+from abshape_cli.shaping.amdp_potential import potential_scale
 
 STORE_DEFAULT = "default"
 """``store=STORE_DEFAULT``: the CLI's store (``./abshape-runs`` or ``$ABSHAPE_STORE``)."""
@@ -193,7 +194,10 @@ def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Ca
                      action_repeat=cfg.explore.action_repeat, seed=seed)
     amdp = build_amdp(fine.n_states, result.src, result.dst, result.reward, result.starts, goals,
                       cfg.amdp.reward_mode)
-    solved = value_iteration(amdp, cfg.solve.gamma, tol=cfg.solve.tol, unseen=cfg.solve.unseen)
+    grid = getattr(fine, "bins", None)
+    if cfg.solve.unseen == "nearest" and grid is None:
+        raise AbshapeError("unseen='nearest' needs a uniform partition's grid; with abstract_state= use worst or zero")
+    solved = value_iteration(amdp, cfg.solve.gamma, tol=cfg.solve.tol, unseen=cfg.solve.unseen, grid=grid)
     return AMDPPotential(fine, amdp, solved.values, gamma=cfg.solve.gamma,
                          reward_mode=cfg.amdp.reward_mode, unseen=cfg.solve.unseen, tol=cfg.solve.tol,
-                         revise=cfg.shaping.revise)
+                         revise=cfg.shaping.revise, scale=potential_scale(amdp, cfg.shaping.scale))

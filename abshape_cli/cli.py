@@ -135,6 +135,8 @@ REWARD_HELP = f"AMDP reward: step-penalty or mean-return (default, §4.6.4: {_co
 EXPLORE_REPEAT_HELP = ("Ground steps per exploratory action (default, Table 4.1 \"Action Rep.\": "
                        f"{_control(lambda p: p.explore.action_repeat)}).")
 UNSEEN_HELP = f"Value of unexplored abstract states: worst or zero (the thesis's, §4.3) (default: {_TASK.solve.unseen})."
+SCALE_HELP = (f"upsa: Φ's units: value (Φ = V, the thesis) or auto (V in the ground reward's units, so one ω = 1 "
+              f"fits every task; docs/upsa.md) (default: {_TASK.shaping.scale}).")
 OMEGA_HELP = (f"Shaping scale ω of the shaped methods (default: {_control(lambda p: p.shaping.omega)}; Flag Collection "
               f"{_text(FLAG_OMEGA)} (§3.4); CarRacing {_text(LPSA_PROFILES['small'].omega)} (Table 5.2)).")
 GAMMA_HELP = (f"Discount γ, the learner's (default: {_control(lambda p: p.solve.gamma)}; Flag Collection "
@@ -334,7 +336,7 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
                 "partitions": "explore.partitions", "explore_partitions": "explore.explore_partitions",
                 "names": None, "explore_action_repeat": "explore.action_repeat",
                 "action_repeat": "shaping.action_repeat", "unseen": "solve.unseen", "revise": "shaping.revise",
-                "shape_on": "shaping.shape_on", "omega": "shaping.omega", "goal": "amdp.goal",
+                "shape_on": "shaping.shape_on", "omega": "shaping.omega", "scale": "shaping.scale", "goal": "amdp.goal",
                 "reward": "amdp.reward_mode"},
     "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
     "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
@@ -498,6 +500,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train several seeds in one process, one batched update for all (bit for bit the same runs, several times faster); with --jobs, one batch per worker.")] = True,
           episodes: Annotated[int | None, typer.Option(help=EPISODES_HELP)] = None,
           omega: Annotated[float | None, typer.Option(help=OMEGA_HELP)] = None,
+          scale: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=SCALE_HELP)] = None,
           partitions: Annotated[str | None, typer.Option("--partitions", rich_help_panel=CONTROL, help=PARTITIONS_HELP)] = None,
           names: Annotated[str | None, typer.Option("--names", rich_help_panel=CONTROL, help=NAMES_HELP)] = None,
           action_repeat: Annotated[int | None, typer.Option(rich_help_panel=CONTROL, help=f"Ground steps per learner action (default: {_TASK.shaping.action_repeat}).")] = None,
@@ -542,7 +545,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         options = {"episodes": episodes, "explore_episodes": explore_episodes, "partitions": _bins(partitions),
                    "explore_partitions": _bins(explore_partitions), "names": names, "goal": goal, "reward": reward,
                    "explore_action_repeat": explore_action_repeat, "action_repeat": action_repeat, "unseen": unseen,
-                   "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
+                   "revise": revise, "shape_on": shape_on, "omega": omega, "scale": scale, "tiling": tiling,
                    "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
                    "device": device, "profile": profile}
         if built:  # the environment and the upstream configuration are the stored stage's

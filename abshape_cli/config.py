@@ -20,8 +20,14 @@ from abshape_cli.errors import AbshapeError, check
 REWARD_MODES = ("step-penalty", "mean-return")
 """An abstract transition's reward: −1 (Puddle World, Catcher) or the mean ground reward seen over it
 (Mountain Car), thesis §4.6.4."""
-UNSEEN_RULES = ("worst", "zero")
-"""The value of an abstract state exploration never saw: the worst seen value (ours) or 0 (§4.3)."""
+UNSEEN_RULES = ("worst", "zero", "nearest")
+"""The value of an abstract state exploration never saw: the worst seen value (ours), 0 (§4.3), or the mean
+of its nearest valued neighbours in the partition's grid (ours)."""
+POTENTIAL_SCALES = ("value", "auto")
+"""Φ's scale: Φ = V, the AMDP's values as they are (the thesis), or ``auto``, V converted into the ground
+reward's units (ours, docs/upsa.md)."""
+EXPLORE_STOPS = ("episodes", "coverage")
+"""When exploration ends: after ``explore.episodes`` (Table 4.1), or once coverage is enough (ours)."""
 SHAPE_ON = ("every-step", "abstract-change")
 """When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
 ABSTRACTIONS = ("none", "tiling", "rooms")
@@ -214,6 +220,20 @@ class ExploreConfig:
     range_episodes: int = 10
     """Ours: random-action episodes that measure the range of unbounded dimensions before exploring
     (only where a bound is ``None``): enough to see the states a start-up policy reaches."""
+    stop: str = "episodes"
+    """``episodes``: explore ``episodes`` episodes (Table 4.1; the default, the thesis's). ``coverage``
+    (ours, docs/upsa.md): stop once the goal abstract states have been entered ``goal_visits`` times and
+    the last ``patience`` episodes grew the abstract states seen by less than ``min_growth``; ``episodes``
+    is then the cap."""
+    goal_visits: int = 20
+    """Ours (``stop = coverage``): entries into goal abstract states before exploration may stop — enough
+    that the AMDP holds several ways into the goal, not the one the first lucky episode found."""
+    patience: int = 50
+    """Ours (``stop = coverage``): the window of episodes over which coverage growth is judged; a tenth of
+    Table 4.1's smallest exploration budget."""
+    min_growth: float = 0.01
+    """Ours (``stop = coverage``): growth of the abstract states seen, over ``patience`` episodes, below
+    which coverage counts as stopped (1 %)."""
 
     def __post_init__(self) -> None:
         for name in ("partitions", "explore_partitions", "names", "low", "high"):
@@ -236,6 +256,11 @@ class ExploreConfig:
         check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
         check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
         check_count(self.range_episodes, "range episodes")
+        check(self.stop in EXPLORE_STOPS, f"explore.stop in {EXPLORE_STOPS}", self.stop)
+        check(self.goal_visits >= 1, "explore.goal_visits >= 1", self.goal_visits)
+        check_count(self.patience, "explore.patience")
+        check_finite(self.min_growth, "explore.min_growth")
+        check(0.0 <= self.min_growth <= 1.0, "0 <= explore.min_growth <= 1", self.min_growth)
 
     def require_partitions(self, *, exploration: bool = True) -> None:
         """UPSA needs both partitions, MRL the abstract one (``exploration=False``); a task without a
@@ -277,7 +302,8 @@ class SolveConfig:
     tol: float = 1e-6
     """Ours: stop when no value rises by more than this; far below any shaping term's size."""
     unseen: str = "worst"
-    """Value of abstract states exploration never saw: ``zero`` (thesis §4.3) or ``worst``.
+    """Value of abstract states exploration never saw: ``zero`` (thesis §4.3), ``worst`` or ``nearest``
+    (the mean value of the nearest valued states in the partition's grid; uniform partitions only).
     Ours: ``worst``, from the evidence in docs/readings.md (0 acts as a false goal under negative rewards)."""
 
     def __post_init__(self) -> None:
@@ -299,6 +325,12 @@ def check_omega(omega: float) -> None:
 class ShapingConfig:
     omega: float = 1.0
     """Scale ω of F (Table 4.1: 1 in every domain)."""
+    scale: str = "value"
+    """Φ's units. ``value``: Φ = V (the thesis). ``auto`` (ours, docs/upsa.md): Φ = c·V with c the ground
+    reward one unit of the AMDP's reward stands for — 1 for a ``mean-return`` AMDP, the mean |ground
+    reward| over an observed abstract transition for a ``step-penalty`` one — so that Φ, the learner's
+    effective initial Q (Wiewiora 2003), is on the scale of the ground returns. Default ``value``: the
+    presets are the thesis's settings."""
     shape_on: str = "every-step"
     """Ours: shape every transition (standard PBRS); ``abstract-change`` is the thesis's wording (§4.3)."""
     revise: bool = True
@@ -310,6 +342,7 @@ class ShapingConfig:
 
     def __post_init__(self) -> None:
         check_omega(self.omega)
+        check(self.scale in POTENTIAL_SCALES, f"shaping.scale in {POTENTIAL_SCALES}", self.scale)
         check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
         check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
 

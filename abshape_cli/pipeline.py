@@ -22,7 +22,7 @@ import torch
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage
-from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
+from abshape_cli.abstraction.exploration import CoverageStop, Exploration, explore, observed_range
 from abshape_cli.abstraction.goal import goal_mask, parse_goal
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.partition import UniformPartition
@@ -41,6 +41,7 @@ from abshape_cli.methods import method, section_value, train_config
 from abshape_cli.report.statistics import trailing_means
 from abshape_cli.report.vae import loss_figure, reconstruction_figure
 from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
+from abshape_cli.shaping.amdp_potential import potential_scale
 from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
 from registry import derive_id
 
@@ -205,10 +206,16 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
     cfg = preset.explore
     t0 = time.perf_counter()
     partition, explore_partition = partitions(cfg, *resolved_bounds(cfg, seed))
+    stop = None
+    if cfg.stop == "coverage":
+        stop = CoverageStop(goal_mask(preset.amdp.goal, partition.names, partition.centres()), cfg.goal_visits,
+                            cfg.patience, cfg.min_growth)
     result = explore(make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
-                     action_repeat=cfg.action_repeat, seed=seed,
+                     action_repeat=cfg.action_repeat, seed=seed, stop=stop,
                      on_episode=_progress(report, f"explore seed {seed}", cfg.episodes))
     duration = time.perf_counter() - t0
+    seen = np.zeros(partition.n_states, dtype=bool)
+    seen[result.src] = seen[result.dst] = seen[result.starts] = True
     out = StageResult(
         artifacts={"transitions.npz": npz_bytes(**result._asdict()),
                    "partition.json": json.dumps({"abstract": partition.to_dict(),
@@ -216,9 +223,12 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
         metrics=long_metrics({"return": result.episode_return, "length": result.episode_length,
                               "time_s": result.episode_time, "env_steps": np.cumsum(result.episode_length),
                               "terminated": result.episode_terminated}),
-        summary={"episodes": cfg.episodes, "abstract_transitions_observed": int(len(result.src)),
+        summary={"episodes": len(result.episode_return), "episode_budget": cfg.episodes, "stop": cfg.stop,
+                 "abstract_transitions_observed": int(len(result.src)), "abstract_states_seen": int(seen.sum()),
+                 "fraction_seen": float(seen.mean()), "seconds": duration,
                  "env_steps": int(result.episode_length.sum()), "goal_episodes": int(result.episode_terminated.sum()),
-                 "steps_per_s": float(result.episode_length.sum() / duration)},
+                 "steps_per_s": float(result.episode_length.sum() / duration),
+                 **({"goal_entries": int(stop.goal[result.dst].sum())} if stop else {})},
         duration_s=duration,
     )
     return out, dataclasses.replace(upstream, explored=Explored(stage_id, result, partition))
@@ -265,7 +275,11 @@ def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstr
                   stage_id: str) -> tuple[StageResult, Upstream]:
     """Value iteration over the AMDP (thesis §4.3)."""
     cfg, built = preset.solve, upstream.need("amdp")
-    result = value_iteration(built.amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen)
+    grid = getattr(built.partition, "bins", None)
+    if cfg.unseen == "nearest" and grid is None:
+        raise AbshapeError("--unseen nearest needs a uniform partition's grid; Chapter 3's regions have none "
+                           "(every region is known there): use worst or zero")
+    result = value_iteration(built.amdp, cfg.gamma, tol=cfg.tol, unseen=cfg.unseen, grid=grid)
     out = StageResult(
         artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
         summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
@@ -334,6 +348,8 @@ def compute_abstract_agent(preset: LPSAPreset, seed: int, upstream: Upstream, re
 
 def check_explore(preset: ControlPreset, upstream: Upstream) -> None:
     preset.explore.require_partitions()
+    if preset.explore.stop == "coverage":  # it stops on the goal: refuse a bad one before exploring
+        check_amdp(preset, upstream)
 
 
 def check_amdp(preset: ControlPreset, upstream: Upstream) -> None:
@@ -396,8 +412,16 @@ def _unseeded(section: str) -> Callable[[AnyPreset, int], dict]:
     return lambda preset, seed: section_value(preset, section)
 
 
+def _explore_config(preset: AnyPreset, seed: int) -> dict:
+    """The exploration's configuration; a coverage-aware one also records the goal it stops on."""
+    config = {**section_value(preset, "explore"), "seed": seed}
+    if isinstance(preset, ControlPreset) and preset.explore.stop == "coverage":
+        config["goal"] = preset.amdp.goal
+    return config
+
+
 STAGES: dict[str, Stage] = {
-    "explore": Stage("explore", "explore", _seeded("explore"), compute_explore, check_explore),
+    "explore": Stage("explore", "explore", _explore_config, compute_explore, check_explore),
     "rollouts": Stage("explore", "rollouts", _seeded("rollouts"), compute_rollouts),
     "amdp": Stage("amdp", "amdp", _unseeded("amdp"), compute_amdp, check_amdp),
     "knowledge-amdp": Stage("amdp", "amdp", _unseeded("amdp"), compute_knowledge_amdp, check_knowledge_amdp),
@@ -446,10 +470,12 @@ def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:
-    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3)."""
+    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3),
+    in the ground reward's units under ``shaping.scale = auto``."""
     a = upstream.need("abstraction")
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
-                         unseen=a.solve.unseen, tol=a.solve.tol, revise=preset.shaping.revise)
+                         unseen=a.solve.unseen, tol=a.solve.tol, revise=preset.shaping.revise,
+                         scale=potential_scale(a.amdp, preset.shaping.scale))
 
 
 def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:

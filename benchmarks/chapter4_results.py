@@ -56,6 +56,10 @@ def variants(base: ControlPreset) -> dict[str, tuple[str, ControlPreset]]:
         "repeat-quarter": (f"exploration action repeat {repeat}",
                            override(base, explore=override(base.explore, action_repeat=repeat))),
         "omega-0.1": ("ω = 0.1 (diagnostic: shaping scale)", override(base, shaping=override(base.shaping, omega=0.1))),
+        "auto": ("Φ in ground-reward units (scale auto)", override(base, shaping=override(base.shaping, scale="auto"))),
+        "auto-nearest": ("scale auto, unseen = nearest",
+                         override(base, shaping=override(base.shaping, scale="auto"),
+                                  solve=override(base.solve, unseen="nearest"))),
     }
 
 

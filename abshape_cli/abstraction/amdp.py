@@ -28,15 +28,21 @@ class AMDP:
     """Goal mask, bool (n_states,): goals absorb with V = 0."""
     seen: np.ndarray
     """Abstract states observed during exploration (as a start, a source or a successor)."""
+    reward_unit: float = 1.0
+    """The ground reward one unit of ``reward`` stands for: 1 where the rewards are ground rewards
+    (``mean-return``, Chapter 3's AMDPs), the mean |ground reward| accumulated over an observed abstract
+    transition for a ``step-penalty`` AMDP; nan in an AMDP stored before it was recorded. ``shaping.scale
+    = auto`` multiplies V by it (docs/upsa.md)."""
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"n_states": np.array(self.n_states), "src": self.src, "dst": self.dst,
-                "reward": self.reward, "goal": self.goal, "seen": self.seen}
+                "reward": self.reward, "goal": self.goal, "seen": self.seen, "reward_unit": np.array(self.reward_unit)}
 
     @classmethod
     def from_arrays(cls, arrays) -> AMDP:
+        unit = float(arrays["reward_unit"]) if "reward_unit" in arrays else float("nan")
         return cls(n_states=int(arrays["n_states"]), src=arrays["src"], dst=arrays["dst"],
-                   reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"])
+                   reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"], reward_unit=unit)
 
 
 def build_amdp(
@@ -49,13 +55,16 @@ def build_amdp(
     keys, inverse = np.unique(src * n_states + dst, return_inverse=True)
     if reward_mode == "mean-return":
         edge_reward = np.bincount(inverse, weights=reward, minlength=len(keys)) / np.bincount(inverse)
+        unit = 1.0
     else:
         edge_reward = np.full(len(keys), -1.0)
+        # each abstract step costs 1 unit; in ground reward it cost this much, on average over the observed steps
+        unit = float(np.abs(reward).mean()) if len(reward) else 1.0
     seen = np.zeros(n_states, dtype=bool)
     seen[src] = seen[dst] = seen[starts] = True
     # np.unique sorts the keys, so the edges come out sorted by source
     return AMDP(n_states=n_states, src=keys // n_states, dst=keys % n_states, reward=edge_reward,
-                goal=np.asarray(goal, dtype=bool), seen=seen)
+                goal=np.asarray(goal, dtype=bool), seen=seen, reward_unit=unit)
 
 
 def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:
@@ -68,7 +77,7 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> 
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
     return AMDP(n_states=amdp.n_states, src=keys // amdp.n_states, dst=keys % amdp.n_states,
-                reward=rewards, goal=amdp.goal, seen=amdp.seen)
+                reward=rewards, goal=amdp.goal, seen=amdp.seen, reward_unit=amdp.reward_unit)
 
 
 def coverage(amdp: AMDP) -> dict:
@@ -84,4 +93,5 @@ def coverage(amdp: AMDP) -> dict:
         "goal_states": int(amdp.goal.sum()),
         "goal_states_reached": int(reached_goals.sum()),
         "dead_ends": int((amdp.seen & ~has_exit & ~amdp.goal).sum()),
+        "reward_unit": amdp.reward_unit,
     }

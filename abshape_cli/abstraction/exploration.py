@@ -4,6 +4,10 @@ In the current *exploration state* (a coarse partition) the agent takes the acti
 often there, ε-greedy, ties broken at random, and repeats it ``action_repeat`` ground steps (our reading
 of Table 4.1's "Action Rep.", docs/readings.md). Every change of *abstract state* (the fine AMDP partition)
 s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entered and the number of steps.
+
+It runs a fixed number of episodes (Table 4.1), or, given a :class:`CoverageStop` (ours, docs/upsa.md),
+stops as soon as the goal abstract states have been entered often enough and the abstract states seen have
+stopped growing, with the episode count as the budget's cap.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import NamedTuple, cast
 
 import gymnasium as gym
@@ -40,6 +45,26 @@ class Exploration(NamedTuple):
     """True where the episode ended by termination (the task's goal), not by the time limit."""
 
 
+@dataclass(frozen=True)
+class CoverageStop:
+    """Coverage-aware exploration: stop after an episode once the goal abstract states have been entered
+    ``goal_visits`` times in all and the last ``patience`` episodes added fewer new abstract states than
+    ``min_growth`` × the states seen before them."""
+
+    goal: np.ndarray
+    """Goal mask over the abstract states, bool (n_states,)."""
+    goal_visits: int
+    patience: int
+    min_growth: float
+
+    def done(self, goal_visits: int, seen_after: list[int]) -> bool:
+        """``seen_after[i]``: abstract states seen by the end of episode i."""
+        if goal_visits < self.goal_visits or len(seen_after) <= self.patience:
+            return False
+        before = seen_after[-1 - self.patience]
+        return seen_after[-1] - before < self.min_growth * before
+
+
 def explore(
     env: gym.Env,
     partition: StateAbstraction,
@@ -50,8 +75,10 @@ def explore(
     action_repeat: int,
     seed: int,
     on_episode: Callable[[int], None] | None = None,
+    stop: CoverageStop | None = None,
 ) -> Exploration:
-    """Run the least-count ε-greedy exploration policy for ``episodes`` episodes."""
+    """Run the least-count ε-greedy exploration policy for ``episodes`` episodes, or until ``stop`` says
+    coverage is enough (then ``episodes`` is the cap)."""
     # Plain Python counts and generator: the choice runs every ground step at action_repeat 1, and on
     # three-element rows list operations are several times faster than numpy's.
     rng = random.Random(seed)
@@ -60,6 +87,9 @@ def explore(
     src, dst, reward, steps = [], [], [], []
     starts, returns, lengths, times, terminated_flags = [], [], [], [], []
     z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
+    seen = bytearray(partition.n_states)  # coverage, for the stop rule
+    is_goal = bytes(stop.goal.astype(np.uint8)) if stop else bytes(partition.n_states)
+    n_seen, goal_visits, seen_after = 0, 0, []
     t0 = time.perf_counter()
     obs, _ = env.reset(seed=seed)
     for episode in range(episodes):
@@ -67,6 +97,8 @@ def explore(
             obs, _ = env.reset()
         z = z_of(obs)
         starts.append(z)
+        if not seen[z]:
+            seen[z], n_seen = 1, n_seen + 1
         acc_reward, acc_steps, ep_return, ep_length = 0.0, 0, 0.0, 0
         done = terminated = False
         while not done:
@@ -91,6 +123,9 @@ def explore(
                     ep_return += acc_reward
                     ep_length += acc_steps
                     acc_reward, acc_steps, z = 0.0, 0, z_next
+                    if not seen[z]:
+                        seen[z], n_seen = 1, n_seen + 1
+                    goal_visits += is_goal[z]
                 if terminated or truncated:
                     done = True
                     break
@@ -98,8 +133,11 @@ def explore(
         lengths.append(ep_length + acc_steps)
         times.append(time.perf_counter() - t0)
         terminated_flags.append(terminated)
+        seen_after.append(n_seen)
         if on_episode:
             on_episode(episode + 1)
+        if stop and stop.done(goal_visits, seen_after):
+            break
     return Exploration(
         src=np.array(src, dtype=np.int64), dst=np.array(dst, dtype=np.int64),
         reward=np.array(reward, dtype=np.float64), steps=np.array(steps, dtype=np.int64),

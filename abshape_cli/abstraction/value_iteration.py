@@ -15,7 +15,9 @@ A state with no path to a goal keeps −∞ and then gets a value by rule, never
   looks no better than the worst state that can reach a goal;
 - *never seen in exploration*: ``unseen="zero"`` is the thesis's rule (§4.3: value 0, and such a state
   with no observed exit is fixed at 0 like a goal when re-solving); ``unseen="worst"`` treats it like a
-  dead end, which learned far better on Mountain Car (docs/readings.md: unseen states).
+  dead end, which learned far better on Mountain Car (docs/readings.md: unseen states);
+  ``unseen="nearest"`` (ours, docs/upsa.md) gives it the mean value of the nearest states in the
+  partition's grid that have a value (seen, or reaching a goal), nearest by grid steps (:func:`fill_nearest`).
 """
 
 from __future__ import annotations
@@ -43,9 +45,12 @@ class VIResult(NamedTuple):
 
 
 def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iterations: int = 100_000,
-                    unseen: str = "worst") -> VIResult:
+                    unseen: str = "worst", grid: tuple[int, ...] | None = None) -> VIResult:
+    """Solve ``amdp``; ``grid`` is the partition's bins per dimension, which ``unseen="nearest"`` needs."""
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
+    if unseen == "nearest" and (grid is None or int(np.prod(grid)) != amdp.n_states):
+        raise ValueError(f"Expect a grid of {amdp.n_states} states for unseen='nearest', actually: {grid}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"Expect 0 < gamma <= 1, actually: {gamma}")
     t0 = time.perf_counter()
@@ -91,5 +96,35 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     values[~reaches_goal] = worst
     if unseen == "zero":
         values[~amdp.seen & ~reaches_goal] = 0.0
+    elif unseen == "nearest" and grid is not None:
+        values = fill_nearest(values, amdp.seen | reaches_goal, grid)
     return VIResult(values=values, reaches_goal=reaches_goal, iterations=iterations, residual=residual,
                     seconds=time.perf_counter() - t0, worst=worst)
+
+
+def fill_nearest(values: np.ndarray, known: np.ndarray, grid: tuple[int, ...]) -> np.ndarray:
+    """``values`` with each state outside ``known`` given the mean value of the known states nearest to it
+    in the partition's grid (row-major, ``grid`` bins per dimension), nearest by the fewest steps to a
+    neighbouring bin: a breadth-first fill from the known states, one ring of bins per sweep.
+
+    Example:
+        >>> fill_nearest(np.array([-4.0, 0.0, 0.0, -2.0]), np.array([True, False, False, True]), (4,)).tolist()
+        [-4.0, -4.0, -2.0, -2.0]
+    """
+    out = np.where(known, values, 0.0).reshape(grid)
+    have = known.reshape(grid).copy()
+    if not have.any():
+        return values.copy()
+    while not have.all():
+        total, count = np.zeros(grid), np.zeros(grid)
+        for axis in range(len(grid)):
+            lower, upper = [slice(None)] * len(grid), [slice(None)] * len(grid)
+            lower[axis], upper[axis] = slice(None, -1), slice(1, None)
+            # each bin takes from its neighbour one bin down this axis, then from the one up
+            for src, dst in ((tuple(lower), tuple(upper)), (tuple(upper), tuple(lower))):
+                total[dst] += np.where(have[src], out[src], 0.0)
+                count[dst] += have[src]
+        ring = ~have & (count > 0)
+        out[ring] = total[ring] / count[ring]
+        have |= ring
+    return out.ravel()

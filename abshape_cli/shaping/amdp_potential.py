@@ -7,6 +7,7 @@ import numpy as np
 from abshape_cli.abstraction.amdp import AMDP, extend
 from abshape_cli.abstraction.partition import StateAbstraction
 from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.errors import AbshapeError
 
 
 class AMDPPotential:
@@ -16,13 +17,16 @@ class AMDPPotential:
     and the AMDP is re-solved at the end of the episode: the thesis's re-solve on meeting an unseen
     abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
     reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
+
+    Φ(s) = ``scale``·V(Z(s)): 1 is the thesis's potential; :func:`potential_scale` gives the factor of a rule.
     """
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
-                 reward_mode: str, unseen: str, tol: float, revise: bool):
-        self.partition, self.amdp = partition, amdp
-        self.values = values.tolist()  # list indexing is faster than numpy scalar indexing
+                 reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0):
+        self.partition, self.amdp, self.scale = partition, amdp, scale
+        self.values = (scale * values).tolist()  # list indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
+        self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
         self.revisions = 0
@@ -32,7 +36,8 @@ class AMDPPotential:
 
     def summary(self) -> dict:
         """What the revision did over a training run, for the stage's summary."""
-        return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src))}
+        return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src)),
+                "potential_scale": self.scale}
 
     def value(self, z: int) -> float:
         return self.values[z]
@@ -48,5 +53,18 @@ class AMDPPotential:
         self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())))
         self._known.update(self._pending)
         self._pending.clear()
-        self.values = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen).values.tolist()
+        solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
+        self.values = (self.scale * solved.values).tolist()
         self.revisions += 1
+
+
+def potential_scale(amdp: AMDP, rule: str) -> float:
+    """The factor c of Φ = c·V under ``shaping.scale = rule``: 1 for ``value`` (the thesis); for ``auto``
+    the ground reward one unit of the AMDP's reward stands for (:attr:`AMDP.reward_unit`), so that Φ
+    estimates ground returns (docs/upsa.md: Φ is the shaped learner's initial Q, Wiewiora 2003)."""
+    if rule == "value":
+        return 1.0
+    if not np.isfinite(amdp.reward_unit):
+        raise AbshapeError("this AMDP was stored before its reward unit was recorded, which shaping.scale=auto "
+                           "needs; rebuild it (train without --amdp/--solve, or build-amdp --force)")
+    return amdp.reward_unit

@@ -1,0 +1,115 @@
+"""UPSA without a hand-found ω (issue 11, part 2): UPSA with Φ in the ground reward's units
+(``shaping.scale = auto``) against DQN on Chapter 4's domains.
+
+Per domain: how many seeds bring the trailing 100-episode mean to the threshold, the time to it, the best
+100-episode mean and the early return (the mean return until a cut, as in ``chapter4_results.py``), each
+mean ± 95 % CI (Student t) over the seeds, and each UPSA variant's difference from DQN with its Welch 95 %
+interval. DQN is trained here, or, with ``--dqn-from docs/results/chapter4.json``, its per-seed numbers
+and time cut are read from that stored comparison (same DQN settings; the seeds must match), so only UPSA
+runs. Seeds, smoothing (none beyond the trailing 100-episode mean) and CI are printed with the tables.
+
+Run: `python benchmarks/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
+`--seeds 0-9 --dqn-from docs/results/chapter4.json` (the evaluation); `--quick` for CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
+from machine import describe
+from quick import add_quick, outputs, pick, tiny_control
+
+from abshape_cli.config import override, parse_seeds
+from abshape_cli.presets import preset
+from abshape_cli.report.statistics import difference, reaching
+from abshape_cli.stages import train_stage
+from abshape_cli.store import open_store
+
+COMPARED = {"mean_return_until_cut": "early return", "best_mean": "best 100-episode mean"}
+
+
+def rows_of(curves: list[dict], threshold: float, cut: float) -> list[dict]:
+    rows = []
+    for c in curves:
+        r = reaching(c["returns"], c["seconds"], c["env_steps"], threshold)
+        rows.append({**r._asdict(), "mean_return_until_cut": mean_return_until(c, cut),
+                     "finish_s": float(c["seconds"][-1]), "explore_s": c["explore_s"], "coverage": c["coverage"]})
+    return rows
+
+
+def table(env: str, domain: dict) -> None:
+    print(f"\n### {env} (threshold {domain['threshold']:g}, early return until {domain['cut_s']:.0f} s; "
+          f"seeds {domain['seeds']})\n")
+    print("| method | seeds reaching | time to reach (s) | best 100-episode mean | early return | "
+          + " | ".join(f"Δ {label} vs DQN (Welch)" for label in COMPARED.values()) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(COMPARED))
+    dqn = domain["methods"]["dqn"]["runs"]
+    for key, data in domain["methods"].items():
+        rows = data["runs"]
+        cells = []
+        for metric in COMPARED:
+            d = difference([r[metric] for r in rows], [r[metric] for r in dqn])
+            data.setdefault("vs_dqn", {})[metric] = d._asdict()
+            cells.append("—" if key == "dqn" else f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})")
+        print(f"| {key} | {sum(r['reached'] for r in rows)} of {len(rows)} | {ci([r['seconds'] for r in rows])} | "
+              f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
+              + " | ".join(cells) + " |", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default="abshape-runs")
+    parser.add_argument("--envs", default=",".join(THRESHOLDS))
+    parser.add_argument("--seeds", default=None, help="[0-9] (--quick: 0-1)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
+    parser.add_argument("--variants", default="auto", help="UPSA variants of chapter4_results.variants [auto]")
+    parser.add_argument("--dqn-from", default=None, help="a stored chapter4_results json to take DQN's runs from")
+    parser.add_argument("--json", default="docs/results/upsa-auto.json")
+    add_quick(parser)
+    args = parser.parse_args()
+    args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    with outputs(args, store="store", json="upsa-auto.json"):
+        run(args)
+
+
+def run(args: argparse.Namespace) -> None:
+    store = open_store(args.store)
+    seeds = parse_seeds(None, args.seeds)
+    stored = json.loads(Path(args.dqn_from).read_text()) if args.dqn_from else None
+    if stored is not None and stored["seeds"] != seeds:
+        raise SystemExit(f"--dqn-from holds seeds {stored['seeds']}, not {seeds}")
+    report: dict = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "dqn_from": args.dqn_from, "envs": {}}
+    for env in args.envs.split(","):
+        config = tiny_control(preset(env)) if args.quick else preset(env)
+        domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "seeds": args.seeds, "methods": {}}
+        curves = {}
+        entries = [(v, variants(config)[v][1]) for v in args.variants.split(",")]
+        if stored is None:
+            entries = [("dqn", config), *entries]
+        for key, method_config in entries:
+            t0 = time.perf_counter()
+            runs = train_stage(store, "dqn" if key == "dqn" else "upsa", method_config, seeds, jobs=args.jobs,
+                               allow_flat_potential=args.quick)
+            curves[key] = [curve(store, r) for r in runs]
+            domain["methods"][key] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0,
+                                      "potential_scale": [r["summary"].get("potential_scale") for r in runs]}
+        if stored is None:
+            domain["cut_s"] = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())
+        else:  # DQN's stored runs, and the time cut they were measured to
+            domain["cut_s"] = stored["envs"][env]["cut_s"]
+            domain["methods"] = {"dqn": {**stored["envs"][env]["methods"]["dqn"], "from": args.dqn_from},
+                                 **domain["methods"]}
+        for key, cs in curves.items():
+            domain["methods"][key]["runs"] = rows_of(cs, THRESHOLDS[env], domain["cut_s"])
+        table(env, domain)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()
