@@ -19,15 +19,14 @@ import json
 import time
 from pathlib import Path
 
-from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
-from machine import describe
-from quick import add_quick, outputs, pick, tiny_control
-
-from abshape_cli.config import override, parse_seeds
+from abshape_cli.config import parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, reaching
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
+from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
+from machine import describe
+from quick import add_quick, outputs, pick, tiny_control
 
 COMPARED = {"mean_return_until_cut": "early return", "best_mean": "best 100-episode mean"}
 

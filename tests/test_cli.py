@@ -202,3 +202,36 @@ def test_the_code_version_is_the_source_hash_unless_pinned(pinned):
     out = subprocess.run([sys.executable, "-c", "import abshape_cli; print(abshape_cli.CODE_VERSION)"],
                          env=env, capture_output=True, text=True, check=True).stdout.strip()
     assert out == (pinned or CODE_VERSION) and (pinned or out).startswith("0.1.0+")
+
+
+def test_scale_auto_is_recorded_and_makes_a_run_of_its_own(cli, tmp_path):
+    common = ["--method", "upsa", "--env", "abshape/PuddleWorld-v0", "--episodes", "1", "--explore-episodes", "30",
+              "--partitions", "10,10", "--explore-partitions", "2,2", "--allow-flat-potential"]
+    [thesis] = run_json(cli, "train", *common)
+    [auto] = run_json(cli, "train", *common, "--scale", "auto")
+    assert auto["id"] != thesis["id"] and auto["parents"] == thesis["parents"]  # the same solved AMDP
+    assert thesis["config"]["shaping"]["scale"] == "value" and auto["config"]["shaping"]["scale"] == "auto"
+    assert thesis["summary"]["potential_scale"] == 1.0
+    amdp = run_json(cli, "runs", "show", run_json(cli, "runs", "show", auto["parents"][0])["parents"][0])
+    assert auto["summary"]["potential_scale"] == amdp["summary"]["reward_unit"] != 1.0
+    before = store_state(tmp_path / STORE)
+    code, _, err = cli("train", *common, "--scale", "huge")
+    assert code == 2 and "shaping.scale" in err and len(err.strip().splitlines()) == 1
+    assert store_state(tmp_path / STORE) == before
+
+
+def test_coverage_aware_exploration_reports_coverage_and_records_its_goal(cli):
+    common = ["explore", "--env", "abshape/PuddleWorld-v0", "--partitions", "10,10", "--explore-partitions", "2,2",
+              "--episodes", "1000"]
+    fixed = run_json(cli, *common)
+    covered = run_json(cli, *common, "--set", "explore.stop=coverage", "--set", "explore.patience=5")
+    assert fixed["summary"]["episodes"] == 1000 and "goal_entries" not in fixed["summary"]
+    assert covered["summary"]["episodes"] < 1000 and covered["summary"]["goal_entries"] >= 20
+    assert covered["config"]["goal"] == "x > 0.9 and y > 0.9" and "goal" not in fixed["config"]
+    assert 0 < covered["summary"]["abstract_states_seen"] <= 100 and covered["summary"]["seconds"] > 0
+
+
+def test_unseen_nearest_needs_a_grid(cli):
+    code, _, err = cli("train", "--method", "qlambda", "--env", "abshape/FlagCollection-Standard-v0", "--tiling", "7",
+                       "--episodes", "1", "--set", "solve.unseen=nearest")
+    assert code == 2 and "uniform partition" in err and len(err.strip().splitlines()) == 1

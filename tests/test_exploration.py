@@ -41,3 +41,29 @@ def test_least_count_policy_spreads_actions_evenly_in_one_exploration_state(corr
 
     explore(Recorder(env), fine, one_state, episodes=2, epsilon=0.0, action_repeat=1, seed=0)
     assert abs(counts.count(0) - counts.count(1)) <= 1  # with ε = 0 the least-chosen action alternates
+
+
+def test_coverage_stop_ends_once_goals_are_entered_and_coverage_is_flat(corridor):
+    from abshape_cli.abstraction.exploration import CoverageStop
+
+    fine = UniformPartition((0.0,), (10.0,), (10,), ("x",))
+    env = gym.wrappers.TimeLimit(corridor(10), 40)
+    goal = np.zeros(10, dtype=bool)
+    goal[9] = True
+    stop = CoverageStop(goal, goal_visits=2, patience=3, min_growth=0.01)
+    result = explore(env, fine, fine, episodes=100, epsilon=0.0, action_repeat=1, seed=0, stop=stop)
+    assert 3 < len(result.episode_return) < 100  # stopped early, after the patience window
+    assert (result.dst == 9).sum() >= 2
+    never = CoverageStop(np.zeros(10, dtype=bool), goal_visits=1, patience=3, min_growth=0.01)
+    capped = explore(env, fine, fine, episodes=12, epsilon=0.0, action_repeat=1, seed=0, stop=never)
+    assert len(capped.episode_return) == 12  # the goal never entered: the budget is the cap
+
+
+def test_coverage_stop_waits_for_the_goal_and_for_growth_to_stop():
+    from abshape_cli.abstraction.exploration import CoverageStop
+
+    stop = CoverageStop(np.zeros(1, dtype=bool), goal_visits=5, patience=2, min_growth=0.1)
+    assert not stop.done(4, [10, 10, 10, 10])  # too few goal entries
+    assert not stop.done(5, [10, 10])  # not yet a window of 2 episodes after a first count
+    assert not stop.done(5, [10, 20, 21])  # grew by 11 over the last 2: more than 10 %
+    assert stop.done(5, [10, 20, 21, 21])  # grew by 1 over 20: less than 10 %

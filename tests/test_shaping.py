@@ -203,3 +203,24 @@ def test_stable_baselines3_dqn_learns_through_the_shaping_wrapper():
     assert not np.allclose(model.replay_buffer.rewards[:300, 0], -1.0)
     after = list(model.q_net.parameters())
     assert any(not torch.equal(b, a.detach()) for b, a in zip(before, after))
+
+
+def test_auto_scale_puts_the_potential_in_ground_reward_units_through_revisions():
+    from abshape_cli.errors import AbshapeError
+    from abshape_cli.shaping.amdp_potential import potential_scale
+
+    partition = UniformPartition((0.0,), (4.0,), (4,), ("x",))
+    goal = np.array([False, False, False, True])
+    amdp = AMDP(4, np.array([0]), np.array([1]), np.array([-1.0]), goal, np.array([True, True, False, True]),
+                reward_unit=0.5)
+    assert potential_scale(amdp, "value") == 1.0 and potential_scale(amdp, "auto") == 0.5
+    potential = AMDPPotential(partition, amdp, np.array([-9.0, -9.0, -9.0, 0.0]), gamma=1.0,
+                              reward_mode="step-penalty", unseen="worst", tol=1e-9, revise=True, scale=0.5)
+    assert potential.value(0) == -4.5
+    potential.observe(1, 2, -5.0, 5, False)
+    potential.observe(2, 3, -5.0, 5, True)
+    potential.end_episode()
+    assert [potential.value(z) for z in range(4)] == [-1.5, -1.0, -0.5, 0.0]
+    assert potential.summary()["potential_scale"] == 0.5
+    with pytest.raises(AbshapeError, match="rebuild"):
+        potential_scale(AMDP(4, amdp.src, amdp.dst, amdp.reward, goal, amdp.seen, reward_unit=float("nan")), "auto")

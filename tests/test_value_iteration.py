@@ -114,3 +114,42 @@ def test_residual_is_finite_when_values_first_appear():
     store's JSON refuses."""
     result = value_iteration(chain(3), 0.9)
     assert np.isfinite(result.residual) and result.residual == 0.0
+
+
+def test_nearest_gives_unseen_states_the_mean_of_their_nearest_valued_neighbours():
+    # 3×3 grid, goal at the centre (4) reached from its left (3) and top (1); the corners are unseen
+    goal = np.zeros(9, dtype=bool)
+    goal[4] = True
+    seen = np.zeros(9, dtype=bool)
+    seen[[1, 3, 4, 5]] = True  # 5: seen, no way to the goal (a dead end: the worst value)
+    amdp = AMDP(9, np.array([1, 3]), np.array([4, 4]), np.array([-1.0, -2.0]), goal, seen)
+    result = value_iteration(amdp, 1.0, unseen="nearest", grid=(3, 3))
+    v = result.values
+    assert (v[1], v[3], v[4], v[5]) == (-1.0, -2.0, 0.0, -2.0)
+    assert v[0] == (v[1] + v[3]) / 2 and v[2] == (v[1] + v[5]) / 2  # corners: two neighbours one step away
+    assert v[8] == v[5] and v[6] == v[3] and v[7] == v[4]  # each has one valued neighbour (7 also has 6, 8: unseen)
+    with pytest.raises(ValueError, match="grid"):
+        value_iteration(amdp, 1.0, unseen="nearest")
+
+
+def test_nearest_fills_outwards_ring_by_ring():
+    from abshape_cli.abstraction.value_iteration import fill_nearest
+
+    values = np.zeros(7)
+    values[0], values[6] = -6.0, -1.0
+    known = np.zeros(7, dtype=bool)
+    known[[0, 6]] = True
+    assert fill_nearest(values, known, (7,)).tolist() == [-6.0, -6.0, -6.0, -3.5, -1.0, -1.0, -1.0]
+
+
+def test_the_reward_unit_converts_abstract_steps_into_ground_reward():
+    src, dst, starts = np.array([0, 1, 0]), np.array([1, 2, 1]), np.array([0])
+    ground = np.array([-3.0, -1.0, 1.0])
+    goal = np.array([False, False, True])
+    assert build_amdp(3, src, dst, ground, starts, goal, "step-penalty").reward_unit == 5.0 / 3
+    mean_return = build_amdp(3, src, dst, ground, starts, goal, "mean-return")
+    assert mean_return.reward_unit == 1.0 and extend(mean_return, [2], [0], [-4.0]).reward_unit == 1.0
+    again = AMDP.from_arrays(build_amdp(3, src, dst, ground, starts, goal, "step-penalty").to_arrays())
+    assert again.reward_unit == 5.0 / 3
+    older = {k: v for k, v in mean_return.to_arrays().items() if k != "reward_unit"}  # stored before the unit
+    assert np.isnan(AMDP.from_arrays(older).reward_unit)
