@@ -134,7 +134,8 @@ GOAL_HELP = ("Goal expression on abstract-state centres (default, §4.6: "
 REWARD_HELP = f"AMDP reward: step-penalty or mean-return (default, §4.6.4: {_control(lambda p: p.amdp.reward_mode)})."
 EXPLORE_REPEAT_HELP = ("Ground steps per exploratory action (default, Table 4.1 \"Action Rep.\": "
                        f"{_control(lambda p: p.explore.action_repeat)}).")
-UNSEEN_HELP = f"Value of unexplored abstract states: worst or zero (the thesis's, §4.3) (default: {_TASK.solve.unseen})."
+UNSEEN_HELP = (f"Value of unexplored abstract states: worst, zero (the thesis's, §4.3) or nearest (the mean of the nearest "
+               f"valued states in the grid) (default: {_TASK.solve.unseen}).")
 SCALE_HELP = (f"upsa: Φ's units: value (Φ = V, the thesis) or auto (V in the ground reward's units, so one ω = 1 "
               f"fits every task; docs/upsa.md) (default: {_TASK.shaping.scale}).")
 OMEGA_HELP = (f"Shaping scale ω of the shaped methods (default: {_control(lambda p: p.shaping.omega)}; Flag Collection "
@@ -500,7 +501,6 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train several seeds in one process, one batched update for all (bit for bit the same runs, several times faster); with --jobs, one batch per worker.")] = True,
           episodes: Annotated[int | None, typer.Option(help=EPISODES_HELP)] = None,
           omega: Annotated[float | None, typer.Option(help=OMEGA_HELP)] = None,
-          scale: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=SCALE_HELP)] = None,
           partitions: Annotated[str | None, typer.Option("--partitions", rich_help_panel=CONTROL, help=PARTITIONS_HELP)] = None,
           names: Annotated[str | None, typer.Option("--names", rich_help_panel=CONTROL, help=NAMES_HELP)] = None,
           action_repeat: Annotated[int | None, typer.Option(rich_help_panel=CONTROL, help=f"Ground steps per learner action (default: {_TASK.shaping.action_repeat}).")] = None,
@@ -511,6 +511,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           goal: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=GOAL_HELP)] = None,
           reward: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=REWARD_HELP)] = None,
           unseen: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=UNSEEN_HELP)] = None,
+          scale: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=SCALE_HELP)] = None,
           revise: Annotated[bool | None, typer.Option("--revise/--no-revise", rich_help_panel=UPSA, help="Extend and re-solve the AMDP with the learner's transitions (default: --revise).")] = None,
           allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", rich_help_panel=UPSA, help="upsa, qlambda: train even when the solved AMDP's values are all equal (the shaping then changes nothing).")] = False,
           tiling: Annotated[int | None, typer.Option("--tiling", rich_help_panel=FLAG, help=TILING_HELP)] = None,
