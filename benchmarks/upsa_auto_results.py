@@ -28,7 +28,11 @@ from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
 from machine import describe
 from quick import add_quick, outputs, pick, tiny_control
 
-COMPARED = {"mean_return_until_cut": "early return", "best_mean": "best 100-episode mean"}
+COMPARED = {"mean_return_until_cut": "early return (time)", "early_episodes": "early return (episodes)",
+            "best_mean": "best 100-episode mean"}
+EARLY = 4
+"""The episode-based early return: the mean return over the first 1/EARLY of the training episodes (a
+measure the machine's load cannot change, unlike the time cut)."""
 
 
 def rows_of(curves: list[dict], threshold: float, cut: float) -> list[dict]:
@@ -36,6 +40,7 @@ def rows_of(curves: list[dict], threshold: float, cut: float) -> list[dict]:
     for c in curves:
         r = reaching(c["returns"], c["seconds"], c["env_steps"], threshold)
         rows.append({**r._asdict(), "mean_return_until_cut": mean_return_until(c, cut),
+                     "early_episodes": float(c["returns"][:max(1, len(c["returns"]) // EARLY)].mean()),
                      "finish_s": float(c["seconds"][-1]), "explore_s": c["explore_s"], "coverage": c["coverage"]})
     return rows
 
@@ -43,20 +48,21 @@ def rows_of(curves: list[dict], threshold: float, cut: float) -> list[dict]:
 def table(env: str, domain: dict) -> None:
     print(f"\n### {env} (threshold {domain['threshold']:g}, early return until {domain['cut_s']:.0f} s; "
           f"seeds {domain['seeds']})\n")
-    print("| method | seeds reaching | time to reach (s) | best 100-episode mean | early return | "
+    print("| method | seeds reaching | time to reach (s) | best 100-episode mean | early return (time) | "
+          f"early return (first 1/{EARLY} of the episodes) | "
           + " | ".join(f"Δ {label} vs DQN (Welch)" for label in COMPARED.values()) + " |")
-    print("|---|---|---|---|---|" + "---|" * len(COMPARED))
+    print("|---|---|---|---|---|---|" + "---|" * len(COMPARED))
     dqn = domain["methods"]["dqn"]["runs"]
     for key, data in domain["methods"].items():
         rows = data["runs"]
         cells = []
         for metric in COMPARED:
-            d = difference([r[metric] for r in rows], [r[metric] for r in dqn])
+            d = difference([r.get(metric, float("nan")) for r in rows], [r.get(metric, float("nan")) for r in dqn])
             data.setdefault("vs_dqn", {})[metric] = d._asdict()
             cells.append("—" if key == "dqn" else f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})")
         print(f"| {key} | {sum(r['reached'] for r in rows)} of {len(rows)} | {ci([r['seconds'] for r in rows])} | "
               f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
-              + " | ".join(cells) + " |", flush=True)
+              f"{ci([r.get('early_episodes') for r in rows])} | " + " | ".join(cells) + " |", flush=True)
 
 
 def main() -> None:
