@@ -2,7 +2,8 @@
 domains: the exploration alone, no training.
 
 Per domain and rule, mean ± 95 % CI (Student t) over the seeds: episodes explored, abstract states seen,
-goal abstract states reached, entries into goal states, and the exploration's seconds. The coverage rule's
+goal abstract states reached, entries into goal states, the exploration's seconds, and the AMDP's reward
+unit (the factor ``shaping.scale = auto`` puts on V). The coverage rule's
 cap is Table 4.1's budget, so it can only explore less. Run: `python benchmarks/coverage_stop.py --seeds
 100-104` (`--quick`: 2 seeds, a tenth of the budgets).
 """
@@ -21,7 +22,8 @@ from chapter4_results import THRESHOLDS, ci
 from machine import describe
 
 COLUMNS = {"episodes": "episodes", "states_seen": "abstract states seen", "goal_states_reached": "goal states reached",
-           "goal_entries": "entries into goal states", "seconds": "seconds"}
+           "goal_entries": "entries into goal states", "seconds": "seconds",
+           "reward_unit": "reward unit c (scale auto)"}
 
 
 def measure(env: str, stop: str, seed: int, scale: float) -> dict:
