@@ -72,6 +72,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/upsa_readings.py --quick
 	$(BIN)/python benchmarks/upsa_auto_results.py --quick
 	$(BIN)/python benchmarks/coverage_stop.py --quick
+	$(BIN)/python benchmarks/catcher_shaping_scale.py --quick
 	$(BIN)/python benchmarks/greedy_policies.py --quick
 	$(BIN)/python benchmarks/chapter5_results.py --quick
 	$(BIN)/python benchmarks/new_tasks_results.py --quick
