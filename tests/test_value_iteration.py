@@ -116,30 +116,20 @@ def test_residual_is_finite_when_values_first_appear():
     assert np.isfinite(result.residual) and result.residual == 0.0
 
 
-def test_nearest_gives_unseen_states_the_mean_of_their_nearest_valued_neighbours():
-    # 3×3 grid, goal at the centre (4) reached from its left (3) and top (1); the corners are unseen
-    goal = np.zeros(9, dtype=bool)
+def test_nearest_gives_unseen_states_the_value_of_their_nearest_valued_neighbour():
+    # a 2×5 grid: the goal (4) is reached from 3; 0 is seen but leads nowhere (a dead end: the worst value);
+    # the whole second row and 1, 2 were never seen
+    goal = np.zeros(10, dtype=bool)
     goal[4] = True
-    seen = np.zeros(9, dtype=bool)
-    seen[[1, 3, 4, 5]] = True  # 5: seen, no way to the goal (a dead end: the worst value)
-    amdp = AMDP(9, np.array([1, 3]), np.array([4, 4]), np.array([-1.0, -2.0]), goal, seen)
-    result = value_iteration(amdp, 1.0, unseen="nearest", grid=(3, 3))
-    v = result.values
-    assert (v[1], v[3], v[4], v[5]) == (-1.0, -2.0, 0.0, -2.0)
-    assert v[0] == (v[1] + v[3]) / 2 and v[2] == (v[1] + v[5]) / 2  # corners: two neighbours one step away
-    assert v[8] == v[5] and v[6] == v[3] and v[7] == v[4]  # each has one valued neighbour (7 also has 6, 8: unseen)
+    seen = np.zeros(10, dtype=bool)
+    seen[[0, 3, 4]] = True
+    amdp = AMDP(10, np.array([3]), np.array([4]), np.array([-1.0]), goal, seen)
+    v = value_iteration(amdp, 1.0, unseen="nearest", grid=(2, 5)).values
+    assert (v[0], v[3], v[4]) == (-1.0, -1.0, 0.0)  # the dead end: the worst finite value, −1
+    assert v[1] == v[0] and v[2] == v[3] and v[5] == v[0] and v[8] == v[3] and v[9] == v[4]
+    assert value_iteration(amdp, 1.0, unseen="worst").values[9] == -1.0  # where worst gives the cliff
     with pytest.raises(ValueError, match="grid"):
         value_iteration(amdp, 1.0, unseen="nearest")
-
-
-def test_nearest_fills_outwards_ring_by_ring():
-    from abshape_cli.abstraction.value_iteration import fill_nearest
-
-    values = np.zeros(7)
-    values[0], values[6] = -6.0, -1.0
-    known = np.zeros(7, dtype=bool)
-    known[[0, 6]] = True
-    assert fill_nearest(values, known, (7,)).tolist() == [-6.0, -6.0, -6.0, -3.5, -1.0, -1.0, -1.0]
 
 
 def test_the_reward_unit_converts_abstract_steps_into_ground_reward():

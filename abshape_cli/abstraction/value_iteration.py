@@ -16,8 +16,8 @@ A state with no path to a goal keeps −∞ and then gets a value by rule, never
 - *never seen in exploration*: ``unseen="zero"`` is the thesis's rule (§4.3: value 0, and such a state
   with no observed exit is fixed at 0 like a goal when re-solving); ``unseen="worst"`` treats it like a
   dead end, which learned far better on Mountain Car (docs/readings.md: unseen states);
-  ``unseen="nearest"`` (ours, docs/upsa.md) gives it the mean value of the nearest states in the
-  partition's grid that have a value (seen, or reaching a goal), nearest by grid steps (:func:`fill_nearest`).
+  ``unseen="nearest"`` (ours, docs/upsa.md) gives it the value of the nearest state in the partition's
+  grid that has one (seen, or reaching a goal) (:func:`fill_nearest`).
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import time
 from typing import NamedTuple
 
 import numpy as np
+from scipy import ndimage
 
 from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.config import UNSEEN_RULES
@@ -103,28 +104,16 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
 
 
 def fill_nearest(values: np.ndarray, known: np.ndarray, grid: tuple[int, ...]) -> np.ndarray:
-    """``values`` with each state outside ``known`` given the mean value of the known states nearest to it
-    in the partition's grid (row-major, ``grid`` bins per dimension), nearest by the fewest steps to a
-    neighbouring bin: a breadth-first fill from the known states, one ring of bins per sweep.
+    """``values`` with each state outside ``known`` given the value of the known state nearest to it in the
+    partition's grid (row-major, ``grid`` bins per dimension; Euclidean distance in bins, one exact
+    distance transform; of equally near states one is taken).
 
     Example:
-        >>> fill_nearest(np.array([-4.0, 0.0, 0.0, -2.0]), np.array([True, False, False, True]), (4,)).tolist()
-        [-4.0, -4.0, -2.0, -2.0]
+        >>> fill_nearest(np.array([-4.0, 0.0, 0.0, 0.0, 0.0, -2.0]), np.array([1, 0, 0, 0, 0, 1], dtype=bool),
+        ...              (6,)).tolist()
+        [-4.0, -4.0, -4.0, -2.0, -2.0, -2.0]
     """
-    out = np.where(known, values, 0.0).reshape(grid)
-    have = known.reshape(grid).copy()
-    if not have.any():
+    if not known.any():
         return values.copy()
-    while not have.all():
-        total, count = np.zeros(grid), np.zeros(grid)
-        for axis in range(len(grid)):
-            lower, upper = [slice(None)] * len(grid), [slice(None)] * len(grid)
-            lower[axis], upper[axis] = slice(None, -1), slice(1, None)
-            # each bin takes from its neighbour one bin down this axis, then from the one up
-            for src, dst in ((tuple(lower), tuple(upper)), (tuple(upper), tuple(lower))):
-                total[dst] += np.where(have[src], out[src], 0.0)
-                count[dst] += have[src]
-        ring = ~have & (count > 0)
-        out[ring] = total[ring] / count[ring]
-        have |= ring
-    return out.ravel()
+    nearest = ndimage.distance_transform_edt(~known.reshape(grid), return_distances=False, return_indices=True)
+    return values.reshape(grid)[tuple(nearest)].ravel()
