@@ -5,8 +5,10 @@ Per domain: how many seeds bring the trailing 100-episode mean to the threshold,
 100-episode mean and the early return (the mean return until a cut, as in ``chapter4_results.py``), each
 mean ± 95 % CI (Student t) over the seeds, and each UPSA variant's difference from DQN with its Welch 95 %
 interval. DQN is trained here, or, with ``--dqn-from docs/results/chapter4.json``, its per-seed numbers
-and time cut are read from that stored comparison (same DQN settings; the seeds must match), so only UPSA
-runs. Seeds, smoothing (none beyond the trailing 100-episode mean) and CI are printed with the tables.
+and time cut are read from that stored comparison (same DQN settings, bit-reproducible runs; the seeds
+must be among its seeds), so only UPSA runs. The stored runs have no episode-based early return, and the
+time cut compares runs made on differently loaded machines; the best mean and the steps to the threshold
+compare exactly. Seeds, smoothing (none beyond the trailing 100-episode mean) and CI are printed with the tables.
 
 Run: `python benchmarks/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
 `--seeds 0-9 --dqn-from docs/results/chapter4.json` (the evaluation); `--quick` for CI.
@@ -86,8 +88,8 @@ def run(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     stored = json.loads(Path(args.dqn_from).read_text()) if args.dqn_from else None
-    if stored is not None and stored["seeds"] != seeds:
-        raise SystemExit(f"--dqn-from holds seeds {stored['seeds']}, not {seeds}")
+    if stored is not None and not set(seeds) <= set(stored["seeds"]):
+        raise SystemExit(f"--dqn-from holds seeds {stored['seeds']}, not all of {seeds}")
     report: dict = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "dqn_from": args.dqn_from, "envs": {}}
     for env in args.envs.split(","):
         config = tiny_control(preset(env)) if args.quick else preset(env)
@@ -107,7 +109,10 @@ def run(args: argparse.Namespace) -> None:
             domain["cut_s"] = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())
         else:  # DQN's stored runs, and the time cut they were measured to
             domain["cut_s"] = stored["envs"][env]["cut_s"]
-            domain["methods"] = {"dqn": {**stored["envs"][env]["methods"]["dqn"], "from": args.dqn_from},
+            dqn = stored["envs"][env]["methods"]["dqn"]
+            pick_seeds = [stored["seeds"].index(seed) for seed in seeds]
+            domain["methods"] = {"dqn": {"ids": [dqn["ids"][i] for i in pick_seeds],
+                                         "runs": [dqn["runs"][i] for i in pick_seeds], "from": args.dqn_from},
                                  **domain["methods"]}
         for key, cs in curves.items():
             domain["methods"][key]["runs"] = rows_of(cs, THRESHOLDS[env], domain["cut_s"])
