@@ -21,6 +21,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from abshape_cli.config import parse_seeds
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, reaching
@@ -61,7 +63,8 @@ def table(env: str, domain: dict) -> None:
         for metric in COMPARED:
             d = difference([r.get(metric, float("nan")) for r in rows], [r.get(metric, float("nan")) for r in dqn])
             data.setdefault("vs_dqn", {})[metric] = d._asdict()
-            cells.append("—" if key == "dqn" else f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})")
+            cells.append("—" if key == "dqn" or not np.isfinite(d.half_width)
+                         else f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})")
         print(f"| {key} | {sum(r['reached'] for r in rows)} of {len(rows)} | {ci([r['seconds'] for r in rows])} | "
               f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
               f"{ci([r.get('early_episodes') for r in rows])} | " + " | ".join(cells) + " |", flush=True)
