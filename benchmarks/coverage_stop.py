@@ -51,8 +51,10 @@ def main() -> None:
     for env in args.envs.split(","):
         for stop in ("episodes", "coverage"):
             rows = [measure(env, stop, seed, 0.1 if args.quick else 1.0) for seed in seeds]
+            units = np.array([r["reward_unit"] for r in rows])
             print(f"| {env} | {stop} | " + " | ".join(ci(np.array([r[k] for r in rows], dtype=float))
-                                                    for k in COLUMNS) + " |", flush=True)
+                                                    for k in COLUMNS if k != "reward_unit")
+                  + f" | {units.mean():.3f} ({units.min():.3f} … {units.max():.3f}) |", flush=True)
 
 
 if __name__ == "__main__":
