@@ -33,7 +33,7 @@ from machine import describe
 from quick import add_quick, outputs, pick, tiny_control
 
 COMPARED = {"mean_return_until_cut": "early return (time)", "early_episodes": "early return (episodes)",
-            "best_mean": "best 100-episode mean"}
+            "env_steps": "env steps to reach", "best_mean": "best 100-episode mean"}
 EARLY = 4
 """The episode-based early return: the mean return over the first 1/EARLY of the training episodes (a
 measure the machine's load cannot change, unlike the time cut)."""
@@ -52,10 +52,10 @@ def rows_of(curves: list[dict], threshold: float, cut: float) -> list[dict]:
 def table(env: str, domain: dict) -> None:
     print(f"\n### {env} (threshold {domain['threshold']:g}, early return until {domain['cut_s']:.0f} s; "
           f"seeds {domain['seeds']})\n")
-    print("| method | seeds reaching | time to reach (s) | best 100-episode mean | early return (time) | "
-          f"early return (first 1/{EARLY} of the episodes) | "
+    print("| method | seeds reaching | time to reach (s) | env steps to reach | best 100-episode mean | "
+          f"early return (time) | early return (first 1/{EARLY} of the episodes) | "
           + " | ".join(f"Δ {label} vs DQN (Welch)" for label in COMPARED.values()) + " |")
-    print("|---|---|---|---|---|---|" + "---|" * len(COMPARED))
+    print("|---|---|---|---|---|---|---|" + "---|" * len(COMPARED))
     dqn = domain["methods"]["dqn"]["runs"]
     for key, data in domain["methods"].items():
         rows = data["runs"]
@@ -66,6 +66,7 @@ def table(env: str, domain: dict) -> None:
             cells.append("—" if key == "dqn" or not np.isfinite(d.half_width)
                          else f"{d.difference:+.1f} ± {d.half_width:.1f} ({d.verdict()})")
         print(f"| {key} | {sum(r['reached'] for r in rows)} of {len(rows)} | {ci([r['seconds'] for r in rows])} | "
+              f"{ci([r['env_steps'] for r in rows])} | "
               f"{ci([r['best_mean'] for r in rows])} | {ci([r['mean_return_until_cut'] for r in rows])} | "
               f"{ci([r.get('early_episodes') for r in rows])} | " + " | ".join(cells) + " |", flush=True)
 
