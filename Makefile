@@ -12,7 +12,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-ch3 results-ch5 results-new-tasks upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-upsa-auto results-ch3 results-ch5 results-new-tasks upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -78,7 +78,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/new_tasks_results.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
 
-reproduce: results-mountaincar results-ch4 upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -87,6 +87,16 @@ results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1
 results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1
+
+results-upsa-auto: $(STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (~1.5 h on a shared 2-core machine); its design diagnostics on seeds 100-104
+	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104
+	$(BIN)/python benchmarks/catcher_shaping_scale.py --seeds 100-104
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+		--envs MountainCar-v0 --json docs/results/upsa-auto-mountaincar.json
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-auto-puddleworld.json
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+		--envs abshape/Catcher-v0 --json docs/results/upsa-auto-catcher.json
 
 results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
