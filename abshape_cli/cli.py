@@ -134,7 +134,10 @@ GOAL_HELP = ("Goal expression on abstract-state centres (default, §4.6: "
 REWARD_HELP = f"AMDP reward: step-penalty or mean-return (default, §4.6.4: {_control(lambda p: p.amdp.reward_mode)})."
 EXPLORE_REPEAT_HELP = ("Ground steps per exploratory action (default, Table 4.1 \"Action Rep.\": "
                        f"{_control(lambda p: p.explore.action_repeat)}).")
-UNSEEN_HELP = f"Value of unexplored abstract states: worst or zero (the thesis's, §4.3) (default: {_TASK.solve.unseen})."
+UNSEEN_HELP = (f"Value of unexplored abstract states: worst, zero (the thesis's, §4.3) or nearest (the mean of the nearest "
+               f"valued states in the grid) (default: {_TASK.solve.unseen}).")
+SCALE_HELP = (f"upsa: Φ's units: value (Φ = V, the thesis) or auto (V in the ground reward's units, so one ω = 1 "
+              f"fits every task; docs/upsa.md) (default: {_TASK.shaping.scale}).")
 OMEGA_HELP = (f"Shaping scale ω of the shaped methods (default: {_control(lambda p: p.shaping.omega)}; Flag Collection "
               f"{_text(FLAG_OMEGA)} (§3.4); CarRacing {_text(LPSA_PROFILES['small'].omega)} (Table 5.2)).")
 GAMMA_HELP = (f"Discount γ, the learner's (default: {_control(lambda p: p.solve.gamma)}; Flag Collection "
@@ -335,7 +338,7 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
                 "partitions": "explore.partitions", "explore_partitions": "explore.explore_partitions",
                 "names": None, "explore_action_repeat": "explore.action_repeat",
                 "action_repeat": "shaping.action_repeat", "unseen": "solve.unseen", "revise": "shaping.revise",
-                "shape_on": "shaping.shape_on", "omega": "shaping.omega", "goal": "amdp.goal",
+                "shape_on": "shaping.shape_on", "omega": "shaping.omega", "scale": "shaping.scale", "goal": "amdp.goal",
                 "reward": "amdp.reward_mode"},
     "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
     "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
@@ -511,6 +514,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           goal: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=GOAL_HELP)] = None,
           reward: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=REWARD_HELP)] = None,
           unseen: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=UNSEEN_HELP)] = None,
+          scale: Annotated[str | None, typer.Option(rich_help_panel=UPSA, help=SCALE_HELP)] = None,
           revise: Annotated[bool | None, typer.Option("--revise/--no-revise", rich_help_panel=UPSA, help="Extend and re-solve the AMDP with the learner's transitions (default: --revise).")] = None,
           allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", rich_help_panel=UPSA, help="upsa, qlambda: train even when the solved AMDP's values are all equal (the shaping then changes nothing).")] = False,
           tiling: Annotated[int | None, typer.Option("--tiling", rich_help_panel=FLAG, help=TILING_HELP)] = None,
@@ -548,7 +552,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         options = {"episodes": episodes, "explore_episodes": explore_episodes, "partitions": _bins(partitions),
                    "explore_partitions": _bins(explore_partitions), "names": names, "goal": goal, "reward": reward,
                    "explore_action_repeat": explore_action_repeat, "action_repeat": action_repeat, "unseen": unseen,
-                   "revise": revise, "shape_on": shape_on, "omega": omega, "tiling": tiling,
+                   "revise": revise, "shape_on": shape_on, "omega": omega, "scale": scale, "tiling": tiling,
                    "abstraction": abstraction, "map_file": map_file, "vae": vae, "abstract_episodes": abstract_episodes,
                    "device": device, "profile": profile, "generations": generations, "population": population,
                    "episodes_per_member": episodes_per_member}

@@ -114,3 +114,32 @@ def test_residual_is_finite_when_values_first_appear():
     store's JSON refuses."""
     result = value_iteration(chain(3), 0.9)
     assert np.isfinite(result.residual) and result.residual == 0.0
+
+
+def test_nearest_gives_unseen_states_the_value_of_their_nearest_valued_neighbour():
+    # a 2×5 grid: the goal (4) is reached from 3; 0 is seen but leads nowhere (a dead end: the worst value);
+    # the whole second row and 1, 2 were never seen
+    goal = np.zeros(10, dtype=bool)
+    goal[4] = True
+    seen = np.zeros(10, dtype=bool)
+    seen[[0, 3, 4]] = True
+    amdp = AMDP(10, np.array([3]), np.array([4]), np.array([-1.0]), goal, seen)
+    v = value_iteration(amdp, 1.0, unseen="nearest", grid=(2, 5)).values
+    assert (v[0], v[3], v[4]) == (-1.0, -1.0, 0.0)  # the dead end: the worst finite value, −1
+    assert v[1] == v[0] and v[2] == v[3] and v[5] == v[0] and v[8] == v[3] and v[9] == v[4]
+    assert value_iteration(amdp, 1.0, unseen="worst").values[9] == -1.0  # where worst gives the cliff
+    with pytest.raises(ValueError, match="grid"):
+        value_iteration(amdp, 1.0, unseen="nearest")
+
+
+def test_the_reward_unit_converts_abstract_steps_into_ground_reward():
+    src, dst, starts = np.array([0, 1, 0]), np.array([1, 2, 1]), np.array([0])
+    ground = np.array([-3.0, -1.0, 1.0])
+    goal = np.array([False, False, True])
+    assert build_amdp(3, src, dst, ground, starts, goal, "step-penalty").reward_unit == 5.0 / 3
+    mean_return = build_amdp(3, src, dst, ground, starts, goal, "mean-return")
+    assert mean_return.reward_unit == 1.0 and extend(mean_return, [2], [0], [-4.0]).reward_unit == 1.0
+    again = AMDP.from_arrays(build_amdp(3, src, dst, ground, starts, goal, "step-penalty").to_arrays())
+    assert again.reward_unit == 5.0 / 3
+    older = {k: v for k, v in mean_return.to_arrays().items() if k != "reward_unit"}  # stored before the unit
+    assert np.isnan(AMDP.from_arrays(older).reward_unit)

@@ -15,7 +15,9 @@ A state with no path to a goal keeps −∞ and then gets a value by rule, never
   looks no better than the worst state that can reach a goal;
 - *never seen in exploration*: ``unseen="zero"`` is the thesis's rule (§4.3: value 0, and such a state
   with no observed exit is fixed at 0 like a goal when re-solving); ``unseen="worst"`` treats it like a
-  dead end, which learned far better on Mountain Car (docs/readings.md: unseen states).
+  dead end, which learned far better on Mountain Car (docs/readings.md: unseen states);
+  ``unseen="nearest"`` (ours, docs/upsa.md) gives it the value of the nearest state in the partition's
+  grid that has one (seen, or reaching a goal) (:func:`fill_nearest`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import time
 from typing import NamedTuple
 
 import numpy as np
+from scipy import ndimage
 
 from abshape_cli.abstraction.amdp import AMDP
 from abshape_cli.config import UNSEEN_RULES
@@ -43,9 +46,12 @@ class VIResult(NamedTuple):
 
 
 def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iterations: int = 100_000,
-                    unseen: str = "worst") -> VIResult:
+                    unseen: str = "worst", grid: tuple[int, ...] | None = None) -> VIResult:
+    """Solve ``amdp``; ``grid`` is the partition's bins per dimension, which ``unseen="nearest"`` needs."""
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
+    if unseen == "nearest" and (grid is None or int(np.prod(grid)) != amdp.n_states):
+        raise ValueError(f"Expect a grid of {amdp.n_states} states for unseen='nearest', actually: {grid}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"Expect 0 < gamma <= 1, actually: {gamma}")
     t0 = time.perf_counter()
@@ -91,5 +97,23 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     values[~reaches_goal] = worst
     if unseen == "zero":
         values[~amdp.seen & ~reaches_goal] = 0.0
+    elif unseen == "nearest" and grid is not None:
+        values = fill_nearest(values, amdp.seen | reaches_goal, grid)
     return VIResult(values=values, reaches_goal=reaches_goal, iterations=iterations, residual=residual,
                     seconds=time.perf_counter() - t0, worst=worst)
+
+
+def fill_nearest(values: np.ndarray, known: np.ndarray, grid: tuple[int, ...]) -> np.ndarray:
+    """``values`` with each state outside ``known`` given the value of the known state nearest to it in the
+    partition's grid (row-major, ``grid`` bins per dimension; Euclidean distance in bins, one exact
+    distance transform; of equally near states one is taken).
+
+    Example:
+        >>> fill_nearest(np.array([-4.0, 0.0, 0.0, 0.0, 0.0, -2.0]), np.array([1, 0, 0, 0, 0, 1], dtype=bool),
+        ...              (6,)).tolist()
+        [-4.0, -4.0, -4.0, -2.0, -2.0, -2.0]
+    """
+    if not known.any():
+        return values.copy()
+    nearest = ndimage.distance_transform_edt(~known.reshape(grid), return_distances=False, return_indices=True)
+    return values.reshape(grid)[tuple(nearest)].ravel()
