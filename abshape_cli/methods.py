@@ -95,6 +95,9 @@ def _check_mrl_tiles(preset: AnyPreset) -> None:
             raise AbshapeError(f"MRL's tiles need bounds on every dimension of {cfg.env}; give them with "
                                f"--set explore.low=... --set explore.high=... ({len(cfg.names)} values each)")
 
+_MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat")
+"""What MRL reads of the shaping section (``pipeline.train_control``'s wrapper)."""
+
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("dqn", "DQN, unshaped (thesis §2.4): the baseline of Chapters 4 and 5", {
         "control": Recipe("train_dqn", "dqn", ("dqn",)),
@@ -104,7 +107,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
         "control": Recipe("train_upsa", "dqn", ("dqn", "shaping"), _always("explore", "amdp", "solve")),
     }),
     Method("mrl", "DQN shaped by MultiGrid RL's online coarse-tile values (thesis §2.6.4, §4.4)", {
-        "control": Recipe("train_mrl", "dqn", ("dqn", "shaping", "mrl", *_MRL_TILES), check=_check_mrl_tiles),
+        # the shaping wrapper's fields only: UPSA's scale and revision mean nothing to MRL's learned potential
+        "control": Recipe("train_mrl", "dqn", ("dqn", *_MRL_SHAPING, "mrl", *_MRL_TILES), check=_check_mrl_tiles),
     }),
     Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
         "flag": Recipe("train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream),

@@ -149,6 +149,8 @@ def test_two_jobs_train_seeds_in_worker_processes(cli):
     (["train", "--method", "dqn", "--set", "nonsense"], "KEY=VALUE"),
     (["train", "--method", "dqn", "--config", "missing.toml"], "not a readable TOML"),
     (["train", "--method", "dqn", "--env", "Acrobot-v1", "--names", "a,b"], "6 distinct names"),
+    # MRL records only the shaping wrapper's fields: UPSA's scale and revision would change its id for nothing
+    (["train", "--method", "mrl", "--scale", "auto"], "--scale does not apply to --method mrl"),
 ])
 def test_bad_task_input_is_one_line_exit_2_and_store_unchanged(cli, tmp_path, args, message):
     run_json(cli, "train", "--method", "dqn", "--episodes", "1")
