@@ -10,6 +10,17 @@ from registry import RunStore
 
 
 @pytest.fixture
+def one_thread():
+    """One torch thread, as the trainers run (bitwise comparisons of torch's kernels assume it)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def fresh_store():
     store = RunStore(memory=True, code_version=CODE_VERSION)
     yield store

@@ -17,12 +17,7 @@ METRICS = ("episode_return", "learner_return", "length", "epsilon", "td_loss")
 """Every per-episode metric but the wall-clock time."""
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest: the trainers' one torch thread
 
 
 def make(env_id: str, scale: float = 1.0) -> gym.Env:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.abstraction.partition import UniformPartition
@@ -22,12 +21,7 @@ from tests.test_batched_dqn import assert_same
 CFG = DQNConfig(episodes=5, learning_starts=100, buffer_size=300)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest: the trainers' one torch thread
 
 
 def shaped_env() -> gym.Env:
