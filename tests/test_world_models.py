@@ -58,15 +58,6 @@ def drift_episodes(n: int, steps: int, latent: int = 2, seed: int = 0) -> tuple[
     return latents, actions
 
 
-@pytest.fixture
-def one_thread():
-    """One torch thread, as the pipeline runs M: small models, and a busy machine, run faster on one."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_mdn_nll_falls_on_a_learnable_sequence(one_thread):
     latents, actions = drift_episodes(20, 30)
     cfg = MDNRNNConfig(hidden=32, mixtures=2, sequence_length=16, batch_size=16, learning_rate=1e-2, steps=150)
