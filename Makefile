@@ -72,6 +72,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/chapter4_results.py --quick
 	$(BIN)/python benchmarks/upsa_readings.py --quick
 	$(BIN)/python benchmarks/upsa_auto_results.py --quick
+	$(BIN)/python benchmarks/dqn_search.py --quick
 	$(BIN)/python benchmarks/coverage_stop.py --quick
 	$(BIN)/python benchmarks/catcher_shaping_scale.py --quick
 	$(BIN)/python benchmarks/greedy_policies.py --quick

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from abshape_cli.config import ControlPreset, override, parse_seeds
+from abshape_cli.config import ControlPreset, apply_settings, override, parse_seeds, parse_settings
 from abshape_cli.presets import preset
 from abshape_cli.report.curves import mean_ci, step_at
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, reaching
@@ -48,6 +48,8 @@ COMPARED = {"mean_return_until_cut": "mean return until the cut", "best_mean": "
 def variants(base: ControlPreset) -> dict[str, tuple[str, ControlPreset]]:
     """Variant key -> (row label, configuration)."""
     repeat = max(1, base.explore.action_repeat // 4)
+    halved = override(base.explore, partitions=tuple(-(-b // 2) for b in base.explore.partitions),
+                      explore_partitions=tuple(-(-b // 2) for b in base.explore.explore_partitions))
     return {
         "preset": (f"preset (worst, revise, every step, repeat {base.explore.action_repeat})", base),
         "no-revise": ("no revision", override(base, shaping=override(base.shaping, revise=False))),
@@ -59,6 +61,8 @@ def variants(base: ControlPreset) -> dict[str, tuple[str, ControlPreset]]:
                             override(base, shaping=override(base.shaping, shape_on="abstract-change"))),
         "repeat-quarter": (f"exploration action repeat {repeat}",
                            override(base, explore=override(base.explore, action_repeat=repeat))),
+        "halved": ("abstraction and exploration partitions halved (Catcher: §4.6.4's 2 500 abstract states)",
+                   override(base, explore=halved)),
         "omega-0.1": ("ω = 0.1 (diagnostic: shaping scale)", override(base, shaping=override(base.shaping, omega=0.1))),
         "auto": ("Φ in ground-reward units (scale auto)", override(base, shaping=override(base.shaping, scale="auto"))),
         "auto-nearest": ("scale auto, unseen = nearest",
@@ -184,6 +188,9 @@ def main() -> None:
     parser.add_argument("--extra", action="append", default=None, metavar="ENV:VARIANT",
                         help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable) "
                              "(--quick: MountainCar-v0:omega-0.1)")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="a configuration value for every method on every domain, as `abshape train --set` "
+                             "takes it (e.g. the DQN values benchmarks/dqn_search.py chose) (repeatable)")
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
     add_tables_from(parser)
@@ -203,8 +210,9 @@ def main() -> None:
 def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
+    settings = parse_settings(args.settings)
     report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "extra": args.extra,
-              "envs": {}}
+              "settings": settings, "envs": {}}
     extras = [tuple(e.rsplit(":", 1)) for e in args.extra]
     known = variants(preset("MountainCar-v0"))
     for extra in extras:
@@ -212,7 +220,7 @@ def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None
             parser.error(f"--extra wants ENV:VARIANT with a variant among {', '.join(known)}; got {':'.join(extra)}")
     ids = []
     for env in args.envs.split(","):
-        config = preset(env)
+        config = apply_settings(preset(env), settings)
         config = tiny_control(config, args.episodes) if args.quick else \
             override(config, dqn=override(config.dqn, episodes=args.episodes))
         domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "methods": {}}
