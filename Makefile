@@ -108,7 +108,7 @@ results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five ma
 		--json docs/results/chapter3-big.json --figures docs/figures/big
 	$(BIN)/python benchmarks/figure_3_4.py --store $(STORE)
 
-results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (~1.5 h)
+results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (~1 h)
 	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2
 
 results-new-tasks: $(STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (~40 min)

@@ -91,8 +91,8 @@ def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = No
             raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour, linewidth=0.5)
         windows = {c.window or window for c in runs}
         smoothing = f"{window} episodes" if windows == {window} else f"{window} episodes, or as the legend says"
-        smoothed_ax.set_title(f"{env}: smoothed (trailing mean of {smoothing}), mean ± 95 % CI")
-        raw_ax.set_title(f"{env}: unsmoothed, mean across seeds")
+        smoothed_ax.set_title(f"{env}\nsmoothed (trailing mean of {smoothing}), mean ± 95 % CI (Student t)")
+        raw_ax.set_title(f"{env}\nunsmoothed, mean across seeds")
         for ax in (smoothed_ax, raw_ax):
             ax.set_xlabel("episode")
             ax.set_ylabel("episode return (unshaped)")
