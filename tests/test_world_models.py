@@ -421,3 +421,17 @@ def test_an_interrupted_worldmodels_training_continues_from_its_stored_cma_state
     assert played == [3] and again["id"] == whole["id"] == stopped["id"]  # only generation 2 played again
     for key in ("best_score", "final_cma_mean", "episodes", "env_steps"):
         assert again["summary"][key] == whole["summary"][key]
+
+
+def test_worldmodels_episodes_on_ray_score_as_in_this_process(cli, tmp_path):
+    """The distributed executor runs World Models' member-episodes as tasks too (TaskMap on Ray, 2 CPUs):
+    the same generations, the same scores as in this process."""
+    pytest.importorskip("ray")
+    from cli_helpers import run_json
+
+    [here] = run_json(cli, "train", "--method", "worldmodels", *TINY_WM, *TINY_VAE)
+    [on_ray] = run_json(cli, "train", "--method", "worldmodels", *TINY_WM, *TINY_VAE, "--executor", "ray",
+                        "--jobs", "2", "--force")
+    assert on_ray["id"] == here["id"] and on_ray["summary"]["episodes"] == here["summary"]["episodes"]
+    assert on_ray["summary"]["best_score"] == here["summary"]["best_score"]
+    assert on_ray["summary"]["final_cma_mean"] == here["summary"]["final_cma_mean"]
