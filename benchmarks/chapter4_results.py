@@ -54,6 +54,8 @@ def variants(base: ControlPreset) -> dict[str, tuple[str, ControlPreset]]:
         "preset": (f"preset (worst, revise, every step, repeat {base.explore.action_repeat})", base),
         "no-revise": ("no revision", override(base, shaping=override(base.shaping, revise=False))),
         "unseen-zero": ("unseen = zero (thesis §4.3)", override(base, solve=override(base.solve, unseen="zero"))),
+        "unseen-nearest": ("unseen = nearest (Φ and ω as the preset)",
+                           override(base, solve=override(base.solve, unseen="nearest"))),
         "unseen-zero-no-revise": ("unseen = zero, no revision",
                                   override(base, solve=override(base.solve, unseen="zero"),
                                           shaping=override(base.shaping, revise=False))),

@@ -2,11 +2,13 @@
 
 The thesis chose its shared hyper-parameters "empirically in order to optimise the performance of the
 baseline DQN agent" (§4.6.4). This does the same, on a small scale, for the values Table 4.1 does not give
-(network, replay size, warm-up), holding Table 4.1's own (α, γ, τ, ε, episodes) fixed: a handful of
-candidates, one factor at a time plus their combination, each plain DQN on the **design seeds** (default
-100-104), which are never reported as results. The candidates and the rule that picks one are fixed here,
+(network, replay size, warm-up), holding Table 4.1's own (α, γ, τ, ε and its linear schedule of §4.3,
+episodes) fixed: a handful of candidates, one factor at a time, then combinations, each plain DQN on the
+**design seeds** (default 100-104), which are never reported as results. The rule that picks one was fixed
 before any run: most seeds whose trailing 100-episode mean reaches the domain's threshold, ties broken by
-the mean best 100-episode mean; the preset stays unless a candidate beats it on that rule.
+the mean best 100-episode mean; the preset stays unless a candidate beats it on that rule. The first
+five candidates were fixed before any run; the last (the two factors that helped, together) was added
+after the one-factor runs.
 
 Per candidate: seeds reaching the threshold, best 100-episode mean, early return (the first quarter of the
 episodes), the last 100 episodes' mean, the share of episodes that ended at the goal (terminated before
@@ -43,10 +45,12 @@ CANDIDATES = {
     "MLP 256×256": {"dqn.hidden": "256,256"},
     "replay 250k + MLP 256×256": {"dqn.buffer_size": "250000", "dqn.hidden": "256,256"},
     "warm-up 10k": {"dqn.learning_starts": "10000"},
+    "MLP 256×256 + warm-up 10k": {"dqn.hidden": "256,256", "dqn.learning_starts": "10000"},
 }
 """Ours. Replay 250 000 keeps every transition of a 1 000-episode run (250 steps at most each), so rare goal
 episodes are never forgotten; a 256×256 MLP gives the sharp Gaussian puddles more capacity; a 10 000-step
-warm-up (40 random-policy episodes' worth) fills the replay before the first update."""
+warm-up (40 episodes of the untrained network's ε-greedy actions) fills the replay before the first
+update."""
 
 
 def score(store, run: dict, threshold: float, max_steps: int) -> dict:
