@@ -12,7 +12,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-upsa-auto results-ch3 results-ch5 results-new-tasks upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity results-ch3 results-ch5 results-new-tasks upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -81,15 +81,25 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/interval_coverage.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
-results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
+results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets, our first DQN defaults (2x64, replay 50 000) everywhere (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
-		--extra abshape/Catcher-v0:omega-0.1
+		--extra abshape/Catcher-v0:omega-0.1 --set dqn.hidden=64,64 --set dqn.buffer_size=50000
+
+results-ch4-fidelity: $(STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (~2 h)
+	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) --env abshape/PuddleWorld-v0 --seeds 100-104
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
+		--figure docs/figures/puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants halved \
+		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-2500.json
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants unseen-nearest \
+		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-omega1-nearest.json
 
 results-upsa-auto: $(STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (~1.5 h on a shared 2-core machine); its design diagnostics on seeds 100-104
 	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104

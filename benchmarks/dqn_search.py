@@ -11,9 +11,11 @@ five candidates were fixed before any run; the last (the two factors that helped
 after the one-factor runs.
 
 Per candidate: seeds reaching the threshold, best 100-episode mean, early return (the first quarter of the
-episodes), the last 100 episodes' mean, the share of episodes that ended at the goal (terminated before
-the time limit) and the wall time, each mean ± 95 % CI (Student t) over the seeds; no smoothing beyond the
-trailing 100-episode mean.
+episodes), the last 100 episodes' mean and the share of episodes that ended at the goal (terminated
+before the time limit), each mean ± 95 % CI (Student t) over the seeds, no smoothing beyond the trailing
+100-episode mean; and the training seconds per seed as stored (a batched seed's share of its batch's).
+The "added after" note above is part of the record: the sixth candidate's place was chosen by seeing the
+first five.
 
 Run: `python benchmarks/dqn_search.py --env abshape/PuddleWorld-v0 --store runs-design`; `--quick` for CI.
 """
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -97,19 +98,19 @@ def run(args: argparse.Namespace) -> None:
     print(f"\n### DQN on {args.env}: design seeds {args.seeds}, threshold {THRESHOLDS[args.env]:g}, "
           "mean ± 95 % CI (Student t) over seeds\n")
     print("| candidate | settings | seeds reaching | best 100-episode mean | early return (first quarter) | "
-          "last 100 episodes | episodes ending at the goal | wall (s) |")
+          "last 100 episodes | episodes ending at the goal | training s per seed |")
     print("|---|---|---|---|---|---|---|---|")
     for name, settings in CANDIDATES.items():
-        t0 = time.perf_counter()
         runs = train_stage(store, "dqn", apply_settings(base, settings), seeds, jobs=args.jobs)
         rows = [score(store, r, THRESHOLDS[args.env], max_steps) for r in runs]
-        wall = time.perf_counter() - t0
+        seconds = [r["summary"]["train_seconds"] for r in runs]  # as stored: a reused run keeps its own
         report["candidates"][name] = {"settings": settings, "ids": [r["id"] for r in runs], "runs": rows,
-                                      "wall_s": wall}
+                                      "train_seconds": seconds}
         shown = ", ".join(f"{k}={v}" for k, v in settings.items()) or "Table 4.1 + our defaults"
         print(f"| {name} | {shown} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
               f"{ci([r['best_mean'] for r in rows])} | {ci([r['early'] for r in rows])} | "
-              f"{ci([r['final_mean'] for r in rows])} | {ci([100 * r['goal_share'] for r in rows])} % | {wall:.0f} |",
+              f"{ci([r['final_mean'] for r in rows])} | {ci([100 * r['goal_share'] for r in rows])} % | "
+              f"{np.mean(seconds):.0f} |",
               flush=True)
     report["chosen"] = choose(report["candidates"])
     print(f"\nchosen by the rule: {report['chosen']}")
