@@ -6,7 +6,7 @@ baseline DQN agent" (§4.6.4). This does the same, on a small scale, for the val
 episodes) fixed: a handful of candidates, one factor at a time, then combinations, each plain DQN on the
 **design seeds** (default 100-104), which are never reported as results. The rule that picks one was fixed
 before any run: most seeds whose trailing 100-episode mean reaches the domain's threshold, ties broken by
-the mean best 100-episode mean; the preset stays unless a candidate beats it on that rule. The first
+the mean best 100-episode mean; the first defaults stay unless a candidate beats them on that rule. The first
 five candidates were fixed before any run; the last (the two factors that helped, together) was added
 after the one-factor runs.
 
@@ -40,8 +40,12 @@ from chapter4_results import THRESHOLDS, ci
 from machine import describe
 from quick import add_quick, outputs, pick, tiny_control
 
+FIRST_DEFAULTS = {"dqn.hidden": "64,64", "dqn.buffer_size": "50000"}
+"""The values Table 4.1 leaves to us as they were before this search (the Puddle World preset now holds its
+choice): every candidate starts from them, so the search is the same whatever the preset says."""
+
 CANDIDATES = {
-    "preset": {},
+    "first defaults": {},
     "replay 250k": {"dqn.buffer_size": "250000"},
     "MLP 256×256": {"dqn.hidden": "256,256"},
     "replay 250k + MLP 256×256": {"dqn.buffer_size": "250000", "dqn.hidden": "256,256"},
@@ -65,12 +69,12 @@ def score(store, run: dict, threshold: float, max_steps: int) -> dict:
 
 def choose(candidates: dict) -> str:
     """The rule fixed before the runs: most seeds reaching, then the highest mean best 100-episode mean;
-    the preset unless another candidate is strictly better."""
+    the first defaults unless another candidate is strictly better."""
     def key(name):
         rows = candidates[name]["runs"]
         return sum(r["reached"] for r in rows), float(np.mean([r["best_mean"] for r in rows]))
     best = max(candidates, key=key)
-    return best if key(best) > key("preset") else "preset"
+    return best if key(best) > key("first defaults") else "first defaults"
 
 
 def main() -> None:
@@ -91,7 +95,8 @@ def main() -> None:
 def run(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
-    base = tiny_control(preset(args.env)) if args.quick else preset(args.env)
+    base = apply_settings(preset(args.env), FIRST_DEFAULTS)
+    base = tiny_control(base) if args.quick else base
     max_steps = gym.spec(args.env).max_episode_steps or np.inf  # an episode shorter ended at the goal (or a loss)
     report: dict = {"machine": describe(), "env": args.env, "seeds": seeds, "threshold": THRESHOLDS[args.env],
                     "candidates": {}}
@@ -106,7 +111,7 @@ def run(args: argparse.Namespace) -> None:
         seconds = [r["summary"]["train_seconds"] for r in runs]  # as stored: a reused run keeps its own
         report["candidates"][name] = {"settings": settings, "ids": [r["id"] for r in runs], "runs": rows,
                                       "train_seconds": seconds}
-        shown = ", ".join(f"{k}={v}" for k, v in settings.items()) or "Table 4.1 + our defaults"
+        shown = ", ".join(f"{k}={v}" for k, v in settings.items()) or "Table 4.1 + 2×64, replay 50 000"
         print(f"| {name} | {shown} | {sum(r['reached'] for r in rows)} of {len(rows)} | "
               f"{ci([r['best_mean'] for r in rows])} | {ci([r['early'] for r in rows])} | "
               f"{ci([r['final_mean'] for r in rows])} | {ci([100 * r['goal_share'] for r in rows])} % | "
