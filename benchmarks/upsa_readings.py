@@ -16,7 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
-from abshape_cli.config import parse_seeds
+from abshape_cli.config import apply_settings, parse_seeds, parse_settings
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import reaching
 from abshape_cli.stages import sweep, sweep_points
@@ -33,6 +33,8 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--variants", default="preset,no-revise,unseen-zero,unseen-zero-no-revise,"
                                                "abstract-change,repeat-quarter")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="a configuration value for every variant, as `abshape train --set` takes it (repeatable)")
     parser.add_argument("--json", default=None, help="[docs/results/upsa-readings-<domain>.json]")
     parser.add_argument("--executor", default="local", choices=("local", "ray"))
     parser.add_argument("--ray-address", default=None, help="--executor ray: a cluster [$RAY_ADDRESS, else local]")
@@ -48,7 +50,7 @@ def reproduce(args: argparse.Namespace) -> None:
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     threshold = THRESHOLDS[args.env]
-    base = preset(args.env)
+    base = apply_settings(preset(args.env), parse_settings(args.settings))
     table = variants(tiny_control(base) if args.quick else base)
     results = {}
     print(f"| variant | seeds reaching {threshold:g} | time to reach (s) | best 100-episode mean | "
