@@ -24,6 +24,7 @@ import multiprocessing
 import os
 import queue as queue_module
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -81,6 +82,10 @@ class Executor(Protocol):
 
     def submit(self, job: Job, args: tuple, resources: Resources) -> int:
         """Start ``job(messages, *args)``; returns the task's handle."""
+
+    def share(self, value: Any) -> Any:
+        """``value`` made ready to go to many tasks: itself where every task pickles its arguments anyway
+        (in-process, the local pool), a handle to one stored copy on Ray (:func:`shared` reads it)."""
 
     def poll(self, on_message: OnMessage, on_done: OnDone, timeout: float) -> None:
         """Wait up to ``timeout`` s for news, then hand every message that has arrived to ``on_message`` and
@@ -149,6 +154,9 @@ class InlineExecutor:
         self._queue.append((self._handles, job, args))
         return self._handles
 
+    def share(self, value: Any) -> Any:
+        return value
+
     def poll(self, on_message: OnMessage, on_done: OnDone, timeout: float) -> None:
         if not self._queue:
             return
@@ -189,6 +197,9 @@ class PoolExecutor:
         self._handles += 1
         self._futures[self._pool.submit(job, self._messages, *args)] = self._handles
         return self._handles
+
+    def share(self, value: Any) -> Any:
+        return value  # a pool pickles every task's arguments; on one machine that costs milliseconds
 
     def poll(self, on_message: OnMessage, on_done: OnDone, timeout: float) -> None:
         done = wait(self._futures, timeout=timeout, return_when=FIRST_COMPLETED).done if self._futures else set()
@@ -307,6 +318,9 @@ class RayExecutor:
         self._tasks[task.remote(job, args)] = self._handles
         return self._handles
 
+    def share(self, value: Any) -> Any:
+        return self._ray.put(value)  # stored once on the cluster; each task carries only the reference
+
     def poll(self, on_message: OnMessage, on_done: OnDone, timeout: float) -> None:
         ray = self._ray
         if not self._tasks:
@@ -358,9 +372,23 @@ def unwrap(error: BaseException) -> BaseException:
 
 # -- many small tasks from one driver loop: map over an executor ----------------------------------------
 
+def shared(value: Any) -> Any:
+    """In a task: what :meth:`Executor.share` made of a value, the value again. A Ray reference is read
+    from the object store once per worker process (the last one is kept: a generation's tasks share it)."""
+    ray = sys.modules.get("ray")
+    if ray is None or not isinstance(value, ray.ObjectRef):
+        return value
+    if _last_shared[0] != value.hex():
+        _last_shared[:] = [value.hex(), ray.get(value)]
+    return _last_shared[1]
+
+
+_last_shared: list[Any] = [None, None]
+
+
 def apply_job(messages, fn: Callable[[Any], Any], index: int, item: Any) -> None:
-    """The task of :class:`TaskMap`: ``fn(item)``, sent back with its place."""
-    messages.put(("value", index, fn(item)))
+    """The task of :class:`TaskMap`: ``fn(item)``, sent back with its place (``fn`` as the executor shared it)."""
+    messages.put(("value", index, shared(fn)(item)))
 
 
 class TaskMap:
@@ -405,6 +433,7 @@ class TaskMap:
 
     def _run(self, fn, items: list, pending: list[int], results: dict[int, Any]) -> dict[int, BaseException]:
         executor = self._executor()
+        fn = executor.share(fn)  # World Models' evaluator (the encoder and M, ~7 MB) travels once, not per task
         handles = {executor.submit(apply_job, (fn, i, items[i]), Resources()): i for i in pending}
         errors: dict[int, BaseException] = {}
 

@@ -171,3 +171,26 @@ def test_ctrl_c_on_ray_keeps_finished_stages_and_marks_the_running_ones_interrup
     assert code == 130 and seconds < 2.0, (code, seconds, err)
     assert "run the same command again" in err and "Traceback" not in err, err
     assert statuses == {"explore": {"done"}, "amdp": {"done"}, "solve": {"done"}, "train": {"interrupted"}}, statuses
+
+
+def test_task_map_on_ray_stores_the_shared_function_once():
+    """A TaskMap's function (World Models' ~7 MB evaluator) goes to the Ray object store once per call,
+    not with every task, and each task still gets it whole."""
+    pytest.importorskip("ray")
+    import functools
+
+    import numpy as np
+
+    from abshape_cli.executors import Choice, TaskMap
+
+    weights = np.arange(1_000_000, dtype=np.float64)  # 8 MB
+    executor = Choice("ray").start(2)
+    shares: list[int] = []
+    share = executor.share
+    executor.share = lambda value: shares.append(1) or share(value)  # type: ignore[method-assign]
+    tasks = TaskMap(lambda: executor, failed=lambda error: error)
+    try:
+        assert tasks(functools.partial(np.take, weights), [3, 999_999, 17, 5]) == [3.0, 999_999.0, 17.0, 5.0]
+    finally:
+        tasks.close()
+    assert shares == [1]
