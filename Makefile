@@ -95,7 +95,9 @@ results-ch4-fidelity: $(STAMP)  ## issue 11's fidelity checks: Puddle World's DQ
 	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) --env abshape/PuddleWorld-v0 --seeds 100-104
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
-		--figure docs/figures/puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
+		--figure docs/figures/figure-4-4-puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
+		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-preset-puddleworld.json
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants halved \
 		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-2500.json
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants unseen-nearest \
