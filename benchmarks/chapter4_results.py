@@ -35,7 +35,7 @@ from abshape_cli.results import metrics_frame, plot_stage, upstream
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from machine import describe
-from quick import add_quick, add_tables_from, outputs, pick, tiny_control
+from quick import add_quick, add_settings, add_tables_from, outputs, pick, tiny_control
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -190,9 +190,7 @@ def main() -> None:
     parser.add_argument("--extra", action="append", default=None, metavar="ENV:VARIANT",
                         help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable) "
                              "(--quick: MountainCar-v0:omega-0.1)")
-    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                        help="a configuration value for every method on every domain, as `abshape train --set` "
-                             "takes it (e.g. the DQN values benchmarks/dqn_search.py chose) (repeatable)")
+    add_settings(parser)
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
     add_tables_from(parser)

@@ -21,6 +21,13 @@ def add_quick(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help=QUICK_HELP)
 
 
+def add_settings(parser: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable, as ``abshape train --set`` takes it) into ``args.settings``."""
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
+                        help="a configuration value for every method and domain the script runs, as "
+                             "`abshape train --set` takes it (repeatable)")
+
+
 def add_tables_from(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tables-from", metavar="JSON", help="print the tables again from this script's stored "
                         "json (its per-seed numbers): no store, no training")

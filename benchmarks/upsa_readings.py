@@ -22,7 +22,7 @@ from abshape_cli.report.statistics import reaching
 from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, variants
-from quick import add_quick, outputs, pick, tiny_control
+from quick import add_quick, add_settings, outputs, pick, tiny_control
 
 
 def main() -> None:
@@ -33,8 +33,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--variants", default="preset,no-revise,unseen-zero,unseen-zero-no-revise,"
                                                "abstract-change,repeat-quarter")
-    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
-                        help="a configuration value for every variant, as `abshape train --set` takes it (repeatable)")
+    add_settings(parser)
     parser.add_argument("--json", default=None, help="[docs/results/upsa-readings-<domain>.json]")
     parser.add_argument("--executor", default="local", choices=("local", "ray"))
     parser.add_argument("--ray-address", default=None, help="--executor ray: a cluster [$RAY_ADDRESS, else local]")
