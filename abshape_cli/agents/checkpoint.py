@@ -65,24 +65,22 @@ class _Array(NamedTuple):
     tensor: torch.Tensor
 
 
-def _pack(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return _Array(torch.from_numpy(np.ascontiguousarray(value)))
+def _map_leaves(value: Any, leaf: Callable[[Any], Any]) -> Any:
+    """``value`` with ``leaf`` applied to everything that is not a dict or a list (a checkpoint's tree)."""
     if isinstance(value, dict):
-        return {key: _pack(item) for key, item in value.items()}
+        return {key: _map_leaves(item, leaf) for key, item in value.items()}
     if isinstance(value, list):
-        return [_pack(item) for item in value]
-    return value
+        return [_map_leaves(item, leaf) for item in value]
+    return leaf(value)
+
+
+def _pack(value: Any) -> Any:
+    return _map_leaves(value, lambda v: _Array(torch.from_numpy(np.ascontiguousarray(v)))
+                       if isinstance(v, np.ndarray) else v)
 
 
 def _unpack(value: Any) -> Any:
-    if isinstance(value, _Array):
-        return value.tensor.numpy()
-    if isinstance(value, dict):
-        return {key: _unpack(item) for key, item in value.items()}
-    if isinstance(value, list):
-        return [_unpack(item) for item in value]
-    return value
+    return _map_leaves(value, lambda v: v.tensor.numpy() if isinstance(v, _Array) else v)
 
 
 def encode(state: dict) -> bytes:
