@@ -92,25 +92,25 @@ results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets, our 
 		--extra abshape/Catcher-v0:omega-0.1 --set dqn.hidden=64,64 --set dqn.buffer_size=50000
 
 results-ch4-fidelity: $(STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (~2 h)
-	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) --env abshape/PuddleWorld-v0 --seeds 100-104
+	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
 		--figure docs/figures/figure-4-4-puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-preset-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants halved \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
 		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-2500.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants unseen-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
 		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-omega1-nearest.json
 
 results-upsa-auto: $(STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (~1.5 h on a shared 2-core machine); its design diagnostics on seeds 100-104
 	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104
 	$(BIN)/python benchmarks/catcher_shaping_scale.py --seeds 100-104
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs MountainCar-v0 --json docs/results/upsa-auto-mountaincar.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-auto-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs 1 --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/Catcher-v0 --json docs/results/upsa-auto-catcher.json
 
 results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
