@@ -128,9 +128,9 @@ def test_frame_agent_resumes_with_its_frame_replay():
 
 # -- through the run store: Ctrl-C mid-training, then the same command again ----------------------------
 
-def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0):
-    """train_stage for dqn on Mountain Car (6 episodes); ``stop_at=(seed, episode)``: Ctrl-C as that seed's
-    progress reaches that episode (in the driver, where a user's Ctrl-C lands)."""
+def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0, episodes=6):
+    """train_stage for dqn on Mountain Car; ``stop_at=(seed, episode)``: Ctrl-C as that seed's progress
+    reaches that episode (in the driver, where a user's Ctrl-C lands)."""
     from abshape_cli.presets import preset
     from abshape_cli.stages import train_stage
 
@@ -138,7 +138,7 @@ def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0):
         if stop_at and label.endswith(f"seed {stop_at[0]}") and done == stop_at[1]:
             raise KeyboardInterrupt
 
-    config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": 6, "dqn.learning_starts": 100})
+    config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": episodes, "dqn.learning_starts": 100})
     return train_stage(store, "dqn", config, seeds, jobs=jobs, report=report, checkpoint_every=checkpoint_every)
 
 
@@ -149,21 +149,27 @@ def _returns(store, stage_id):
 
 @pytest.mark.parametrize("jobs", [1, 2])
 def test_an_interrupted_training_continues_from_its_checkpoint(tmp_path, jobs):
-    """Ctrl-C at episode 4 of seed 1: the stage is `interrupted` with its checkpoint (episode 4 of 6 in
-    `runs list`); the same request again continues there and stores what an uninterrupted run stores."""
+    """Ctrl-C at episode 4 of seed 1: the stage is `interrupted` with its last checkpoint; the same
+    request again continues there and stores what an uninterrupted run stores.
+
+    With --jobs 2 the worker plays on until the driver stops it, and what reaches the driver meanwhile is
+    kept: on a busy machine the last checkpoint may be episode 5 or later (or, in 6 episodes, the finished
+    result), hence 16 episodes there."""
     from registry import RunStore
 
+    episodes = 6 if jobs == 1 else 16
     store = RunStore(tmp_path / "s", code_version=CODE_VERSION)
     with pytest.raises(KeyboardInterrupt):
-        _train(store, [0, 1], jobs=jobs, stop_at=(1, 4))
+        _train(store, [0, 1], jobs=jobs, stop_at=(1, 4), episodes=episodes)
     stage = [s for s in store.stages(kind="train") if s["seed"] == 1][0]
     assert stage["status"] == "interrupted"
-    assert stage["progress"]["episodes"] == 6 and 1 <= stage["progress"]["episode"] <= 4
-    records = _train(store, [0, 1], jobs=jobs)
+    assert stage["progress"]["episodes"] == episodes
+    assert 1 <= stage["progress"]["episode"] <= (4 if jobs == 1 else episodes - 1)
+    records = _train(store, [0, 1], jobs=jobs, episodes=episodes)
     assert [r["status"] for r in records] == ["done", "done"]
     assert store.checkpoint(records[1]["id"]) is None and store.get(records[1]["id"])["progress"] is None
     clean = RunStore(tmp_path / "clean", code_version=CODE_VERSION)
-    for record, uninterrupted in zip(records, _train(clean, [0, 1], jobs=1)):
+    for record, uninterrupted in zip(records, _train(clean, [0, 1], jobs=1, episodes=episodes)):
         assert record["id"] == uninterrupted["id"]
         assert _returns(store, record["id"]) == _returns(clean, uninterrupted["id"])
 
