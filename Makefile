@@ -5,8 +5,13 @@ TORCH ?= torch==2.13.0
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# EXECUTOR=ray: the results targets run on a Ray cluster (RAY_ADDRESS=host:port, else a Ray instance on
+# this machine), JOBS tasks at once, e.g. make reproduce EXECUTOR=ray RAY_ADDRESS=head:6379 JOBS=64
+EXECUTOR ?= local
+RAY_ADDRESS ?=
+RUN_ON := --executor $(EXECUTOR)$(if $(RAY_ADDRESS), --ray-address $(RAY_ADDRESS))
 # RAY=1: also install Ray (the optional extra abshape[ray]) for --executor ray, e.g. make install RAY=1
-RAY ?=
+RAY ?= $(filter ray,$(EXECUTOR))
 RAY_STAMP := $(if $(RAY),$(VENV)/.ray-installed)
 STORE ?= abshape-runs
 JOBS ?= 2
@@ -83,51 +88,51 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 
 reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
 
-results-mountaincar: $(STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (~20 min for 10 seeds)
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
-results-ch4: $(STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets, our first DQN defaults (2x64, replay 50 000) everywhere (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+results-ch4: $(STAMP) $(RAY_STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets, our first DQN defaults (2x64, replay 50 000) everywhere (about 2 h 20 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1 --set dqn.hidden=64,64 --set dqn.buffer_size=50000
 
-results-ch4-fidelity: $(STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (~2 h)
-	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (~2 h)
+	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
+	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
 		--figure docs/figures/figure-4-4-puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-preset-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
 		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-2500.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
 		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-omega1-nearest.json
 
-results-upsa-auto: $(STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (~1.5 h on a shared 2-core machine); its design diagnostics on seeds 100-104
+results-upsa-auto: $(STAMP) $(RAY_STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (~1.5 h on a shared 2-core machine); its design diagnostics on seeds 100-104
 	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104
 	$(BIN)/python benchmarks/catcher_shaping_scale.py --seeds 100-104
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs MountainCar-v0 --json docs/results/upsa-auto-mountaincar.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-auto-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/Catcher-v0 --json docs/results/upsa-auto-catcher.json
 
-results-ch3: $(STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
-	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds $(SEEDS) \
+results-ch3: $(STAMP) $(RAY_STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
+	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--maps Standard,Open,Strips,HighConnectivity,LowConnectivity
-	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
+	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
 		--json docs/results/chapter3-big.json --figures docs/figures/big
 	$(BIN)/python benchmarks/figure_3_4.py --store $(STORE)
 
-results-ch5: $(STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (~1 h)
-	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) --jobs $(JOBS) --profile small --seeds 0-2
+results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (~1 h)
+	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --profile small --seeds 0-2
 
-results-new-tasks: $(STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (~40 min)
-	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) --jobs $(JOBS) --seeds 0-4
+results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (~40 min)
+	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
-upsa-readings: $(STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (~25 min)
-	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) --jobs $(JOBS) --seeds 0-4
+upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (~25 min)
+	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
 clean:  ## remove the virtual environment (the run store is kept)
 	rm -rf $(VENV)

@@ -11,7 +11,8 @@ bootstrap 95 % interval (docs/statistics.md). The optimal return is computed by 
 over (cell, flags) states. ω = 20 is the thesis's (§3.4); ω = 1 is ours, measured beside it.
 
 Run: `make results-ch3`, or e.g. `python benchmarks/chapter3_results.py --maps Standard --seeds 0-2`
-(`--quick`, for CI: Standard and Open, 2 seeds × 5 episodes, into a temporary store).
+(`--quick`, for CI: Standard and Open, 2 seeds × 5 episodes, into a temporary store). Every run trains in
+one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 `--tables-from docs/results/chapter3.json` prints the tables again from the stored per-seed numbers,
 without a store or any training.
 """
@@ -36,7 +37,7 @@ from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, add_tables_from, outputs, pick
+from quick import add_executor, add_quick, add_tables_from, outputs, pick, train_all
 
 TILINGS = {"Standard": (3, 4, 5, 6, 7, 8, 9, 10), "Big": (9, 21)}
 """Tile sizes per map: the thesis's 3…10 on Standard (Fig 3.4's axis); on Big, whose cells are 3× as
@@ -118,6 +119,7 @@ def main() -> None:
     parser.add_argument("--figures", default="docs/figures")
     parser.add_argument("--json", default="docs/results/chapter3.json")
     add_tables_from(parser)
+    add_executor(parser)
     add_quick(parser)
     args = parser.parse_args()
     if args.tables_from:
@@ -136,15 +138,17 @@ def reproduce(args: argparse.Namespace) -> None:
     seeds = parse_seeds(None, args.seeds)
     omegas = [float(w) for w in args.omegas.split(",")]
     figures = Path(args.figures)
-    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "maps": {}}
+    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "executor": args.executor, "maps": {}}
+    runs_of = {name: [(label, omega, override(config, qlambda=override(config.qlambda, episodes=args.episodes)))
+                      for label, omega, config in variants(name, omegas)] for name in args.maps.split(",")}
+    train_all(store, [("qlambda", config) for rows in runs_of.values() for _, _, config in rows], seeds, args)
     curves = {omega: [] for omega in omegas}
-    for name in args.maps.split(","):
+    for name, planned in runs_of.items():
         optimum = optimal_return(load_layout(name))
         rows = report["maps"][name] = {"optimal_return": optimum, "runs": {}}
         print_header(name, optimum)
-        for label, omega, config in variants(name, omegas):
-            config = override(config, qlambda=override(config.qlambda, episodes=args.episodes))
-            runs = train_stage(store, "qlambda", config, seeds, jobs=args.jobs)
+        for label, omega, config in planned:
+            runs = train_stage(store, "qlambda", config, seeds)  # reused
             group = [episode_curve(store, run) for run in runs]
             for w in ([omega] if omega is not None else omegas):
                 curves[w] += group

@@ -14,6 +14,7 @@ Puddle World's −40 and Catcher's +5 are near the best 100-episode means we hav
 Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
 `python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`
 (`--quick`, for CI: every domain, method and an extra UPSA variant at a few episodes, into a temporary store).
+Every run trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 `--tables-from docs/results/chapter4.json` prints the tables again from the stored per-seed numbers,
 without a store or any training.
 """
@@ -35,7 +36,7 @@ from abshape_cli.results import metrics_frame, plot_stage, upstream
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from machine import describe
-from quick import add_quick, add_settings, add_tables_from, outputs, pick, tiny_control
+from quick import add_executor, add_quick, add_settings, add_tables_from, outputs, pick, tiny_control, train_all
 
 THRESHOLDS = {"MountainCar-v0": -110.0, "abshape/PuddleWorld-v0": -40.0, "abshape/Catcher-v0": 5.0}
 METHODS = ("dqn", "mrl", "upsa")
@@ -191,6 +192,7 @@ def main() -> None:
                         help="also train this UPSA variant on ENV, as a row and a curve of its own (repeatable) "
                              "(--quick: MountainCar-v0:omega-0.1)")
     add_settings(parser)
+    add_executor(parser)
     parser.add_argument("--figure", default="docs/figures/figure-4-4")
     parser.add_argument("--json", default="docs/results/chapter4.json")
     add_tables_from(parser)
@@ -211,29 +213,34 @@ def reproduce(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None
     store = open_store(args.store)
     seeds = parse_seeds(None, args.seeds)
     settings = parse_settings(args.settings)
-    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "upsa": args.upsa, "extra": args.extra,
+    report = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "executor": args.executor,
+              "upsa": args.upsa, "extra": args.extra,
               "settings": settings, "envs": {}}
     extras = [tuple(e.rsplit(":", 1)) for e in args.extra]
     known = variants(preset("MountainCar-v0"))
     for extra in extras:
         if len(extra) != 2 or extra[1] not in known:
             parser.error(f"--extra wants ENV:VARIANT with a variant among {', '.join(known)}; got {':'.join(extra)}")
-    ids = []
+    entries = {}
     for env in args.envs.split(","):
         config = apply_settings(preset(env), settings)
         config = tiny_control(config, args.episodes) if args.quick else \
             override(config, dqn=override(config.dqn, episodes=args.episodes))
+        entries[env] = [(m, m, variants(config)[args.upsa][1] if m == "upsa" else config) for m in METHODS]
+        entries[env] += [(f"upsa {v}", "upsa", variants(config)[v][1]) for e, v in extras if e == env]
+    t0 = time.perf_counter()
+    train_all(store, [(method, config) for rows in entries.values() for _, method, config in rows], seeds, args,
+              allow_flat_potential=args.quick)  # --quick's explorations may reach no goal
+    report["wall_s"] = time.perf_counter() - t0  # what this command trained (reused runs cost nothing)
+    ids = []
+    for env, rows in entries.items():
         domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "methods": {}}
-        entries = [(m, m, variants(config)[args.upsa][1] if m == "upsa" else config) for m in METHODS]
-        entries += [(f"upsa {v}", "upsa", variants(config)[v][1]) for e, v in extras if e == env]
         curves = {}
-        for key, method, method_config in entries:
-            t0 = time.perf_counter()
-            runs = train_stage(store, method, method_config, seeds, jobs=args.jobs,
-                               allow_flat_potential=args.quick)  # --quick's explorations may reach no goal
+        for key, method, method_config in rows:
+            runs = train_stage(store, method, method_config, seeds, allow_flat_potential=args.quick)  # reused
             ids += [r["id"] for r in runs]
             curves[key] = [curve(store, r) for r in runs]
-            domain["methods"][key] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0}
+            domain["methods"][key] = {"ids": [r["id"] for r in runs]}
         t_end = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())
         domain["cut_s"] = t_end
         for key, cs in curves.items():

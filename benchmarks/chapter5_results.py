@@ -14,7 +14,8 @@ over 20 episodes, the others over ``--window`` (the thesis's caption: 200). ``--
 the agents (each with the rollouts and VAE). Run: `make results-ch5` (small), or
 `python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
 small profile shrunk to 2 rollouts, 3 VAE batches of 8, 2 episodes per agent and 2 generations of 3
-controllers, 1 seed, into a temporary store).
+controllers, 1 seed, into a temporary store). The agents train one after another (lpsa reads abstract's);
+`--executor ray` spreads each one's seeds, and World Models' episodes, over a cluster.
 `--tables-from docs/results/chapter5-small.json` prints the agents' table again from the stored
 per-seed numbers, without a store or any training.
 """
@@ -37,7 +38,7 @@ from abshape_cli.stages import run_stage, train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe
-from quick import add_quick, add_tables_from, outputs, pick
+from quick import add_executor, add_quick, add_tables_from, outputs, pick
 
 
 def tiny_lpsa(config: LPSAPreset) -> LPSAPreset:
@@ -83,6 +84,7 @@ def main() -> None:
                         "reuses abstract's agents when both run)")
     parser.add_argument("--figures", default="docs/figures/chapter5")
     parser.add_argument("--json", default="docs/results/chapter5-small.json")
+    add_executor(parser)
     add_tables_from(parser)
     add_quick(parser)
     args = parser.parse_args()
@@ -124,7 +126,8 @@ def reproduce(args: argparse.Namespace) -> None:
         t0 = time.perf_counter()
         inputs = {name: vae["id"] for name in method_entry(method).recipe(CAR_RACING).inputs}  # abstract, lpsa
         after = ("vae", vae["id"]) if method == "worldmodels" else None  # its own chain, on the same VAE
-        runs = train_stage(store, method, preset, seeds, inputs=inputs, after=after, jobs=args.jobs)
+        runs = train_stage(store, method, preset, seeds, inputs=inputs, after=after, jobs=args.jobs,
+                           executor=args.executor, ray_address=args.ray_address)
         wall[method] = time.perf_counter() - t0
         ids += [r["id"] for r in runs]
         rows = []

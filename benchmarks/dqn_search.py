@@ -18,6 +18,7 @@ The "added after" note above is part of the record: the sixth candidate's place 
 first five.
 
 Run: `python benchmarks/dqn_search.py --env abshape/PuddleWorld-v0 --store runs-design`; `--quick` for CI.
+Every candidate trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci
 from machine import describe
-from quick import add_quick, outputs, pick, tiny_control
+from quick import add_executor, add_quick, outputs, pick, tiny_control, train_all
 
 FIRST_DEFAULTS = {"dqn.hidden": "64,64", "dqn.buffer_size": "50000"}
 """The values Table 4.1 leaves to us as they were before this search (the Puddle World preset now holds its
@@ -82,12 +83,13 @@ def main() -> None:
     parser.add_argument("--store", default="runs-design")
     parser.add_argument("--env", default="abshape/PuddleWorld-v0", choices=list(THRESHOLDS))
     parser.add_argument("--seeds", default=None, help="design seeds [100-104] (--quick: 100)")
-    parser.add_argument("--jobs", type=int, default=None, help="[1]")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
     parser.add_argument("--json", default="docs/results/dqn-search-puddleworld.json")
+    add_executor(parser)
     add_quick(parser)
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "100", "100-104")
-    args.jobs = pick(args.jobs, args.quick, 1, 1)
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
     with outputs(args, store="store", json="dqn-search.json"):
         run(args)
 
@@ -105,8 +107,9 @@ def run(args: argparse.Namespace) -> None:
     print("| candidate | settings | seeds reaching | best 100-episode mean | early return (first quarter) | "
           "last 100 episodes | episodes ending at the goal | training s per seed |")
     print("|---|---|---|---|---|---|---|---|")
+    train_all(store, [("dqn", apply_settings(base, settings)) for settings in CANDIDATES.values()], seeds, args)
     for name, settings in CANDIDATES.items():
-        runs = train_stage(store, "dqn", apply_settings(base, settings), seeds, jobs=args.jobs)
+        runs = train_stage(store, "dqn", apply_settings(base, settings), seeds)  # reused
         rows = [score(store, r, THRESHOLDS[args.env], max_steps) for r in runs]
         seconds = [r["summary"]["train_seconds"] for r in runs]  # as stored: a reused run keeps its own
         report["candidates"][name] = {"settings": settings, "ids": [r["id"] for r in runs], "runs": rows,

@@ -8,7 +8,7 @@ prints the markdown table of docs/results-new-tasks.md: per task and method the 
 means (stratified bootstrap 95 % intervals) of the per-seed numbers, and UPSA against DQN as a Welch
 interval and as the probability of improvement (docs/statistics.md).
 
-    python benchmarks/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2
+    python benchmarks/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2   # one session: --executor ray
     python benchmarks/new_tasks_results.py --quick          # a few episodes, a temporary store
     python benchmarks/new_tasks_results.py --tables-from docs/results/new-tasks.json  # no store, no training
 """
@@ -29,7 +29,7 @@ from abshape_cli.report.statistics import difference, iqm, probability_of_improv
 from abshape_cli.results import metrics_frame, plot_stage
 from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
-from quick import add_tables_from
+from quick import add_executor, add_tables_from, train_all
 
 TASKS = {
     # Acrobot's height −cos θ1 − cos(θ1 + θ2) > 1 is its own termination condition, written on the
@@ -74,6 +74,7 @@ def main() -> None:
     parser.add_argument("--figure", default="docs/figures/new-tasks")
     parser.add_argument("--json", default="docs/results/new-tasks.json")
     parser.add_argument("--quick", action="store_true", help="3 episodes, 2 seeds, a temporary store (CI)")
+    add_executor(parser)
     add_tables_from(parser)
     args = parser.parse_args()
     if args.tables_from:
@@ -89,13 +90,14 @@ def main() -> None:
 def run(args) -> None:
     store, seeds = open_store(args.store), parse_seeds(None, args.seeds)
     report: dict = {"code_version": CODE_VERSION, "seeds": seeds, "tasks": {}}
+    configs = {env: task_config(env, args.episodes, args.explore_episodes) for env in TASKS}
+    train_all(store, [(method, config) for config in configs.values() for method in METHODS], seeds, args,
+              allow_flat_potential=args.quick)  # --quick's 3 explorations may reach no goal
     ids = []
-    for env in TASKS:
-        config = task_config(env, args.episodes, args.explore_episodes)
+    for env, config in configs.items():
         results = {}
         for method in METHODS:
-            runs = train_stage(store, method, config, seeds, jobs=args.jobs,
-                               allow_flat_potential=args.quick)  # --quick's 3 explorations may reach no goal
+            runs = train_stage(store, method, config, seeds, allow_flat_potential=args.quick)  # reused
             ids += [r["id"] for r in runs]
             results[method] = summarise(store, runs)
         per = {m: np.array([r["mean_return"] for r in results[m]["runs"]]) for m in METHODS}

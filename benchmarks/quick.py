@@ -1,7 +1,8 @@
-"""``--quick`` for the results scripts: the same code path end to end at tiny budgets, into a temporary run
-store whose directory also takes every figure and json, so a smoke run (``make benchmarks-smoke``) never
-touches docs/ or a real store. Its numbers mean nothing. And ``--tables-from``: a results script's tables
-printed again from the per-seed numbers of its stored json, with no store and no training."""
+"""The results scripts' shared options. ``--quick``: the same code path end to end at tiny budgets, into a
+temporary run store whose directory also takes every figure and json, so a smoke run (``make
+benchmarks-smoke``) never touches docs/ or a real store. Its numbers mean nothing. ``--tables-from``: a
+results script's tables printed again from the per-seed numbers of its stored json, with no store and no
+training. ``--executor``/``--ray-address``: where the runs go (:func:`train_all`)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from abshape_cli.config import ControlPreset, override
+from abshape_cli.config import AnyPreset, ControlPreset, override
+from abshape_cli.stages import sweep, sweep_points
+from registry import RunStore
 
 QUICK_HELP = ("Smoke run (seconds): tiny budgets, into a temporary store; figures and json go to that "
               "temporary directory (never docs/, never --store), and are deleted at the end.")
@@ -26,6 +29,24 @@ def add_settings(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="settings", action="append", default=[], metavar="KEY=VALUE",
                         help="a configuration value for every method and domain the script runs, as "
                              "`abshape train --set` takes it (repeatable)")
+
+
+def add_executor(parser: argparse.ArgumentParser) -> None:
+    """``--executor`` and ``--ray-address``, as ``abshape train`` takes them."""
+    parser.add_argument("--executor", default="local", choices=("local", "ray"),
+                        help="where the runs go: local (--jobs worker processes) or ray (a Ray cluster, --jobs "
+                             "tasks at once) [local]")
+    parser.add_argument("--ray-address", default=None, help="--executor ray: a running cluster "
+                                                           "[$RAY_ADDRESS, else a Ray instance on this machine]")
+
+
+def train_all(store: RunStore, requests: list[tuple[str, AnyPreset]], seeds: list[int], args: argparse.Namespace,
+              *, allow_flat_potential: bool = False) -> None:
+    """Train (or reuse) every ``(method, configuration)`` of ``requests`` for ``seeds`` in one executor
+    session, as ``abshape sweep`` does: on a cluster every seed of every request runs at once, not one
+    request after another. A script then reads each request's runs with ``train_stage``: all reused."""
+    sweep(store, sweep_points(requests, {}), seeds, jobs=args.jobs, executor=args.executor,
+          ray_address=args.ray_address, allow_flat_potential=allow_flat_potential)
 
 
 def add_tables_from(parser: argparse.ArgumentParser) -> None:

@@ -11,7 +11,8 @@ time cut compares runs made on differently loaded machines; the best mean and th
 compare exactly. Seeds, smoothing (none beyond the trailing 100-episode mean) and CI are printed with the tables.
 
 Run: `python benchmarks/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
-`--seeds 0-9 --dqn-from docs/results/chapter4.json` (the evaluation); `--quick` for CI.
+`--seeds 0-9 --dqn-from docs/results/chapter4.json` (the evaluation); `--quick` for CI. Every run trains in
+one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
 from machine import describe
-from quick import add_quick, outputs, pick, tiny_control
+from quick import add_executor, add_quick, outputs, pick, tiny_control, train_all
 
 COMPARED = {"mean_return_until_cut": "early return (time)", "early_episodes": "early return (episodes)",
             "env_steps": "env steps to reach", "best_mean": "best 100-episode mean"}
@@ -80,6 +81,7 @@ def main() -> None:
     parser.add_argument("--variants", default="auto", help="UPSA variants of chapter4_results.variants [auto]")
     parser.add_argument("--dqn-from", default=None, help="a stored chapter4_results json to take DQN's runs from")
     parser.add_argument("--json", default="docs/results/upsa-auto.json")
+    add_executor(parser)
     add_quick(parser)
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-9")
@@ -94,20 +96,25 @@ def run(args: argparse.Namespace) -> None:
     stored = json.loads(Path(args.dqn_from).read_text()) if args.dqn_from else None
     if stored is not None and not set(seeds) <= set(stored["seeds"]):
         raise SystemExit(f"--dqn-from holds seeds {stored['seeds']}, not all of {seeds}")
-    report: dict = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "dqn_from": args.dqn_from, "envs": {}}
+    report: dict = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "executor": args.executor,
+                    "dqn_from": args.dqn_from, "envs": {}}
+    entries = {}
     for env in args.envs.split(","):
         config = tiny_control(preset(env)) if args.quick else preset(env)
+        entries[env] = [(v, "upsa", variants(config)[v][1]) for v in args.variants.split(",")]
+        if stored is None:
+            entries[env] = [("dqn", "dqn", config), *entries[env]]
+    t0 = time.perf_counter()
+    train_all(store, [(method, config) for rows in entries.values() for _, method, config in rows], seeds, args,
+              allow_flat_potential=args.quick)
+    report["wall_s"] = time.perf_counter() - t0  # what this command trained (reused runs cost nothing)
+    for env, rows in entries.items():
         domain = report["envs"][env] = {"threshold": THRESHOLDS[env], "seeds": args.seeds, "methods": {}}
         curves = {}
-        entries = [(v, variants(config)[v][1]) for v in args.variants.split(",")]
-        if stored is None:
-            entries = [("dqn", config), *entries]
-        for key, method_config in entries:
-            t0 = time.perf_counter()
-            runs = train_stage(store, "dqn" if key == "dqn" else "upsa", method_config, seeds, jobs=args.jobs,
-                               allow_flat_potential=args.quick)
+        for key, method, method_config in rows:
+            runs = train_stage(store, method, method_config, seeds, allow_flat_potential=args.quick)  # reused
             curves[key] = [curve(store, r) for r in runs]
-            domain["methods"][key] = {"ids": [r["id"] for r in runs], "wall_s": time.perf_counter() - t0,
+            domain["methods"][key] = {"ids": [r["id"] for r in runs],
                                       "potential_scale": [r["summary"].get("potential_scale") for r in runs]}
         if stored is None:
             domain["cut_s"] = min(min(c["seconds"][-1] for c in cs) for cs in curves.values())

@@ -22,7 +22,7 @@ from abshape_cli.report.statistics import reaching
 from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, variants
-from quick import add_quick, add_settings, outputs, pick, tiny_control
+from quick import add_executor, add_quick, add_settings, outputs, pick, tiny_control
 
 
 def main() -> None:
@@ -35,8 +35,7 @@ def main() -> None:
                                                "abstract-change,repeat-quarter")
     add_settings(parser)
     parser.add_argument("--json", default=None, help="[docs/results/upsa-readings-<domain>.json]")
-    parser.add_argument("--executor", default="local", choices=("local", "ray"))
-    parser.add_argument("--ray-address", default=None, help="--executor ray: a cluster [$RAY_ADDRESS, else local]")
+    add_executor(parser)
     add_quick(parser)
     args = parser.parse_args()
     args.seeds = pick(args.seeds, args.quick, "0-1", "0-4")
