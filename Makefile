@@ -84,6 +84,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/chapter5_results.py --quick
 	$(BIN)/python benchmarks/new_tasks_results.py --quick
 	$(BIN)/python benchmarks/interval_coverage.py --quick
+	$(BIN)/python benchmarks/store_cost.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
 
 reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
