@@ -84,6 +84,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/chapter5_results.py --quick
 	$(BIN)/python benchmarks/new_tasks_results.py --quick
 	$(BIN)/python benchmarks/interval_coverage.py --quick
+	$(BIN)/python benchmarks/sweep_batching.py --quick
 	$(BIN)/python benchmarks/store_cost.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
 

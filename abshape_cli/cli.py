@@ -677,7 +677,7 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
           executor: Annotated[str, typer.Option(help=EXECUTOR_HELP)] = "local",
           ray_address: Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)] = None,
           jobs: Annotated[int | None, typer.Option(help=JOBS_HELP)] = None,
-          batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train a point's seeds batched, as train does (one batch per task).")] = True,
+          batch_seeds: Annotated[bool, typer.Option("--batch-seeds/--no-batch-seeds", help="dqn, upsa, mrl: train seeds batched, as train does, those of every point on one environment and DQN configuration together (one batch per task).")] = True,
           checkpoint_every: CheckpointEvery = 60.0,
           allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="upsa, qlambda: train even when a solved AMDP's values are all equal.")] = False,
           dry_run: Annotated[bool, typer.Option("--dry-run", help="List every stage the sweep would run and every one it would reuse; write nothing.")] = False,

@@ -15,7 +15,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
@@ -553,31 +553,59 @@ def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
 Shaper = Callable[[ControlPreset, Upstream], AMDPPotential | MRLPotential]
 
 
-def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream], report: Report | None,
-                  checkpoints: list[Checkpoint | None], label: str,
-                  potential_of: Shaper | None = None) -> list[StageResult]:
-    """The MLP DQN on a control task for each seed, shaped by its own ``potential_of(preset, upstream)``
-    when given, each continuing from its checkpoint. One seed trains alone (:func:`train_dqn`); several
-    train together, one batched update for all (:func:`train_dqn_batched`: bit for bit the same runs, at
-    a fraction of the cost)."""
+class BatchSeed(NamedTuple):
+    """One seed of a (batched) MLP DQN training: its method's configuration, what its chain produced, the
+    checkpoint it continues from, and how it reports."""
+
+    preset: ControlPreset
+    seed: int
+    upstream: Upstream
+    checkpoint: Checkpoint | None
+    report: Report | None
+    label: str
+    """Its method's name: the progress bar is "<label> seed <seed>"."""
+    potential_of: Shaper | None
+    """Its shaping potential, from its configuration and chain (None: plain DQN)."""
+
+
+def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
+    """What seeds must share to train in one batch (:func:`train_control`): the environment and the whole
+    DQN configuration; None for a method without a batched form. Seeds of different methods (plain,
+    UPSA, MRL; any ω) may share a batch: each has its own environment and shaping wrapper."""
+    if not isinstance(preset, ControlPreset) or method(method_name).recipe(preset.env).train not in BATCH_TRAIN:
+        return None
+    return (preset.env, preset.dqn)
+
+
+def train_control(seeds: list[BatchSeed]) -> list[StageResult]:
+    """The MLP DQN on a control task for each seed, shaped by its own potential when it has one, each
+    continuing from its checkpoint. One seed trains alone (:func:`train_dqn`); several (one
+    :func:`batch_key`) train together, one batched update for all (:func:`train_dqn_batched`: bit for bit
+    the same runs, at a fraction of the cost)."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    potentials = [potential_of(preset, upstream) if potential_of else None for upstream in upstreams]
+    cfg = seeds[0].preset.dqn
+    if any(s.preset.dqn != cfg or s.preset.env != seeds[0].preset.env for s in seeds):
+        raise ValueError("seeds of one batch need one environment and one DQN configuration (batch_key)")
+    potentials = [s.potential_of(s.preset, s.upstream) if s.potential_of else None for s in seeds]
     envs: list[gym.Env] = []
-    for potential in potentials:
-        env = make_env(preset.env, action_repeat=preset.shaping.action_repeat)
+    for s, potential in zip(seeds, potentials):
+        env = make_env(s.preset.env, action_repeat=s.preset.shaping.action_repeat)
+        shaping = s.preset.shaping
         envs.append(env if potential is None else PotentialShaping(
-            env, potential, gamma=preset.dqn.gamma, omega=preset.shaping.omega, shape_on=preset.shaping.shape_on))
-    progress = [_progress(report, f"{label} seed {seed}", preset.dqn.episodes) for seed in seeds]
+            env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
+    progress = [_progress(s.report, f"{s.label} seed {s.seed}", cfg.episodes) for s in seeds]
+    checkpoints = [s.checkpoint for s in seeds]
     if len(seeds) == 1:
-        results = [train_dqn(envs[0], preset.dqn, seed=seeds[0], on_episode=progress[0], checkpoint=checkpoints[0])]
+        results = [train_dqn(envs[0], cfg, seed=seeds[0].seed, on_episode=progress[0], checkpoint=checkpoints[0])]
     else:
         def on_episode(i: int, done: int) -> None:
             tick = progress[i]
             if tick is not None:
                 tick(done)
 
-        results = train_dqn_batched(envs, preset.dqn, seeds=seeds, on_episode=on_episode, checkpoints=checkpoints)
+        results = train_dqn_batched(envs, cfg, seeds=[s.seed for s in seeds], on_episode=on_episode,
+                                    checkpoints=checkpoints)
     share = (time.perf_counter() - t0) / len(seeds)  # a batched seed's duration: its share of the batch
     batch = {"batch_seeds": len(seeds)} if len(seeds) > 1 else {}
     outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)
@@ -590,14 +618,7 @@ def train_control(preset: ControlPreset, seeds: list[int], upstreams: list[Upstr
 def _one_seed(label: str, potential_of: Shaper | None) -> Callable[..., StageResult]:
     def train(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None,
               checkpoint: Checkpoint | None = None) -> StageResult:
-        return train_control(preset, [seed], [upstream], report, [checkpoint], label, potential_of)[0]
-    return train
-
-
-def _seeds(label: str, potential_of: Shaper | None) -> Callable[..., list[StageResult]]:
-    def train(preset: ControlPreset, seeds: list[int], upstreams: list[Upstream], report: Report | None,
-              checkpoints: list[Checkpoint | None]) -> list[StageResult]:
-        return train_control(preset, seeds, upstreams, report, checkpoints, label, potential_of)
+        return train_control([BatchSeed(preset, seed, upstream, checkpoint, report, label, potential_of)])[0]
     return train
 
 
@@ -725,20 +746,19 @@ def _finite(value: float) -> float | None:
     return float(value) if np.isfinite(value) else None
 
 
-TRAIN = {"train_dqn": _one_seed("dqn", None), "train_upsa": _one_seed("upsa", upsa_potential),
-         "train_mrl": _one_seed("mrl", mrl_potential), "train_qlambda": train_qlambda_stage,
-         "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn, "train_lpsa": train_lpsa,
-         "train_world_models": train_world_models}
+BATCH_TRAIN: dict[str, tuple[str, Shaper | None]] = {
+    "train_dqn": ("dqn", None), "train_upsa": ("upsa", upsa_potential), "train_mrl": ("mrl", mrl_potential)}
+"""The MLP DQN trainings, which also train several seeds in one process (:func:`train_control`), bit for
+bit as one by one: each one's label and potential."""
+TRAIN = {**{name: _one_seed(label, potential_of) for name, (label, potential_of) in BATCH_TRAIN.items()},
+         "train_qlambda": train_qlambda_stage, "train_abstract": train_abstract, "train_cnn_dqn": train_cnn_dqn,
+         "train_lpsa": train_lpsa, "train_world_models": train_world_models}
 """The train functions :data:`abshape_cli.methods.METHODS` names: ``(preset, seed, upstream, report)``, and
 for those in :data:`RESUMABLE` a fifth, the seed's :class:`Checkpoint` (continue from it, save new ones)."""
 RESUMABLE = {"train_dqn", "train_upsa", "train_mrl", "train_abstract", "train_cnn_dqn", "train_lpsa",
              "train_world_models"}
 """The DQN trainings, hours long at the paper's budgets, and World Models' CMA-ES (a day at the paper's).
 Q(λ)'s runs on the Flag Collection maps take seconds to a few minutes: a rerun computes them again."""
-BATCH_TRAIN = {"train_dqn": _seeds("dqn", None), "train_upsa": _seeds("upsa", upsa_potential),
-               "train_mrl": _seeds("mrl", mrl_potential)}
-"""Those that also train several seeds in one process, bit for bit as one by one:
-``(preset, seeds, upstreams, report, checkpoints) -> results``."""
 
 Checkpoints = Callable[[StageKey], Checkpoint]
 """A training stage's checkpoint (its state to continue from, where to save new ones), given by the caller
@@ -795,28 +815,49 @@ def run_chain(keys: list[StageKey], method_name: str, preset: AnyPreset, upstrea
     return upstream
 
 
-def run_seeds(chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
-              report: Report | None, *, batch: bool,
-              before: Callable[[StageKey, Upstream], None] | None = None,
+class Part(NamedTuple):
+    """Some seeds' remaining stages of one training request, for :func:`run_seeds`."""
+
+    chains: list[tuple[list[StageKey], Upstream]]
+    method: str
+    preset: AnyPreset
+    report: Report | None = None
+    before: Callable[[StageKey, Upstream], None] | None = None
+    """Called as each stage is about to start (see :func:`run_chain`)."""
+
+
+def run_seeds(parts: list[Part], *, batch: bool,
               on_result: Callable[[StageKey, StageResult], None] | None = None,
               checkpoints: Checkpoints | None = None) -> None:
-    """Several seeds' remaining stages. With ``batch`` (and a method that has a seed-batched form), each
-    seed's upstream stages run first, then one batched training for all of them; else chain by chain."""
-    train = BATCH_TRAIN.get(method(method_name).recipe(preset.env).train) if batch else None
-    batched = [(keys, upstream) for keys, upstream in chains if keys and keys[-1].name == "train"]
-    if train is None or len(batched) < 2:
-        for keys, upstream in chains:
-            run_chain(keys, method_name, preset, upstream, report, before=before, on_result=on_result,
-                      checkpoints=checkpoints)
-        return
-    ready = [(keys[-1], run_chain(keys[:-1], method_name, preset, upstream, report, before=before,
-                                  on_result=on_result, checkpoints=checkpoints)) for keys, upstream in batched]
-    for key, upstream in ready:
-        if before:
-            before(key, upstream)
-    results = train(preset, [key.seed if key.seed is not None else 0 for key, _ in ready],
-                    [upstream for _, upstream in ready], report,
-                    [checkpoints(key) if checkpoints else None for key, _ in ready])
-    for (key, _), result in zip(ready, results):
-        if on_result:
-            on_result(key, result)
+    """Several seeds' remaining stages, of one training request or several. With ``batch``, the seeds
+    whose trainings share a :func:`batch_key` (two or more of them) run their upstream stages first, then
+    one batched training for all of them; every other seed runs chain by chain."""
+    groups: dict[tuple, list[tuple[Part, list[StageKey], Upstream]]] = {}
+    for part in parts:
+        shared = batch_key(part.method, part.preset) if batch else None
+        for keys, upstream in part.chains:
+            if shared is not None and keys and keys[-1].name == "train":
+                groups.setdefault(shared, []).append((part, keys, upstream))
+            else:
+                run_chain(keys, part.method, part.preset, upstream, part.report, before=part.before,
+                          on_result=on_result, checkpoints=checkpoints)
+    for group in groups.values():
+        if len(group) < 2:
+            for part, keys, upstream in group:
+                run_chain(keys, part.method, part.preset, upstream, part.report, before=part.before,
+                          on_result=on_result, checkpoints=checkpoints)
+            continue
+        ready = [(part, keys[-1], run_chain(keys[:-1], part.method, part.preset, upstream, part.report,
+                                            before=part.before, on_result=on_result, checkpoints=checkpoints))
+                 for part, keys, upstream in group]
+        seeds = []
+        for part, key, upstream in ready:
+            if part.before:
+                part.before(key, upstream)
+            label, potential_of = BATCH_TRAIN[method(part.method).recipe(part.preset.env).train]
+            seeds.append(BatchSeed(cast(ControlPreset, part.preset), key.seed if key.seed is not None else 0,
+                                   upstream, checkpoints(key) if checkpoints else None, part.report, label,
+                                   potential_of))
+        for (_, key, _), result in zip(ready, train_control(seeds)):
+            if on_result:
+                on_result(key, result)

@@ -16,6 +16,8 @@ import dataclasses
 import io
 import itertools
 import json
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
@@ -39,11 +41,13 @@ from abshape_cli.pipeline import (
     Explored,
     LatentModel,
     MemoryModel,
+    Part,
     Report,
     RolloutSteps,
     StageKey,
     StageResult,
     Upstream,
+    batch_key,
     compute,
     flat_potential,
     load_npz,
@@ -385,7 +389,7 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
         started = [key.id for keys, _ in chains for key in keys]
         try:
             with store.beating(started):
-                run_seeds(chains, method_name, preset, report, batch=batch_seeds, before=before,
+                run_seeds([Part(chains, method_name, preset, report, before)], batch=batch_seeds,
                           on_result=lambda key, result: write_result(store, key, result),
                           checkpoints=store_checkpoints(store, checkpoint_every))
         except BaseException as error:
@@ -396,31 +400,48 @@ def train_stage(store: RunStore, method_name: str, preset: AnyPreset, seeds: lis
     return training.records(store, set(to_run))
 
 
-def seed_job(messages, chains: list[tuple[list[StageKey], Upstream]], method_name: str, preset: AnyPreset,
-             code_version: str, batch: bool, allow_flat_potential: bool, threads: int = 1, tag: str = "",
+class Share(NamedTuple):
+    """A training request's share of a task: some of its seeds' remaining stages (picklable: it travels to
+    the worker)."""
+
+    chains: list[tuple[list[StageKey], Upstream]]
+    method: str
+    preset: AnyPreset
+    allow_flat_potential: bool
+    tag: str
+    """What its progress bars begin with (:attr:`Training.tag`)."""
+
+
+def seed_job(messages, shares: list[Share], code_version: str, batch: bool, threads: int = 1,
              saved: dict[str, bytes] | None = None, checkpoint_every: float = CHECKPOINT_EVERY_S) -> None:
-    """A task's share (:mod:`abshape_cli.executors`): some seeds' remaining stages (batched together when
-    ``batch``), computed without the store, on ``threads`` torch threads. Progress (every 1 %, the same
-    messages on every run: Ray replays a retried task's stream), each training checkpoint and each
-    finished stage's result go to the driver through ``messages`` as they happen; ``saved`` holds the
-    checkpoints (by stage id) the trainings continue from. ``code_version`` is the driver's: a worker
-    started after abshape's source changed must not store under old ids."""
+    """A task (:mod:`abshape_cli.executors`): some seeds' remaining stages, of one training request or of
+    several that share a batch (:func:`~abshape_cli.pipeline.batch_key`; trained together when ``batch``),
+    computed without the store, on ``threads`` torch threads. Progress (every 1 %, the same messages on
+    every run: Ray replays a retried task's stream), each training checkpoint and each finished stage's
+    result go to the driver through ``messages`` as they happen; ``saved`` holds the checkpoints (by stage
+    id) the trainings continue from. ``code_version`` is the driver's: a worker started after abshape's
+    source changed must not store under old ids."""
     if code_version != CODE_VERSION:
         raise AbshapeError("abshape's source changed while this command was running (or a worker runs other code "
                            "than the driver); run it again")
     torch.set_num_threads(threads)
 
-    def report(label: str, done: int, total: int) -> None:
-        if done == total or done % max(1, total // 100) == 0:
-            messages.put_nowait(("progress", f"{tag}: {label}" if tag else label, done, total))
+    def reporter(tag: str) -> Report:
+        def report(label: str, done: int, total: int) -> None:
+            if done == total or done % max(1, total // 100) == 0:
+                messages.put_nowait(("progress", f"{tag}: {label}" if tag else label, done, total))
+        return report
+
+    def checker(share: Share) -> Callable[[StageKey, Upstream], None]:
+        return lambda key, loaded: check_before(key, share.method, share.preset, loaded, share.allow_flat_potential)
 
     def checkpoints(key: StageKey) -> Checkpoint:
         return Checkpoint(_checkpoint_state((saved or {}).get(key.id), key),
                           lambda data, progress: messages.put(("checkpoint", key, data, progress)), checkpoint_every)
 
-    run_seeds(chains, method_name, preset, report, batch=batch,
-              before=lambda key, loaded: check_before(key, method_name, preset, loaded, allow_flat_potential),
-              on_result=lambda key, result: messages.put(("result", key, result)), checkpoints=checkpoints)
+    run_seeds([Part(share.chains, share.method, share.preset, reporter(share.tag), checker(share)) for share in shares],
+              batch=batch, on_result=lambda key, result: messages.put(("result", key, result)),
+              checkpoints=checkpoints)
 
 
 def drive(store: RunStore, training: Training, choice: executors.Choice, jobs: int | None,
@@ -460,16 +481,26 @@ def drive(store: RunStore, training: Training, choice: executors.Choice, jobs: i
 
 @dataclasses.dataclass(eq=False)
 class _Task:
-    """Some seeds of one training, run as one executor task; its stages are the session's (claimed)
-    until their results are written."""
+    """Some seeds of one training, or of several whose seeds share a batch, run as one executor task; its
+    stages are the session's (claimed) until their results are written."""
 
-    training: Training
-    chains: list[tuple[list[StageKey], Upstream]]
+    seeds: list[tuple[Training, tuple[list[StageKey], Upstream]]]
+    """Each seed's training and what is left of its chain."""
     beat: contextlib.ExitStack = dataclasses.field(default_factory=contextlib.ExitStack)
 
     @property
     def keys(self) -> list[StageKey]:
-        return [key for keys, _ in self.chains for key in keys]
+        return [key for _, (keys, _) in self.seeds for key in keys]
+
+    def shares(self) -> list[tuple[Training, Share]]:
+        """The task's seeds by training, in order (a task deals its trainings' seeds in turn)."""
+        shares = []
+        for _, group in itertools.groupby(self.seeds, key=lambda seed: id(seed[0])):
+            seeds = list(group)
+            training = seeds[0][0]
+            shares.append((training, Share([chain for _, chain in seeds], training.method, training.preset,
+                                           training.allow_flat_potential, training.tag)))
+        return shares
 
 
 def run_session(store: RunStore, trainings: list[Training], choice: executors.Choice, jobs: int | None, *,
@@ -500,7 +531,7 @@ class _Session:
         self.report, self.overall = report, overall
         self.waiting = {i: list(training.to_run) for i, training in enumerate(trainings)}
         self.fresh = set(range(len(trainings)))  # planned just now: valid through the first scheduling pass
-        self.claimed: dict[str, _Task] = {}  # stage id -> the task computing it, until its result is written
+        self.claimed: set[str] = set()  # the stages a task is computing, until their results are written
         self.failed: set[str] = set()
         self.formed: collections.deque[_Task] = collections.deque()
         self.running: dict[int, _Task] = {}
@@ -530,15 +561,18 @@ class _Session:
             raise self.errors[0]
 
     def _schedule(self) -> None:
+        ready: list[tuple[Training, tuple[list[StageKey], Upstream]]] = []
         for i, training in enumerate(self.trainings):
             seeds = self.waiting[i]
             if seeds and not any(key.id in self.claimed for seed in seeds for key in training.keys_of[seed]):
-                self._form(i, training, seeds)
+                ready += [(training, chain) for chain in self._ready(i, training, seeds)]
         self.fresh.clear()  # the store changes from now on: a seed's plan is made again when it is formed
+        self._form(ready)
         while self.formed and len(self.running) < self.executor.slots:
             self._submit(self.formed.popleft())
 
-    def _form(self, i: int, training: Training, seeds: list[int]) -> None:
+    def _ready(self, i: int, training: Training, seeds: list[int]) -> list[tuple[list[StageKey], Upstream]]:
+        """The seeds of training ``i`` that can start now, their stages claimed; the rest wait."""
         ready: list[tuple[list[StageKey], Upstream]] = []
         later: list[int] = []
         claims: set[str] = set()
@@ -560,24 +594,37 @@ class _Session:
                 claims |= ids
                 ready.append((keys, loaded))
         self.waiting[i] = later
-        n = min(self.executor.slots, len(ready)) if self.batch else len(ready)
-        for group in ([ready[j::n] for j in range(n)] if self.batch else [[c] for c in ready]):
-            task = _Task(training, group)
-            self.claimed.update(dict.fromkeys([key.id for key in task.keys], task))
-            self.formed.append(task)
+        self.claimed |= claims  # the next training sees them: a stage it shares waits for this one's task
+        return ready
+
+    def _form(self, ready: list[tuple[Training, tuple[list[StageKey], Upstream]]]) -> None:
+        """Tasks of the seeds ready now. With ``batch``, the seeds of every training with one
+        :func:`~abshape_cli.pipeline.batch_key` (dqn, mrl and upsa on one task and DQN configuration) are
+        dealt into at most ``slots`` batches, and so are each other training's; else a task per seed."""
+        if not self.batch:
+            self.formed.extend(_Task([seed]) for seed in ready)
+            return
+        groups: dict[object, list[tuple[Training, tuple[list[StageKey], Upstream]]]] = {}
+        for training, chain in ready:
+            key = batch_key(training.method, training.preset)
+            groups.setdefault(key if key is not None else id(training), []).append((training, chain))
+        for group in groups.values():
+            n = min(self.executor.slots, len(group))
+            self.formed.extend(_Task(group[j::n]) for j in range(n))
 
     def _submit(self, task: _Task) -> None:
         ids = [key.id for key in task.keys]
-        training = task.training
-        for key in task.keys:
-            _start(self.store, key, training.force)
+        for training, (keys, _) in task.seeds:
+            for key in keys:
+                _start(self.store, key, training.force)
         self.started += ids
         task.beat.enter_context(self.store.beating(ids))
         saved = {key.id: data for key in task.keys if key.name == "train"
                  and (data := self.store.checkpoint(key.id)) is not None}
-        needs = executors.resources(training.method, training.preset)
-        args = (task.chains, training.method, training.preset, CODE_VERSION, self.batch,
-                training.allow_flat_potential, needs.threads, training.tag, saved, training.checkpoint_every)
+        shares = task.shares()
+        first = shares[0][0]
+        needs = executors.resources(first.method, first.preset)  # one batch key: one kind of task
+        args = ([share for _, share in shares], CODE_VERSION, self.batch, needs.threads, saved, first.checkpoint_every)
         self.running[self.executor.submit(seed_job, args, needs)] = task
 
     def _on_message(self, message: tuple) -> None:
@@ -587,7 +634,7 @@ class _Session:
                 return
             write_result(self.store, key, result)
             self.written.add(key.id)
-            self.claimed.pop(key.id, None)
+            self.claimed.discard(key.id)
             if self.report and self.overall:
                 self.report(self.overall, len(self.written), self.total)
         elif message[0] == "checkpoint":
@@ -602,7 +649,7 @@ class _Session:
         task.beat.close()
         unfinished = [key.id for key in task.keys if key.id not in self.written]
         for sid in unfinished:
-            self.claimed.pop(sid, None)
+            self.claimed.discard(sid)
         if unfinished and error is None:
             error = RuntimeError(f"a task ended without computing stages {', '.join(unfinished)}")
         if error is not None:

@@ -72,7 +72,7 @@ def main() -> None:
     torch.set_num_threads(1)
     base = DQNConfig(learning_starts=200) if quick else DQNConfig()
     cfg = DQNConfig(**{**base.__dict__, "episodes": max(steps // STEPS_PER_EPISODE, 1)})
-    with_sb3 = importlib.util.find_spec("stable_baselines3") is not None
+    with_sb3 = n_sb3 > 0 and importlib.util.find_spec("stable_baselines3") is not None
     print(f"machine: {describe()}, torch {torch.__version__}, one torch thread; MountainCar-v0, "
           f"{cfg.episodes} episodes (≤ {cfg.episodes * STEPS_PER_EPISODE} steps) per seed, "
           f"updates from step {cfg.learning_starts}")
@@ -98,7 +98,8 @@ def main() -> None:
         vs_sb3 = f"{rate / sb3_rate:.1f}×" if sb3_rate else "–"
         print(f"| {name} | {n} | {rate:,.0f} | {rate / single_rate:.1f}× | {vs_sb3} |")
     if not with_sb3:
-        print("\nSB3 DQN: skipped (stable_baselines3 is not installed; `make benchmarks` installs it)")
+        print("\nSB3 DQN: skipped (--sb3-seeds 0, or stable_baselines3 is not installed; `make benchmarks` "
+              "installs it)")
 
 
 if __name__ == "__main__":

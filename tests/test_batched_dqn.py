@@ -186,3 +186,32 @@ def test_train_batches_seeds_by_default_and_the_runs_are_those_of_one_by_one(cli
                 assert x["summary"][key] == y["summary"][key]
         assert (tmp_path / "a" / "artifacts" / batched[0]["id"] / "q_network.pt").read_bytes() == \
             (tmp_path / name / "artifacts" / batched[0]["id"] / "q_network.pt").read_bytes()
+
+
+def test_a_sweep_batches_the_seeds_of_every_method_on_one_task_together(cli, tmp_path):
+    """dqn, mrl and upsa at two ω on Mountain Car share one DQN configuration: a sweep (one task at a
+    time) trains their seeds in one batch, and each run is the run it is alone (--no-batch-seeds). UPSA at
+    ω = 1 reads ω = 0.1's exploration, so its seeds wait for it and form a batch of their own."""
+    import json
+
+    from abshape_cli.results import metrics_frame
+    from abshape_cli.store import open_store
+
+    def sweep(store: str, *extra: str) -> list[dict]:
+        code, out, err = cli("sweep", "--method", "dqn,mrl,upsa", "--grid", "shaping.omega=0.1,1", "--seeds", "0-1",
+                             "--episodes", "2", "--set", "explore.episodes=3", "--set", "explore.partitions=10,10",
+                             "--set", "explore.explore_partitions=3,3", "--set", "dqn.learning_starts=100",
+                             "--allow-flat-potential", "--store", store, "--json", *extra)
+        assert code == 0, err
+        return json.loads(out)
+
+    together, alone = sweep("a"), sweep("b", "--no-batch-seeds")
+    assert [r["id"] for r in together] == [r["id"] for r in alone]
+    sizes = [(r["method"], r["grid"].get("shaping.omega"), open_store(tmp_path / "a").get(r["id"])["summary"]
+              .get("batch_seeds")) for r in together]
+    assert sizes == [(m, w, 2 if (m, w) == ("upsa", "1") else 8) for m, w in
+                     [("dqn", None)] * 2 + [(m, w) for m in ("mrl", "upsa") for w in ("0.1", "1") for _ in (0, 1)]]
+    for x, y in zip(together, alone):
+        fx = metrics_frame(open_store(tmp_path / "a"), x["id"]).drop(columns="time_s")
+        fy = metrics_frame(open_store(tmp_path / "b"), y["id"]).drop(columns="time_s")
+        assert fx.equals(fy)
