@@ -2,8 +2,9 @@
 stages finished, their CPU time and the longest one.
 
 A stage's ``duration_s`` is its own computation on one torch thread; a seed trained in a batch with
-others counts its share of the batch. So the sum over stages is the CPU time the work took on this
-machine's cores. A seed alone takes longer than its share of a batch (the batch is cheaper per seed:
+others counts its share of the batch (an equal share: in a batch of several methods' seeds, each method
+is charged by its number of seeds). So the sum over stages is the CPU time the work took on this machine's
+cores. A seed alone takes longer than its share of a batch (the batch is cheaper per seed:
 docs/benchmarks.md), so on a cluster that gives every seed a CPU of its own the same work costs more CPU
 time than this, and its longest task is longer than the longest share shown here. ``--since``
 and ``--until`` (UTC, as ``date -u +%FT%T`` prints it) keep the stages that started in that window, e.g.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -140,6 +142,26 @@ def test_per_seed_adam_and_clipping_when_seeds_start_apart():
                     assert float(state["step"]) == stacked.counts[s] == float(stacked.step[s])
     assert stacked.counts[0] == 40 and 0 < stacked.counts[1] < 35
     assert clipped, "the clip was active"
+
+
+class SlowSteps(gym.Wrapper):
+    """A seed whose environment (or shaping wrapper) costs more per step."""
+
+    def step(self, action):
+        time.sleep(0.002)
+        return self.env.step(action)
+
+
+def test_a_seed_is_charged_its_own_environment_steps():
+    """In a batch, a seed's clock counts its own environment steps and an even share of the updates: a
+    seed with a 2 ms step is 2 ms a step behind its batch mate, not level with it."""
+    cfg = DQNConfig(episodes=2, learning_starts=50)
+    fast = make("MountainCar-v0")
+    slow = SlowSteps(make("MountainCar-v0"))
+    slow_run, fast_run = train_dqn_batched([slow, fast], cfg, seeds=[0, 1])
+    steps = slow_run.episodes.length.sum()
+    gap = slow_run.episodes.time[-1] - fast_run.episodes.time[-1]
+    assert gap > 0.0015 * steps, (gap, steps)  # a sleep never ends early; split evenly, the gap would be ~0
 
 
 def test_checks_envs():

@@ -28,7 +28,8 @@ boundary, on per-seed views elsewhere. Torch 2.13 / MKL 2024.2 / AVX-512: every 
 per-episode metric but ``time`` equal ``train_dqn``'s — on Mountain Car at the default settings, 3 seeds
 over 100 episodes (``test_batched_dqn.py``, slow) and 30 seeds over 800 updates; seed 0 does not change
 with its batch mates. That rests on those kernels, not on a guarantee: the fast tests check it on every
-run. ``time`` is wall-clock since the call began, so it counts the other seeds' work. MLP only, on the CPU.
+run. ``time`` is what a seed cost: its own environment steps, and its share of the batched updates. MLP
+only, on the CPU.
 """
 
 from __future__ import annotations
@@ -278,8 +279,9 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i])`` for every i, in one process
     with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
     each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
-    seed's share of the wall clock: each step's seconds split evenly among the seeds playing it, so a
-    batched seed's time is what it cost, comparable with a single-seed run's.
+    seed's share of the wall clock: its own action choices and environment steps (with any shaping
+    wrapper: seeds of several methods may share a batch), and an even share of each step's batched
+    update, so a batched seed's time is what it cost, comparable with a single-seed run's.
 
     Each seed resumes from its own checkpoint (the layout ``train_dqn`` writes, so either trainer resumes
     either's) and saves its own at its episode ends; seeds resumed at different points have different
@@ -332,6 +334,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     while active:
         ended = []
         for k, s in enumerate(active):
+            started = time.perf_counter()
             rng = rngs[s]
             if rng.random() < epsilon[s]:
                 action = int(rng.integers(n_actions))
@@ -345,6 +348,9 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             steps[s] += 1
             if terminated or truncated:
                 ended.append((k, s, info))
+            own = time.perf_counter() - started  # its action, environment step (and shaping) are its own
+            seconds[s] += own
+            last += own
         # train_dqn's condition on each seed's own step count (the same for all unless some resumed)
         updating = [k for k, s in enumerate(active)
                     if steps[s] >= cfg.learning_starts and steps[s] % cfg.train_frequency == 0]
@@ -362,7 +368,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             for k in updating:
                 losses[active[k]].append(seed_losses[k])
         now = time.perf_counter()
-        for s in active:
+        for s in active:  # the batched update (and the bookkeeping) is shared
             seconds[s] += (now - last) / len(active)
         last = now
         finished = []
