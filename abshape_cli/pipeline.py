@@ -590,8 +590,8 @@ def train_control(seeds: list[BatchSeed]) -> list[StageResult]:
     potentials = [s.potential_of(s.preset, s.upstream) if s.potential_of else None for s in seeds]
     envs: list[gym.Env] = []
     for s, potential in zip(seeds, potentials):
-        env = make_env(s.preset.env, action_repeat=s.preset.shaping.action_repeat)
         shaping = s.preset.shaping
+        env = make_env(s.preset.env, action_repeat=shaping.action_repeat)
         envs.append(env if potential is None else PotentialShaping(
             env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
     progress = [_progress(s.report, f"{s.label} seed {s.seed}", cfg.episodes) for s in seeds]
@@ -832,6 +832,10 @@ def run_seeds(parts: list[Part], *, batch: bool,
     """Several seeds' remaining stages, of one training request or several. With ``batch``, the seeds
     whose trainings share a :func:`batch_key` (two or more of them) run their upstream stages first, then
     one batched training for all of them; every other seed runs chain by chain."""
+    def along(part: Part, keys: list[StageKey], upstream: Upstream) -> Upstream:
+        return run_chain(keys, part.method, part.preset, upstream, part.report, before=part.before,
+                         on_result=on_result, checkpoints=checkpoints)
+
     groups: dict[tuple, list[tuple[Part, list[StageKey], Upstream]]] = {}
     for part in parts:
         shared = batch_key(part.method, part.preset) if batch else None
@@ -839,17 +843,13 @@ def run_seeds(parts: list[Part], *, batch: bool,
             if shared is not None and keys and keys[-1].name == "train":
                 groups.setdefault(shared, []).append((part, keys, upstream))
             else:
-                run_chain(keys, part.method, part.preset, upstream, part.report, before=part.before,
-                          on_result=on_result, checkpoints=checkpoints)
+                along(part, keys, upstream)
     for group in groups.values():
         if len(group) < 2:
             for part, keys, upstream in group:
-                run_chain(keys, part.method, part.preset, upstream, part.report, before=part.before,
-                          on_result=on_result, checkpoints=checkpoints)
+                along(part, keys, upstream)
             continue
-        ready = [(part, keys[-1], run_chain(keys[:-1], part.method, part.preset, upstream, part.report,
-                                            before=part.before, on_result=on_result, checkpoints=checkpoints))
-                 for part, keys, upstream in group]
+        ready = [(part, keys[-1], along(part, keys[:-1], upstream)) for part, keys, upstream in group]
         seeds = []
         for part, key, upstream in ready:
             if part.before:
