@@ -120,20 +120,20 @@ results-upsa-auto: $(STAMP) $(RAY_STAMP)  ## UPSA without a hand-found ω (scale
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/Catcher-v0 --json docs/results/upsa-auto-catcher.json
 
-results-ch3: $(STAMP) $(RAY_STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (~1.5 h)
+results-ch3: $(STAMP) $(RAY_STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (1.5 h on 2 cores)
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--maps Standard,Open,Strips,HighConnectivity,LowConnectivity
 	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
 		--json docs/results/chapter3-big.json --figures docs/figures/big
 	$(BIN)/python benchmarks/figure_3_4.py --store $(STORE)
 
-results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (~1 h)
+results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (47 min on 2 cores)
 	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --profile small --seeds 0-2
 
-results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (~40 min)
+results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
-upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (~25 min)
+upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
 clean:  ## remove the virtual environment (the run store is kept)
