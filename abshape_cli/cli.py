@@ -1039,8 +1039,9 @@ def _seconds(value: float | None) -> str:
 @runs_app.command("show")
 def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique prefix is enough).")],
               store: Store = None, as_json: Json = False) -> None:
-    """Show one stage: configuration, lineage, status, times (local; epoch seconds with --json), summary
-    and artifacts.
+    """Show one stage: configuration, lineage, status, times (local; epoch seconds with --json), summary,
+    artifacts, and the machine that computed it (computed_on: host, CPU, torch's CPU capability; host is the
+    machine that recorded it, a cluster's driver). Runs repeat to the digit only on one kind of CPU.
 
     duration_s is the stage's own computation, as it measured it (a seed trained in one batch with others, by train --seeds: its share of the batch's time). finished − started is the wall time from being recorded running to done: it also counts writing the results (milliseconds), a batch's whole time, and any wait: train --jobs N records every stage of its chains running when it begins, so a stage there also waits for a worker process and for the stages before it."""
     with user_errors():
@@ -1068,6 +1069,8 @@ def runs_show(run_id: Annotated[str, typer.Argument(help="Stage id (a unique pre
                 value += (f"\nfinished − started: {record['finished'] - record['started']:.4g}  (also writing the "
                           "results, a batch's whole time, and any wait: under train --jobs, for a worker and the "
                           "stages before it)")
+        elif key == "computed_on" and value:
+            value = ", ".join(f"{name} {fact}" for name, fact in value.items())
         elif isinstance(value, (dict, list)):
             value = json.dumps(value, indent=1)
         table.add_row(key, _cell(value))

@@ -48,6 +48,7 @@ from abshape_cli.envs import make_env
 from abshape_cli.envs.car_racing import ground_observations
 from abshape_cli.envs.flag_collection import parse_layout
 from abshape_cli.errors import AbshapeError
+from abshape_cli.machine import this_machine
 from abshape_cli.methods import method, section_value, train_config
 from abshape_cli.report.statistics import trailing_means
 from abshape_cli.report.vae import loss_figure, reconstruction_figure
@@ -82,6 +83,8 @@ class StageResult:
     metrics: list[dict] = field(default_factory=list)
     summary: dict = field(default_factory=dict)
     duration_s: float = 0.0
+    computed_on: dict = field(default_factory=this_machine)
+    """The machine that computed it (made where the result is: a worker's, not the driver's)."""
 
 
 # -- what a stage hands the next: the typed upstream record ------------------------------------------
@@ -364,6 +367,7 @@ def compute_vae(preset: LPSAPreset, seed: int, upstream: Upstream, report: Repor
         summary={"batches": cfg.batches, "final_loss_50": float(result.loss[-50:].mean()),
                  "batches_per_s": cfg.batches / float(result.seconds[-1]), "frames": int(len(frames))},
         duration_s=time.perf_counter() - t0,
+        computed_on=this_machine(preset.device),
     )
     return out, dataclasses.replace(upstream, vae=LatentModel(stage_id, result.weights, cfg.latent))
 
@@ -650,7 +654,9 @@ def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, 
     torch.set_num_threads(1)
     result = train_dqn(env, cfg, seed=seed, frames=frames, device=device, checkpoint=checkpoint,
                        on_episode=_progress(report, f"{label} seed {seed}", cfg.episodes))
-    return _dqn_result(result)
+    out = _dqn_result(result)
+    out.computed_on = this_machine(device)
+    return out
 
 
 @_timed

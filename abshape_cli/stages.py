@@ -167,7 +167,7 @@ def write_result(store: RunStore, key: StageKey, result: StageResult) -> None:
     for name, data in result.artifacts.items():
         store.put_artifact(key.id, name, data)
     store.add_metrics(key.id, result.metrics)
-    store.finish(key.id, summary=result.summary, duration_s=result.duration_s)
+    store.finish(key.id, summary=result.summary, duration_s=result.duration_s, computed_on=result.computed_on)
 
 
 def _start(store: RunStore, key: StageKey, force: bool = False) -> str:

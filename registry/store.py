@@ -89,6 +89,10 @@ MIGRATIONS: tuple[str, ...] = (
     ALTER TABLE stages ADD COLUMN progress TEXT;
     ALTER TABLE stages ADD COLUMN checkpoint_sha256 TEXT;
     """,
+    # where a finished stage was computed (JSON, the caller's): ``host`` is the machine that recorded it
+    """
+    ALTER TABLE stages ADD COLUMN computed_on TEXT;
+    """,
 )
 
 
@@ -269,7 +273,7 @@ class RunStore:
                     "id": sid, "kind": kind, "config": canonical_json(config), "seed": seed,
                     "status": "running", "code_version": self.code_version, "host": socket.gethostname(),
                     "created": now, "started": now, "finished": None, "heartbeat": now,
-                    "duration_s": None, "error": None, "summary": None,
+                    "duration_s": None, "error": None, "summary": None, "computed_on": None,
                 },
                 pk="id",
             )
@@ -315,16 +319,19 @@ class RunStore:
             # the thread is a daemon, and a late beat only refreshes a heartbeat
             thread.join(timeout=1.0)
 
-    def finish(self, stage_id: str, *, summary: dict | None = None, duration_s: float | None = None) -> None:
+    def finish(self, stage_id: str, *, summary: dict | None = None, duration_s: float | None = None,
+               computed_on: dict | None = None) -> None:
         """Mark a stage done (its checkpoint is no longer needed); ``duration_s`` defaults to the time since
-        ``start``."""
+        ``start``. ``computed_on`` describes the machine that computed it (the caller's dict): ``host`` names the
+        one that recorded it, which may be another (a cluster's driver)."""
         now = time.time()
         row = self.get(stage_id)
         duration = now - row["started"] if duration_s is None else duration_s
         self.db.table("stages").update(
             stage_id,
             {"status": "done", "finished": now, "heartbeat": now, "duration_s": duration,
-             "summary": canonical_json(summary or {})},
+             "summary": canonical_json(summary or {}),
+             "computed_on": None if computed_on is None else canonical_json(computed_on)},
         )
         self.drop_checkpoint(stage_id)
 
@@ -388,8 +395,9 @@ class RunStore:
         row = dict(row)
         row["config"] = json.loads(row["config"])
         row["summary"] = json.loads(row["summary"]) if row["summary"] else None
-        # absent from a schema-1 store read without migrating: no checkpoints there
+        # absent from an older store read without migrating: no checkpoints, no machine recorded there
         row["progress"] = json.loads(row["progress"]) if row.get("progress") else None
+        row["computed_on"] = json.loads(row["computed_on"]) if row.get("computed_on") else None
         row.pop("checkpoint_sha256", None)  # the store's own check
         if row["status"] == "running" and time.time() - row["heartbeat"] > STALE_AFTER_S:
             row["status"] = "stale"

@@ -138,6 +138,22 @@ def test_two_jobs_train_seeds_in_worker_processes(cli):
     assert [r["id"] for r in serial] == [r["id"] for r in runs] and all(r["reused"] for r in serial)
 
 
+def test_a_stage_records_the_machine_of_the_process_that_computed_it(cli, monkeypatch):
+    """A worker process started with torch's kernels lowered (ATEN_CPU_CAPABILITY=default) records that, not
+    the driver's: ``computed_on`` is made where the stage is computed (runs repeat only on one kind of CPU)."""
+    import torch
+
+    from abshape_cli.machine import this_machine
+
+    if torch.backends.cpu.get_cpu_capability() == "DEFAULT":
+        pytest.skip("this CPU has no vector instructions torch uses: the worker's and the driver's look the same")
+    monkeypatch.setenv("ATEN_CPU_CAPABILITY", "default")  # read by the spawned workers' torch, not this one's
+    runs = run_json(cli, "train", "--method", "dqn", "--episodes", "1", "--seeds", "0-1", "--no-batch-seeds",
+                    "--jobs", "2")
+    shown = [run_json(cli, "runs", "show", r["id"])["computed_on"] for r in runs]
+    assert shown == [this_machine() | {"cpu_capability": "DEFAULT"}] * 2
+
+
 @pytest.mark.parametrize("args, message", [
     (["train", "--method", "upsa", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
       "2,2,2,2"], "no preset goal"),

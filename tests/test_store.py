@@ -19,6 +19,16 @@ def test_a_stage_row_is_whole(fresh_store):
     assert row["host"] and row["created"] <= row["finished"]
 
 
+def test_a_finished_stage_records_the_machine_that_computed_it(fresh_store):
+    """``computed_on`` is the caller's description of the computing machine; a new attempt clears it."""
+    sid = fresh_store.start("train", {"seed": 0})
+    assert fresh_store.get(sid)["computed_on"] is None
+    fresh_store.finish(sid, computed_on={"host": "node-7", "cpu_capability": "AVX2"})
+    assert fresh_store.get(sid)["computed_on"] == {"host": "node-7", "cpu_capability": "AVX2"}
+    fresh_store.start("train", {"seed": 0})
+    assert fresh_store.get(sid)["computed_on"] is None
+
+
 def test_id_derives_from_kind_config_parents_and_code_version():
     base = derive_id("solve", {"gamma": 0.9}, ["a"], "1")
     assert base == derive_id("solve", {"gamma": 0.9}, ["a"], "1")
@@ -118,12 +128,15 @@ def test_a_store_of_the_first_schema_is_migrated_with_its_stages(tmp_path):
     conn.close()
     reader = RunStore(tmp_path, code_version="t", read_only=True)  # read as it is, not migrated
     assert reader.get("a1")["progress"] is None and reader.checkpoint("a1") is None
+    assert reader.get("a1")["computed_on"] is None
     assert reader.db.execute("PRAGMA user_version").fetchone()[0] == 1
     reader.close()
     store = RunStore(tmp_path, code_version="t")
     assert store.get("a1")["status"] == "done" and store.get("a1")["progress"] is None
     store.put_checkpoint("a1", b"state", {"episode": 3, "episodes": 10})
     assert store.checkpoint("a1") == b"state" and store.get("a1")["progress"] == {"episode": 3, "episodes": 10}
+    store.finish("a1", computed_on={"cpu": "x"})
+    assert store.get("a1")["computed_on"] == {"cpu": "x"}
 
 
 def test_checkpoints_outlive_a_restart_and_go_when_the_stage_is_done(fresh_store):
