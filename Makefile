@@ -88,7 +88,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/store_cost.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (about 5 h on 2 cores; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -98,7 +98,7 @@ results-ch4: $(STAMP) $(RAY_STAMP)  ## Figure 4.4: the three domains, Table 4.1 
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1 --set dqn.hidden=64,64 --set dqn.buffer_size=50000
 
-results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (~1.25 h)
+results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (1 h 36 min alone on 2 cores, about 1 h 20 min after results-upsa-auto)
 	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
@@ -106,9 +106,9 @@ results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## issue 11's fidelity checks: Pudd
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-preset-puddleworld.json
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
-		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-2500.json
+		--envs abshape/Catcher-v0 --json docs/results/catcher-2500.json
 	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
-		--envs abshape/Catcher-v0 --dqn-from docs/results/upsa-auto-catcher.json --json docs/results/catcher-omega1-nearest.json
+		--envs abshape/Catcher-v0 --json docs/results/catcher-omega1-nearest.json
 
 results-upsa-auto: $(STAMP) $(RAY_STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (42 min on 2 cores); its design diagnostics on seeds 100-104
 	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104

@@ -4,15 +4,17 @@
 Per domain: how many seeds bring the trailing 100-episode mean to the threshold, the time to it, the best
 100-episode mean and the early return (the mean return until a cut, as in ``chapter4_results.py``), each
 mean ± 95 % CI (Student t) over the seeds, and each UPSA variant's difference from DQN with its Welch 95 %
-interval. DQN is trained here, or, with ``--dqn-from docs/results/chapter4.json``, its per-seed numbers
-and time cut are read from that stored comparison (same DQN settings, bit-reproducible runs; the seeds
-must be among its seeds), so only UPSA runs. The stored runs have no episode-based early return, and the
-time cut compares runs made on differently loaded machines; the best mean and the steps to the threshold
-compare exactly. Seeds, smoothing (none beyond the trailing 100-episode mean) and CI are printed with the tables.
+interval. DQN is trained here (or reused from the store), or, with ``--dqn-from docs/results/chapter4.json``,
+its per-seed numbers and time cut are read from that stored comparison (same DQN settings; the seeds must be
+among its seeds), so only UPSA runs. Runs repeat bit for bit only on one kind of CPU: on another one than the
+stored comparison's (it says which), ``--dqn-from`` compares two draws, and the script says so. The stored
+runs have no episode-based early return, and the time cut compares runs made on differently loaded
+machines; the best mean and the steps to the threshold compare exactly. Seeds, smoothing (none beyond the
+trailing 100-episode mean) and CI are printed with the tables.
 
 Run: `python benchmarks/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
-`--seeds 0-9 --dqn-from docs/results/chapter4.json` (the evaluation); `--quick` for CI. Every run trains in
-one executor session (`--jobs` processes, or `--executor ray` over a cluster).
+`--seeds 0-9` (the evaluation; `--dqn-from docs/results/chapter4.json` on the CPU that made it); `--quick`
+for CI. Every run trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from abshape_cli.config import parse_seeds
+from abshape_cli.machine import cpu_model
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, reaching
 from abshape_cli.stages import train_stage
@@ -96,6 +99,10 @@ def run(args: argparse.Namespace) -> None:
     stored = json.loads(Path(args.dqn_from).read_text()) if args.dqn_from else None
     if stored is not None and not set(seeds) <= set(stored["seeds"]):
         raise SystemExit(f"--dqn-from holds seeds {stored['seeds']}, not all of {seeds}")
+    if stored is not None and not stored["machine"].startswith(f"{cpu_model()},"):
+        print(f"note: --dqn-from's DQN runs were computed on {stored['machine']}, the UPSA runs here on "
+              f"{describe()}: runs repeat only on one kind of CPU, so this compares two draws (without --dqn-from, "
+              "DQN's runs are trained here or reused from the store)")
     report: dict = {"machine": describe(), "seeds": seeds, "jobs": args.jobs, "executor": args.executor,
                     "dqn_from": args.dqn_from, "envs": {}}
     entries = {}
