@@ -3,7 +3,7 @@
 abshape's runs repeat to the digit only on one kind of CPU: torch picks its kernels by the instruction sets
 it finds (its *CPU capability*: AVX2, AVX-512, …), and other kernels sum in another order. A DQN amplifies
 such last-digit differences into another run within a few hundred episodes; Q(λ), in plain Python floats,
-does not. So every stage says which CPU computed it (docs/benchmarks.md, "Reproducibility").
+does not. So every stage says which CPU computed it (docs/benchmarks.md, "Reproducible on one kind of CPU").
 """
 
 from __future__ import annotations

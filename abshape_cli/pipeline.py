@@ -509,7 +509,7 @@ def flat_potential(upstream: Upstream) -> bool:
 
 # -- training: (preset, seed, upstream, report) -> StageResult ---------------------------------------
 
-def _dqn_result(result: DQNResult, extra: dict | None = None) -> StageResult:
+def _dqn_result(result: DQNResult, extra: dict | None = None, device: str = "cpu") -> StageResult:
     ep = result.episodes
     means = trailing_means(ep.episode_return, 100)
     seconds = float(ep.time[-1])
@@ -522,6 +522,7 @@ def _dqn_result(result: DQNResult, extra: dict | None = None) -> StageResult:
                  "steps_per_s": float(ep.length.sum() / seconds),
                  "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1]),
                  **(extra or {})},
+        computed_on=this_machine(device),
     )
 
 
@@ -654,9 +655,7 @@ def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, 
     torch.set_num_threads(1)
     result = train_dqn(env, cfg, seed=seed, frames=frames, device=device, checkpoint=checkpoint,
                        on_episode=_progress(report, f"{label} seed {seed}", cfg.episodes))
-    out = _dqn_result(result)
-    out.computed_on = this_machine(device)
-    return out
+    return _dqn_result(result, device=device)
 
 
 @_timed
