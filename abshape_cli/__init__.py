@@ -1,7 +1,10 @@
 """abshape: automatic abstractions of a task turned into potential-based reward shaping."""
 
 import hashlib
+import importlib.abc
+import importlib.machinery
 import os
+import sys
 from pathlib import Path
 
 __version__ = "0.1.0"
@@ -22,9 +25,35 @@ CODE_VERSION = os.environ.get("ABSHAPE_CODE_VERSION") or _code_version()
 (as ``abshape runs show`` lists it), to reuse that version's runs after an edit that cannot change them:
 a report, a plot, a docstring. The new stages then record that version too; use it knowingly."""
 
-# Gymnasium's convention (as `import ale_py`): importing the package registers its environments, so
-# `import abshape_cli; gym.make("abshape/Catcher-v0")` works.
-from abshape_cli import envs as envs  # noqa: E402
+
+class _RegisterAfterGymnasium(importlib.abc.MetaPathFinder):
+    """Registers abshape's environments (:mod:`abshape_cli.envs.registration`) the moment Gymnasium has
+    been imported, wherever that import happens."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name != "gymnasium":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        if spec is None or spec.loader is None:
+            return spec
+        load = spec.loader.exec_module
+
+        def exec_module(module) -> None:
+            load(module)
+            import abshape_cli.envs.registration  # noqa: F401
+
+        spec.loader.exec_module = exec_module  # type: ignore[method-assign]
+        return spec
+
+
+# Gymnasium's convention (as `import ale_py`): after `import abshape_cli`, gym.make("abshape/Catcher-v0")
+# works. Registering needs Gymnasium, which abshape's configuration and `abshape --help` never load: so it
+# happens now where Gymnasium is loaded already, else as soon as it is.
+if "gymnasium" in sys.modules:
+    import abshape_cli.envs.registration  # noqa: F401
+elif not any(isinstance(finder, _RegisterAfterGymnasium) for finder in sys.meta_path):
+    sys.meta_path.insert(0, _RegisterAfterGymnasium())
 
 
 def __getattr__(name: str):

@@ -11,10 +11,11 @@
     (-1.0, 0.995)
 
 A potential carries its own γ, reward mode and rules (:class:`~abshape_cli.shaping.AMDPPotential`), so
-:func:`shaped` needs nothing repeated by hand. With a registered environment id and a store (the
-default, ``./abshape-runs`` or ``ABSHAPE_STORE``), the explore → AMDP → solve stages are the CLI's own:
-run or reused under the same ids. With ``store=None``, an environment object, or an abstraction
-function of your own, they are computed in memory.
+:func:`shaped` needs nothing repeated by hand. The explore → AMDP → solve stages are the CLI's own
+(:mod:`abshape_cli.pipeline.upstream`), checked as the CLI checks them: with a registered environment id
+and a store (the default, ``./abshape-runs`` or ``ABSHAPE_STORE``) they are run or reused under the same
+ids; with ``store=None``, an environment object, or an abstraction function of your own, the same
+computations run in memory and nothing is stored.
 """
 
 from __future__ import annotations
@@ -26,17 +27,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.abstraction.amdp import build_amdp
-from abshape_cli.abstraction.exploration import explore
-from abshape_cli.abstraction.goal import goal_mask
 from abshape_cli.abstraction.partition import StateAbstraction, UniformPartition
-from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.config import ControlPreset, apply_settings, override
 from abshape_cli.envs import EnvSpec, env_spec
 from abshape_cli.errors import AbshapeError
+from abshape_cli.pipeline.records import Upstream
 from abshape_cli.presets import preset, task_preset
 from abshape_cli.shaping import AMDPPotential, MRLPotential, Potential, PotentialShaping
-from abshape_cli.shaping.amdp_potential import potential_scale
 
 STORE_DEFAULT = "default"
 """``store=STORE_DEFAULT``: the CLI's store (``./abshape-runs`` or ``$ABSHAPE_STORE``)."""
@@ -51,6 +48,10 @@ class FunctionAbstraction:
 
     def index(self, obs) -> int:
         return int(self.abstract_state(obs))
+
+    def to_dict(self) -> dict:
+        """What a stage would store of it: a function cannot be stored, only its size."""
+        return {"type": "function", "n_states": self.n_states}
 
 
 def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool], partitions: tuple[int, ...] | None = None,
@@ -80,12 +81,12 @@ def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool], par
 def load_potential(solve_id: str, *, store: str | Path | None = STORE_DEFAULT, revise: bool = True) -> AMDPPotential:
     """The potential of a finished solve stage (``abshape solve`` or ``train --method upsa`` made it),
     with the γ, reward mode and unseen rule it was solved under. Reading never creates a store."""
-    from abshape_cli.stages import load_abstraction
+    from abshape_cli.pipeline.loaders import load_abstraction
+    from abshape_cli.pipeline.training import abstraction_potential
     from abshape_cli.store import existing_store
 
     a = load_abstraction(existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True), solve_id)
-    return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
-                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise)
+    return abstraction_potential(a, revise=revise)
 
 
 def mrl_potential(env: str | gym.Env, *, partitions: tuple[int, ...], gamma: float = 0.99, alpha: float = 0.1,
@@ -115,8 +116,8 @@ def lpsa_shaped(env: gym.Env, abstract_agent_id: str, *, omega: float = 2.5e-3,
     """CarRacing shaped by LPSA (thesis §5.12): V(z) = max_a Q_abstract(z, a) over the VAE's latents of
     the last 4 frames, from a finished abstract-agent training stage and its VAE. A wrapper, not a
     potential: the latent stack is state the wrapper keeps."""
+    from abshape_cli.pipeline.loaders import load
     from abshape_cli.shaping.latent import LatentEncoder, LatentShaping
-    from abshape_cli.stages import load
     from abshape_cli.store import existing_store
 
     run_store = existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True)
@@ -157,9 +158,11 @@ def _spec_of(env: str | gym.Env):
 
 def _stored_solve(env: str, cfg: ControlPreset, seed: int, store: str | Path) -> str:
     """Run or reuse the CLI's explore → amdp → solve stages; the solve stage's id."""
-    from abshape_cli.stages import run_stage
+    from abshape_cli.pipeline.stages import check_upstream_stage, run_stage
     from abshape_cli.store import open_store
 
+    check_upstream_stage("explore", cfg)  # before the store is opened, and so created
+    check_upstream_stage("amdp", cfg)
     run_store = open_store(None if store == STORE_DEFAULT else store)
     explored = run_stage(run_store, "explore", cfg, seed)
     built = run_stage(run_store, "amdp", cfg, parent=explored["id"])
@@ -168,36 +171,33 @@ def _stored_solve(env: str, cfg: ControlPreset, seed: int, store: str | Path) ->
 
 def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Callable[[int], bool],
                abstract_state: Callable[[np.ndarray], int] | None, n_states: int | None) -> AMDPPotential:
-    """The same three stages without a store, on an environment object or with your own abstraction."""
-    from abshape_cli.pipeline import partitions, resolved_bounds
+    """The same three stages, their checks included, computed in memory: on an environment object, or with
+    an abstraction of your own (``abstract_state`` over ``n_states``, ``goal`` a predicate on them)."""
+    from abshape_cli.pipeline.training import upsa_potential
+    from abshape_cli.pipeline.upstream import check_amdp, check_explore, compute_amdp, compute_explore, compute_solve
 
     made = gym.make(env) if isinstance(env, str) else env
+    abstraction: tuple[StateAbstraction, StateAbstraction] | None = None
+    goals = None
     if abstract_state is not None:
         if n_states is None:
             raise AbshapeError("an abstract_state function needs n_states (its values are 0 .. n_states - 1)")
-        abstraction = FunctionAbstraction(abstract_state, n_states)
-        fine: StateAbstraction = abstraction
-        coarse: StateAbstraction = abstraction
-        if callable(goal):
-            goals = np.array([bool(goal(z)) for z in range(n_states)])
-        else:
+        if not callable(goal):
             raise AbshapeError("with an abstract_state function, give goal as a predicate on abstract states")
+        if cfg.solve.unseen == "nearest":
+            raise AbshapeError("unseen='nearest' needs a uniform partition's grid; with abstract_state= use worst "
+                               "or zero")
+        function = FunctionAbstraction(abstract_state, n_states)
+        abstraction, goals = (function, function), np.array([bool(goal(z)) for z in range(n_states)])
     else:
-        cfg.explore.require_partitions()
-        low, high = resolved_bounds(cfg.explore, seed, made)
-        uniform, coarse = partitions(cfg.explore, low, high)
         if not isinstance(goal, str):
             raise AbshapeError("a goal predicate on abstract states needs abstract_state=; on a partition give "
                                "a goal expression, e.g. goal=\"x0 > 0.5\"")
-        goals, fine = goal_mask(goal, uniform.names, uniform.centres()), uniform
-    result = explore(made, fine, coarse, episodes=cfg.explore.episodes, epsilon=cfg.explore.epsilon,
-                     action_repeat=cfg.explore.action_repeat, seed=seed)
-    amdp = build_amdp(fine.n_states, result.src, result.dst, result.reward, result.starts, goals,
-                      cfg.amdp.reward_mode)
-    grid = getattr(fine, "bins", None)
-    if cfg.solve.unseen == "nearest" and grid is None:
-        raise AbshapeError("unseen='nearest' needs a uniform partition's grid; with abstract_state= use worst or zero")
-    solved = value_iteration(amdp, cfg.solve.gamma, tol=cfg.solve.tol, unseen=cfg.solve.unseen, grid=grid)
-    return AMDPPotential(fine, amdp, solved.values, gamma=cfg.solve.gamma,
-                         reward_mode=cfg.amdp.reward_mode, unseen=cfg.solve.unseen, tol=cfg.solve.tol,
-                         revise=cfg.shaping.revise, scale=potential_scale(amdp, cfg.shaping.scale))
+        check_explore(cfg, Upstream())
+        check_amdp(cfg, Upstream())
+    _, upstream = compute_explore(cfg, seed, Upstream(), None, "in-memory", env=made, abstraction=abstraction)
+    if goals is None:
+        check_amdp(cfg, upstream)  # the goal on the partition the exploration's bounds made
+    _, upstream = compute_amdp(cfg, seed, upstream, None, "in-memory", goal=goals)
+    _, upstream = compute_solve(cfg, seed, upstream, None, "in-memory")
+    return upsa_potential(cfg, upstream)

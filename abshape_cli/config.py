@@ -39,6 +39,9 @@ MAX_SEED = 2 ** 32 - 1
 """The largest seed: numpy's legacy seeding and gymnasium's spaces take 32-bit seeds."""
 MAX_SEEDS = 1000
 """Seeds one command trains at most (ours: a 1 000-seed sweep is already days of compute)."""
+MAX_GRID_POINTS = 1000
+"""Combinations of ``sweep --grid`` values at most, as seeds are capped: a larger grid is almost surely a
+mistyped value list, and planning it alone would take minutes."""
 MAX_EPISODES = 10 ** 7
 """Episodes (or VAE batches) one stage runs at most: each keeps a row of metrics per episode in memory and
 in the store (10 million rows ≈ 0.5 GiB); at Mountain Car's speed it is already years of computing."""

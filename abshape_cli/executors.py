@@ -4,7 +4,7 @@ instance started on this machine; Ray is imported only when chosen: ``pip instal
 
 A *task* is a module-level function ``job(messages, *args)`` that computes and sends what it produces
 through ``messages.put(message)`` (or ``put_nowait``) as it goes. An executor only carries tasks and
-their messages: it never touches the run store. The driver (:func:`abshape_cli.stages.run_session`) is
+their messages: it never touches the run store. The driver (:func:`abshape_cli.pipeline.scheduler.run_session`) is
 the single writer: it records a stage only when its whole result has arrived, so workers on other
 machines need neither the store nor a shared file system.
 
@@ -59,21 +59,6 @@ class Resources:
     def threads(self) -> int:
         """The torch threads a task uses: its CPUs."""
         return max(1, int(self.num_cpus))
-
-
-GPU_TRAIN = frozenset({"train_cnn_dqn", "train_lpsa"})
-"""The training functions (:attr:`abshape_cli.methods.Recipe.train`) that learn on ``preset.device``:
-Chapter 5's CNN ground agents. Every other stage runs on a CPU (the abstract agent's MLP included)."""
-
-
-def resources(method_name: str, preset: Any) -> Resources:
-    """A task of ``method_name``'s chains: one CPU (the agents are single-threaded, several seeds of one
-    task train batched on it), and a GPU for the CNN agents when ``preset.device`` is ``cuda``."""
-    from abshape_cli.methods import method
-
-    recipe = method(method_name).recipe(preset.env)
-    device = str(getattr(preset, "device", "cpu"))
-    return Resources(1.0, 1.0 if recipe.train in GPU_TRAIN and device.startswith("cuda") else 0.0)
 
 
 class Executor(Protocol):

@@ -1,16 +1,21 @@
-"""The method table: every training method, declared once.
+"""The method table and the stage table: every training method and every upstream stage, declared once.
 
 A method says, per environment family it serves (:data:`abshape_cli.envs.FAMILIES`), which stages come
-before its training (:data:`abshape_cli.pipeline.STAGES` names them), which sections of the preset its
-training records as configuration, which section is its learning agent, which stored stages the user
-must name (``--vae``), and the :mod:`abshape_cli.pipeline` function that trains it. The CLI's checks
-and help, the stage chain, the pipeline and the plot labels all read this table, so adding a method is
-one entry here plus its algorithm module.
+before its training (named in :data:`STAGES`), which sections of the preset its training records as
+configuration, which section is its learning agent, which stored stages the user must name (``--vae``),
+the function of :mod:`abshape_cli.pipeline.training` that trains it, and what that training can do:
+continue from a checkpoint, train several seeds in one batch, run in the driver, learn on a GPU. The
+CLI's checks and help, the planner, the scheduler, the executors' resources and the plot labels all read
+these tables, so adding a method is one :class:`Recipe` here plus its training function.
+
+Both tables name their functions rather than hold them, so that this module stays torch-free (the CLI
+checks a request against it before it loads torch).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -38,10 +43,13 @@ def _qlambda_sections(preset: AnyPreset) -> tuple[str, ...]:
 
 @dataclass(frozen=True)
 class Recipe:
-    """How a method trains on one environment family."""
+    """How a method trains on one environment family, and what its training can do."""
 
     train: str
-    """The :mod:`abshape_cli.pipeline` function that trains it: ``(preset, seed, upstream, report) -> StageResult``."""
+    """The function that trains it (``training.train_control``: :func:`resolve` finds it):
+    ``(preset, seed, upstream, report) -> StageResult``, with a fifth argument, the seed's checkpoint, where
+    ``resumable``; where ``batched``, ``(runs, checkpoints, reports) -> [StageResult]`` for any number of
+    seeds at once."""
     agent: str
     """The preset section of the learner (``--episodes`` sets its ``episodes``)."""
     sections: tuple[str, ...] | Callable[[AnyPreset], tuple[str, ...]]
@@ -53,6 +61,21 @@ class Recipe:
     """Stored stages the user names by id (``vae``): the first stage's parent."""
     check: Callable[[AnyPreset], None] = lambda preset: None
     """Refuses a preset the training cannot run on, before anything is written."""
+    resumable: bool = True
+    """Its training saves checkpoints and a rerun continues from the last one, to the same result (the
+    DQN trainings, hours long at the paper's budgets, and World Models' CMA-ES). Q(λ)'s runs take seconds
+    to minutes: a rerun computes them again."""
+    batched: bool = False
+    """Several seeds (of any methods with a batched recipe, on one environment and DQN configuration) train
+    in one process, one batched update for all, bit for bit as one by one."""
+    potential: str | None = None
+    """A batched training's shaping potential: the function that makes it from the preset and the seed's
+    upstream (``training.upsa_potential``; None: unshaped)."""
+    in_driver: bool = False
+    """Its training is a loop over many small tasks (World Models' episodes): it runs in the driver, its
+    tasks on the executor."""
+    gpu: bool = False
+    """It learns on ``preset.device``: a task of it asks the executor for a GPU when that is ``cuda``."""
 
 
 @dataclass(frozen=True)
@@ -100,38 +123,91 @@ _MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat")
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("dqn", "DQN, unshaped (thesis §2.4): the baseline of Chapters 4 and 5", {
-        "control": Recipe("train_dqn", "dqn", ("dqn",)),
-        "car": Recipe("train_cnn_dqn", "ground", ("ground", "device")),
+        "control": Recipe("training.train_control", "dqn", ("dqn",), batched=True),
+        "car": Recipe("training.train_cnn_dqn", "ground", ("ground", "device"), gpu=True),
     }),
     Method("upsa", "DQN shaped by UPSA: explore, build the AMDP, solve it, shape (thesis Chapter 4)", {
-        "control": Recipe("train_upsa", "dqn", ("dqn", "shaping"), _always("explore", "amdp", "solve")),
+        "control": Recipe("training.train_control", "dqn", ("dqn", "shaping"), _always("explore", "amdp", "solve"),
+                          batched=True, potential="training.upsa_potential"),
     }),
     Method("mrl", "DQN shaped by MultiGrid RL's online coarse-tile values (thesis §2.6.4, §4.4)", {
         # the shaping wrapper's fields only: UPSA's scale and revision mean nothing to MRL's learned potential
-        "control": Recipe("train_mrl", "dqn", ("dqn", *_MRL_SHAPING, "mrl", *_MRL_TILES), check=_check_mrl_tiles),
+        "control": Recipe("training.train_control", "dqn", ("dqn", *_MRL_SHAPING, "mrl", *_MRL_TILES),
+                          check=_check_mrl_tiles, batched=True, potential="training.mrl_potential"),
     }),
     Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
-        "flag": Recipe("train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream),
+        "flag": Recipe("training.train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream, resumable=False),
     }, label=_qlambda_label),
     Method("abstract", "the abstract agent: a DQN on the VAE's stacked latents (thesis §5.11)", {
-        "car": Recipe("train_abstract", "abstract", ("abstract",), inputs=("vae",)),
+        "car": Recipe("training.train_abstract", "abstract", ("abstract",), inputs=("vae",)),
     }),
     Method("lpsa", "the CNN DQN shaped by the abstract agent's values (LPSA, thesis §5.12)", {
-        "car": Recipe("train_lpsa", "ground", ("ground", "device", "omega"), _always("abstract-agent"),
-                      inputs=("vae",)),
+        "car": Recipe("training.train_lpsa", "ground", ("ground", "device", "omega"), _always("abstract-agent"),
+                      inputs=("vae",), gpu=True),
     }),
     Method("worldmodels", "World Models: the VAE, an MDN-RNN over its latents, a linear controller by CMA-ES "
                           "(thesis §5.5.1, §5.13.1)", {
-        "car": Recipe("train_world_models", "controller", ("controller",), _always("rollouts", "vae", "mdn-rnn")),
+        "car": Recipe("training.train_world_models", "controller", ("controller",),
+                      _always("rollouts", "vae", "mdn-rnn"), in_driver=True),
     }, smoothing=20),
 )}
 
 
-STAGE_SECTIONS = {"explore": "explore", "rollouts": "rollouts", "amdp": "amdp", "knowledge-amdp": "amdp",
-                  "solve": "solve", "vae": "vae", "abstract-agent": "abstract",
-                  "mdn-rnn": "mdn"}
-"""The preset section each upstream stage (:data:`abshape_cli.pipeline.STAGES`) is configured by: here too,
-torch-free, for the CLI's checks (tests/test_reliability.py keeps the two equal)."""
+# -- the upstream stages ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Stage:
+    """An upstream stage: its stored kind, the preset section it is configured by, its configuration
+    (from the preset and seed), and the functions that compute it and that refuse an input it would fail
+    on, before anything is written: ``module.function`` in :mod:`abshape_cli.pipeline` (``upstream``, or
+    ``training`` for the abstract agent LPSA trains first)."""
+
+    kind: str
+    section: str
+    config: Callable[[AnyPreset, int], dict]
+    compute: str
+    """``(preset, seed, upstream, report, stage_id) -> (StageResult, Upstream)``."""
+    check: str | None = None
+    """``(preset, upstream) -> None``, raising :class:`AbshapeError`."""
+    parent: str | None = None
+    """The stored kind it reads, run on its own (``build-amdp --explore ID``, ``solve``, ``train-vae``)."""
+
+
+def _seeded(section: str) -> Callable[[AnyPreset, int], dict]:
+    return lambda preset, seed: {**section_value(preset, section), "seed": seed}
+
+
+def _unseeded(section: str) -> Callable[[AnyPreset, int], dict]:
+    return lambda preset, seed: section_value(preset, section)  # one stage serves every seed's chain
+
+
+def _explore_config(preset: AnyPreset, seed: int) -> dict:
+    """The exploration's configuration; a coverage-aware one also records the goal it stops on."""
+    config = {**section_value(preset, "explore"), "seed": seed}
+    if isinstance(preset, ControlPreset) and preset.explore.stop == "coverage":
+        config["goal"] = preset.amdp.goal
+    return config
+
+
+def _vae_config(preset: AnyPreset, seed: int) -> dict:
+    return {**section_value(preset, "vae"), "seed": seed, "device": section_value(preset, "device")}
+
+
+STAGES: dict[str, Stage] = {
+    "explore": Stage("explore", "explore", _explore_config, "upstream.compute_explore", "upstream.check_explore"),
+    "rollouts": Stage("explore", "rollouts", _seeded("rollouts"), "upstream.compute_rollouts"),
+    "amdp": Stage("amdp", "amdp", _unseeded("amdp"), "upstream.compute_amdp", "upstream.check_amdp", "explore"),
+    "knowledge-amdp": Stage("amdp", "amdp", _unseeded("amdp"), "upstream.compute_knowledge_amdp",
+                            "upstream.check_knowledge_amdp"),
+    "solve": Stage("solve", "solve", _unseeded("solve"), "upstream.compute_solve", parent="amdp"),
+    "vae": Stage("vae", "vae", _vae_config, "upstream.compute_vae", "upstream.check_vae", "explore"),
+    "mdn-rnn": Stage("mdn-rnn", "mdn", _seeded("mdn"), "upstream.compute_mdn_rnn", "upstream.check_mdn_rnn"),
+    "abstract-agent": Stage("train", "abstract", lambda preset, seed: train_config("abstract", preset, seed),
+                            "training.compute_abstract_agent"),
+}
+"""Every stage a method's chain may hold before its training (:attr:`Recipe.upstream` names them)."""
+
+
 
 
 def read_sections(recipe: Recipe, preset: AnyPreset) -> tuple[str, ...]:
@@ -139,12 +215,30 @@ def read_sections(recipe: Recipe, preset: AnyPreset) -> tuple[str, ...]:
     training records and those its upstream stages are configured by. A setting outside them changes
     nothing of the run."""
     sections = recipe.sections(preset) if callable(recipe.sections) else recipe.sections
-    return (*sections, *(STAGE_SECTIONS[name] for name in recipe.upstream(preset)))
+    return (*sections, *(STAGES[name].section for name in recipe.upstream(preset)))
+
+
+def fixed_sections(method_name: str, preset: AnyPreset, kind: str) -> list[str]:
+    """The preset sections a stored stage of ``kind`` (and the stages before it) already fixed: a
+    setting of one of them contradicts the stage the user gave."""
+    names = list(method(method_name).recipe(preset.env).upstream(preset))
+    kinds = [STAGES[n].kind for n in names]
+    if kind not in kinds:
+        raise AbshapeError(f"--method {method_name} on {preset.env} reads no {kind} stage; "
+                           f"it reads: {', '.join(kinds) or 'none'}")
+    return [STAGES[n].section for n in names[:kinds.index(kind) + 1]]
 
 
 def reads(key: str, sections: tuple[str, ...]) -> bool:
     """Whether the setting ``key`` (``explore.episodes``, ``omega``) is in one of ``sections``."""
     return key in sections or key.split(".")[0] in sections
+
+
+def resolve(ref: str) -> Callable:
+    """The function a table names: ``"training.train_control"`` → :func:`abshape_cli.pipeline.training.train_control`
+    (its module imported now: torch and the rest load only when a stage runs)."""
+    module, _, name = ref.rpartition(".")
+    return getattr(importlib.import_module(f"abshape_cli.pipeline.{module}"), name)
 
 
 def method(name: str) -> Method:

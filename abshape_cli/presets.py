@@ -28,8 +28,7 @@ from abshape_cli.config import (
     VAEConfig,
     override,
 )
-from abshape_cli.envs import CAR_RACING, EnvSpec, env_family, env_spec
-from abshape_cli.envs.flag_collection import MAPS, env_id, load_layout
+from abshape_cli.envs import CAR_RACING, MAPS, EnvSpec, env_family, env_id, env_spec
 from abshape_cli.errors import AbshapeError
 
 
@@ -112,6 +111,8 @@ def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | Non
                 tile: int | None = None, layout: str | None = None) -> FlagPreset:
     """The §3.4 settings on a shipped map (``env``) or on a map file of the user's own (``map_file``, or
     its text as a stored stage keeps it, ``layout``)."""
+    from abshape_cli.envs.layout import load_layout  # numpy: only once a map is read, not for --help
+
     name = FLAG_ENVS[env]
     if layout is None:
         if (name is None) == (map_file is None):

@@ -18,7 +18,7 @@ import pandas as pd
 from abshape_cli.abstraction.knowledge_amdp import room_partition, tile_partition
 from abshape_cli.config import KnowledgeAMDPConfig, flatten
 from abshape_cli.envs import env_family
-from abshape_cli.envs.flag_collection import MAPS, load_layout, parse_layout
+from abshape_cli.envs.layout import MAPS, load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
 from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison

@@ -1,17 +1,21 @@
 """Where abshape's run store lives, and reading its stages' records: light enough (no torch) for the
-CLI's reading commands and its checks of a user's ids."""
+CLI's reading commands and its checks of a user's ids. The store itself (:mod:`registry`, over
+sqlite-utils, which loads pandas) is imported only when one is opened, so ``abshape --help`` does without."""
 
 from __future__ import annotations
 
 import os
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.config import AnyPreset
 from abshape_cli.errors import AbshapeError
 from abshape_cli.presets import preset
-from registry import RunStore
+
+if TYPE_CHECKING:
+    from registry import RunStore
 
 STORE_ENV = "ABSHAPE_STORE"
 DEFAULT_STORE = "abshape-runs"
@@ -24,6 +28,8 @@ def store_path(path: str | Path | None) -> Path:
 def open_store(path: str | Path | None = None) -> RunStore:
     """The store at ``path`` (default: ``$ABSHAPE_STORE``, else ``./abshape-runs``), **created** if there is
     none: for writing stages. To read stages that exist, use :func:`existing_store`."""
+    from registry import RunStore
+
     return RunStore(store_path(path), code_version=CODE_VERSION)
 
 
@@ -37,6 +43,8 @@ def existing_store(path: str | Path | None = None, *, read_only: bool = False) -
     if not (root / "index.db").is_file():
         raise AbshapeError(f"no run store at {root}; run a stage first, or give the store's path (--store PATH, "
                            f"{STORE_ENV}, or existing_store(PATH) in Python)")
+    from registry import RunStore
+
     return RunStore(root, code_version=CODE_VERSION, read_only=read_only)
 
 

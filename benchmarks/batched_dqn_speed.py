@@ -1,4 +1,4 @@
-"""Aggregate training steps/s of the seed-batched DQN against single-seed runs one after another (issue 14).
+"""Aggregate training steps/s of the seed-batched DQN against single-seed runs one after another.
 
 All learners train on MountainCar-v0 at the same settings (2x64 MLP, batch 64, lr 1e-3, γ 0.995, τ 0.01,
 1 000 warm-up steps, one update per step, 20 000 steps per seed) on one torch thread: abshape's

@@ -1,4 +1,4 @@
-"""The shaping's scale on Catcher (issue 11, part 1): the range of Φ, how many abstract states the
+"""The shaping's scale on Catcher: the range of Φ, how many abstract states the
 unseen rule values, and the shaping terms along an episode, under the thesis's Φ = V (ω = 1) and under
 ``--scale auto``, for ``--unseen worst`` and ``nearest``.
 
@@ -18,8 +18,10 @@ import matplotlib
 import numpy as np
 
 from abshape_cli.config import override, parse_seeds
-from abshape_cli.envs import make_env
-from abshape_cli.pipeline import Upstream, compute_amdp, compute_explore, compute_solve, upsa_potential
+from abshape_cli.envs.make import make_env
+from abshape_cli.pipeline.records import Upstream
+from abshape_cli.pipeline.training import upsa_potential
+from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
 from abshape_cli.presets import preset
 from abshape_cli.shaping import PotentialShaping
 from quick import add_quick, outputs, pick

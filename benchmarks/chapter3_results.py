@@ -28,12 +28,13 @@ import numpy as np
 
 from abshape_cli.abstraction.knowledge_amdp import tile_partition
 from abshape_cli.config import override, parse_seeds
-from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, MAPS, Layout, env_id, load_layout
+from abshape_cli.envs import MAPS, env_id
+from abshape_cli.envs.layout import GOAL_REWARD_PER_FLAG, Layout, load_layout
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import flag_preset
 from abshape_cli.report.gridworld import plot_episodes, plot_maps, plot_partition, plot_timing
 from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import episode_curve
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe

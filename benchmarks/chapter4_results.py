@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from abshape_cli.config import ControlPreset, apply_settings, override, parse_seeds, parse_settings
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.report.curves import mean_ci, step_at
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, reaching
 from abshape_cli.results import metrics_frame, plot_stage, upstream
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from machine import describe
 from quick import add_executor, add_quick, add_settings, add_tables_from, outputs, pick, tiny_control, train_all

@@ -30,11 +30,11 @@ from pathlib import Path
 from abshape_cli.config import LPSAPreset, override, parse_seeds
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.methods import method as method_entry
+from abshape_cli.pipeline.stages import run_stage, train_stage
 from abshape_cli.presets import lpsa_preset
 from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
 from abshape_cli.report.world_models import plot_generations
 from abshape_cli.results import generation_curve, metrics_frame, plot_stage
-from abshape_cli.stages import run_stage, train_stage
 from abshape_cli.store import open_store
 from chapter4_results import ci
 from machine import describe

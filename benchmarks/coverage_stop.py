@@ -16,7 +16,8 @@ import numpy as np
 
 from abshape_cli.abstraction.amdp import coverage
 from abshape_cli.config import override, parse_seeds
-from abshape_cli.pipeline import Upstream, compute_amdp, compute_explore
+from abshape_cli.pipeline.records import Upstream
+from abshape_cli.pipeline.upstream import compute_amdp, compute_explore
 from abshape_cli.presets import preset
 from chapter4_results import THRESHOLDS, ci
 from machine import describe

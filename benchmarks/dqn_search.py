@@ -1,4 +1,4 @@
-"""The DQN hyper-parameters Table 4.1 leaves to us, searched for one domain (issue 11, part 1).
+"""The DQN hyper-parameters Table 4.1 leaves to us, searched for one domain.
 
 The thesis chose its shared hyper-parameters "empirically in order to optimise the performance of the
 baseline DQN agent" (§4.6.4). This does the same, on a small scale, for the values Table 4.1 does not give
@@ -32,10 +32,10 @@ import numpy as np
 
 import abshape_cli  # noqa: F401  (registers abshape's environments)
 from abshape_cli.config import apply_settings, parse_seeds
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import reaching
 from abshape_cli.results import metrics_frame
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci
 from machine import describe

@@ -13,8 +13,8 @@ import argparse
 import time
 
 from abshape_cli.abstraction.exploration import explore
-from abshape_cli.envs import make_env
-from abshape_cli.pipeline import partitions
+from abshape_cli.envs.make import make_env
+from abshape_cli.pipeline.upstream import partitions
 from abshape_cli.presets import preset
 from env_speed import rate
 from machine import describe

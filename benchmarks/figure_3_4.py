@@ -13,9 +13,9 @@ import json
 from pathlib import Path
 
 from abshape_cli.config import override
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.report.gridworld import plot_timing
 from abshape_cli.results import episode_curve
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter3_results import variants
 from machine import describe

@@ -20,10 +20,11 @@ import gymnasium as gym
 import numpy as np
 
 from abshape_cli.agents.dqn import greedy_action
-from abshape_cli.envs import make_env
+from abshape_cli.envs.make import make_env
+from abshape_cli.pipeline.artifacts import torch_artifact
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.results import metrics_frame, run_label, select_runs
-from abshape_cli.stages import torch_artifact, train_stage
 from abshape_cli.store import existing_store, open_store
 from quick import add_quick, scratch, tiny_control
 

@@ -24,10 +24,10 @@ import numpy as np
 
 from abshape_cli import CODE_VERSION
 from abshape_cli.config import override, parse_seeds
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import metrics_frame, plot_stage
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from quick import add_executor, add_tables_from, train_all
 

@@ -18,8 +18,9 @@ import time
 from abshape_cli.abstraction.knowledge_amdp import knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
-from abshape_cli.envs import make_env
-from abshape_cli.envs.flag_collection import env_id, load_layout
+from abshape_cli.envs import env_id
+from abshape_cli.envs.layout import load_layout
+from abshape_cli.envs.make import make_env
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from machine import describe
 

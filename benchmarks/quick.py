@@ -13,7 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from abshape_cli.config import AnyPreset, ControlPreset, override
-from abshape_cli.stages import sweep, sweep_points
+from abshape_cli.pipeline.sweep import sweep, sweep_points
 from registry import RunStore
 
 QUICK_HELP = ("Smoke run (seconds): tiny budgets, into a temporary store; figures and json go to that "

@@ -22,8 +22,8 @@ import datetime
 import json
 from pathlib import Path
 
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
-from abshape_cli.stages import train_stage
 from abshape_cli.store import existing_store, open_store
 from quick import add_quick, outputs, tiny_control
 

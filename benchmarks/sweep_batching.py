@@ -14,8 +14,8 @@ import tempfile
 import time
 
 from abshape_cli.config import override, parse_seeds
+from abshape_cli.pipeline.sweep import sweep, sweep_points
 from abshape_cli.presets import preset
-from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from machine import describe
 from quick import add_quick, pick, tiny_control

@@ -1,4 +1,4 @@
-"""UPSA without a hand-found ω (issue 11, part 2): UPSA with Φ in the ground reward's units
+"""UPSA without a hand-found ω: UPSA with Φ in the ground reward's units
 (``shaping.scale = auto``) against DQN on Chapter 4's domains.
 
 Per domain: how many seeds bring the trailing 100-episode mean to the threshold, the time to it, the best
@@ -28,9 +28,9 @@ import numpy as np
 
 from abshape_cli.config import parse_seeds
 from abshape_cli.machine import cpu_model
+from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, reaching
-from abshape_cli.stages import train_stage
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, mean_return_until, variants
 from machine import describe

@@ -6,7 +6,7 @@ revision; shaping only on abstract change (the thesis's wording); exploration ac
 of Table 4.1's; and ω = 0.1 (a diagnostic of the shaping's scale, not a reading). Prints one markdown
 row per variant. Run: `python benchmarks/upsa_readings.py --env abshape/Catcher-v0 --seeds 0-2
 --variants preset,abstract-change,repeat-quarter,omega-0.1` (`--quick`, for CI: every variant, 2 seeds × 2
-episodes, into a temporary store). The variants train in one sweep (`abshape_cli.stages.sweep`): a stage they
+episodes, into a temporary store). The variants train in one sweep (`abshape_cli.pipeline.sweep.sweep`): a stage they
 share (the exploration of all but repeat-quarter) is computed once, and `--executor ray` runs it on Ray.
 """
 
@@ -17,9 +17,9 @@ import json
 from pathlib import Path
 
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
+from abshape_cli.pipeline.sweep import sweep, sweep_points
 from abshape_cli.presets import preset
 from abshape_cli.report.statistics import reaching
-from abshape_cli.stages import sweep, sweep_points
 from abshape_cli.store import open_store
 from chapter4_results import THRESHOLDS, ci, curve, variants
 from quick import add_executor, add_quick, add_settings, outputs, pick, tiny_control

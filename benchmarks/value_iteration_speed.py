@@ -22,7 +22,7 @@ from abshape_cli.abstraction.exploration import explore
 from abshape_cli.abstraction.goal import goal_mask
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.value_iteration import value_iteration
-from abshape_cli.envs import make_env
+from abshape_cli.envs.make import make_env
 from machine import describe
 
 GAMMA = 0.995

@@ -1,4 +1,4 @@
-"""World Models' speed (issue 12): MDN-RNN training sequences/s, controller episodes/s on CarRacing in
+"""World Models' speed: MDN-RNN training sequences/s, controller episodes/s on CarRacing in
 1 and 2 worker processes (the parallel efficiency), and CMA-ES's own cost per generation by the size
 of the controller.
 

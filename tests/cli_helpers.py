@@ -38,3 +38,12 @@ def assert_user_error(cli, root: Path, args, message: str) -> None:
     assert err.startswith("error:") and message in err and "Traceback" not in err, err
     assert len(err.strip().splitlines()) == 1, err
     assert store_state(root) == before
+
+
+def one_line_error(cli, args, message: str) -> str:
+    """A command that fails with exit code 2 and one line ``error: …`` containing ``message``; that line."""
+    code, out, err = cli(*args)
+    assert code == 2, (out, err)
+    assert err.startswith("error:") and message in err and "Traceback" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    return err

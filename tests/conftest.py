@@ -67,3 +67,11 @@ def cli(tmp_path, monkeypatch):
         return result.exit_code, result.stdout, result.stderr
 
     return invoke
+
+
+@pytest.fixture
+def explored(cli):
+    """A store with one tiny exploration in the temporary folder."""
+    from cli_helpers import SMALL, run_json
+
+    return run_json(cli, "explore", *SMALL, "--episodes", "2", "--seed", "1")

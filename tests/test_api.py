@@ -1,4 +1,4 @@
-"""Issue 19: the Python API in three lines, with any agent, any environment object, any abstraction."""
+"""The Python API in three lines, with any agent, any environment object, any abstraction."""
 
 import re
 from pathlib import Path

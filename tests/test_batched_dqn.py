@@ -1,4 +1,4 @@
-"""The seed-batched DQN (issue 14): each batched seed is the single-seed train_dqn run, bit for bit."""
+"""The seed-batched DQN: each batched seed is the single-seed train_dqn run, bit for bit."""
 
 from __future__ import annotations
 
@@ -180,7 +180,7 @@ def test_batched_equals_single_seeds_over_a_mountain_car_run():
 
 
 def test_train_batches_seeds_by_default_and_the_runs_are_those_of_one_by_one(cli, tmp_path):
-    """Issue 14 through the CLI: `train --seeds` batches dqn/upsa/mrl; each seed is still its own stage,
+    """Through the CLI: `train --seeds` batches dqn/upsa/mrl; each seed is still its own stage,
     with the same metrics (but the clock) and weights as `--no-batch-seeds`; with --jobs, one batch per worker."""
     import json
 

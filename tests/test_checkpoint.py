@@ -1,4 +1,4 @@
-"""Training checkpoints (issue 18): a run resumed from any checkpoint is the uninterrupted run, bit for bit."""
+"""Training checkpoints: a run resumed from any checkpoint is the uninterrupted run, bit for bit."""
 
 from __future__ import annotations
 
@@ -131,8 +131,8 @@ def test_frame_agent_resumes_with_its_frame_replay():
 def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0, episodes=6):
     """train_stage for dqn on Mountain Car; ``stop_at=(seed, episode)``: Ctrl-C as that seed's progress
     reaches that episode (in the driver, where a user's Ctrl-C lands)."""
+    from abshape_cli.pipeline.stages import train_stage
     from abshape_cli.presets import preset
-    from abshape_cli.stages import train_stage
 
     def report(label, done, total):
         if stop_at and label.endswith(f"seed {stop_at[0]}") and done == stop_at[1]:
@@ -193,8 +193,8 @@ def test_force_starts_a_training_again_from_episode_0(tmp_path):
         _train(store, [0], stop_at=(0, 3))
     sid = store.stages(kind="train")[0]["id"]
     assert store.get(sid)["progress"]["episode"] == 3
+    from abshape_cli.pipeline.stages import train_stage
     from abshape_cli.presets import preset
-    from abshape_cli.stages import train_stage
 
     seen = []
     config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": 6, "dqn.learning_starts": 100})

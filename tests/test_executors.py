@@ -1,4 +1,4 @@
-"""The executors (issue 13): `--executor local` (this process, or worker processes) and `--executor ray`
+"""The executors: `--executor local` (this process, or worker processes) and `--executor ray`
 give the same stages, bit for bit; the driver is the only writer; asking for Ray without it installed is
 one line that says how to install it."""
 
@@ -35,8 +35,8 @@ def test_ray_not_installed_is_one_line_and_writes_nothing(cli, tmp_path, monkeyp
 
 def test_the_library_says_the_same(fresh_store, monkeypatch):
     from abshape_cli.errors import AbshapeError
+    from abshape_cli.pipeline.stages import train_stage
     from abshape_cli.presets import preset
-    from abshape_cli.stages import train_stage
 
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(AbshapeError, match=r"needs Ray, which is not installed: pip install 'abshape\[ray\]'"):
@@ -59,7 +59,7 @@ def _same_runs(tmp_path, a: str, b: str, runs: list[dict]) -> None:
     """The stages of ``runs`` in stores ``a`` and ``b``: the same metrics (but the clock), artifacts, summaries."""
     import numpy as np
 
-    from abshape_cli.pipeline import load_npz
+    from abshape_cli.pipeline.artifacts import load_npz
     from abshape_cli.results import metrics_frame
     from abshape_cli.store import open_store
 
@@ -132,7 +132,7 @@ def _ray_tasks() -> list[int]:
 
 @pytest.mark.slow
 def test_a_worker_killed_mid_task_is_retried_and_no_partial_stage_is_stored(tmp_path):
-    """Issue 13: kill -9 a Ray worker while it trains; Ray runs its task again, the sweep completes, and
+    """kill -9 a Ray worker while it trains; Ray runs its task again, the sweep completes, and
     every stage is the one an undisturbed local run stores."""
     pytest.importorskip("ray")
     args = ["sweep", "--method", "dqn", "--seeds", "0-3", "--episodes", "60", "--jobs", "2", "--json"]

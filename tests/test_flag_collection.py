@@ -10,7 +10,9 @@ from gymnasium.utils.env_checker import check_env
 from abshape_cli.abstraction.knowledge_amdp import FLAG_REWARD, knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
-from abshape_cli.envs.flag_collection import MAPS, FlagCollectionEnv, env_id, load_layout, parse_layout
+from abshape_cli.envs import MAPS, env_id
+from abshape_cli.envs.flag_collection import FlagCollectionEnv
+from abshape_cli.envs.layout import load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
 from cli_helpers import STORE, assert_user_error, run_json
 

@@ -10,8 +10,8 @@ import torch
 from abshape_cli import CODE_VERSION
 from abshape_cli.abstraction.rollouts import CHOICES, PUSH, RolloutConfig, collect
 from abshape_cli.abstraction.vae import ConvVAE, VAEConfig, train_vae, vae_loss
-from abshape_cli.envs import make_env
 from abshape_cli.envs.car_racing import ACTIONS
+from abshape_cli.envs.make import make_env
 from cli_helpers import SMALL, STORE, assert_user_error, run_json
 from registry import RunStore
 
@@ -143,7 +143,7 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
     assert dqn["config"]["device"] == lpsa["config"]["device"] == "cpu" and "device" not in abstract["config"]
     code, out, err = cli("plot", "--env", CAR, "--window", "2", "--out", "fig510")
     assert code == 0 and "steps-per-second" in out, err
-    # the Python API shapes a CarRacing of one's own with that abstract agent (issue 19)
+    # the Python API shapes a CarRacing of one's own with that abstract agent
     import gymnasium as gym
 
     import abshape_cli as abshape

@@ -1,4 +1,4 @@
-"""Issue 16: a figure never averages runs of different configurations, and says what each curve is."""
+"""A figure never averages runs of different configurations, and says what each curve is."""
 
 from abshape_cli.results import group_runs
 from cli_helpers import run_json

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from abshape_cli.config import override
-from abshape_cli.pipeline import Upstream, run_chain
+from abshape_cli.pipeline.compute import run_chain
+from abshape_cli.pipeline.planning import chain
+from abshape_cli.pipeline.records import SeedRun, Upstream
 from abshape_cli.presets import preset
-from abshape_cli.stages import chain
 
 pytestmark = pytest.mark.slow
 
@@ -17,8 +18,8 @@ def test_preset_exploration_reaches_the_goal_and_upsa_learns_early():
     config = preset("MountainCar-v0")
     config = override(config, dqn=override(config.dqn, episodes=150))
     results: list = []
-    run_chain(chain("upsa", config, 0), "upsa", config, Upstream(),
-              on_result=lambda key, result: results.append(result))
+    keys = tuple(chain("upsa", config, 0))
+    run_chain(SeedRun("upsa", config, 0, keys, Upstream()), keys, on_result=lambda key, result: results.append(result))
     explored, built, solved, trained = results
     assert explored.summary["goal_episodes"] >= 1
     assert built.summary["goal_states_reached"] >= 1

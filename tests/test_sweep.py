@@ -1,4 +1,4 @@
-"""`abshape sweep` (issue 13): methods × environments × --grid values × seeds in one session, stages
+"""`abshape sweep`: methods × environments × --grid values × seeds in one session, stages
 already in the store reused, --dry-run writing nothing; grid values parsed as --set takes them."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ GRID = ["sweep", "--method", "dqn,upsa", "--grid", "shaping.omega=0.1,1", "--see
 
 
 def test_a_sweep_lists_runs_and_then_reuses_its_stages(cli, tmp_path):
-    """Issue 13: a grid of 2 ω × 2 seeds on MountainCar; ω means nothing to plain DQN (one point, 2 seeds),
+    """A grid of 2 ω × 2 seeds on MountainCar; ω means nothing to plain DQN (one point, 2 seeds),
     UPSA gets 4 trainings on 2 explorations (each computed once, shared by both ω)."""
     planned = run_json(cli, *GRID, "--dry-run")
     assert not (tmp_path / STORE).exists()  # a dry run creates no store

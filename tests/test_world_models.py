@@ -1,4 +1,4 @@
-"""World Models (issue 12): M, the MDN-RNN, and C, the linear controller trained by CMA-ES."""
+"""World Models: M, the MDN-RNN, and C, the linear controller trained by CMA-ES."""
 
 from __future__ import annotations
 
@@ -325,7 +325,8 @@ def test_rollouts_record_the_action_taken_on_each_frame():
 def test_a_world_models_run_resumes_from_its_last_generation(one_thread):
     from abshape_cli.agents.checkpoint import Checkpoint, decode
     from abshape_cli.config import override
-    from abshape_cli.pipeline import LatentModel, MemoryModel, Upstream, train_world_models
+    from abshape_cli.pipeline.records import LatentModel, MemoryModel, Upstream
+    from abshape_cli.pipeline.training import train_world_models
     from abshape_cli.presets import lpsa_preset
 
     vae, mdn_weights = tiny_models()
@@ -397,8 +398,8 @@ def test_train_worldmodels_from_the_cli(cli, tmp_path):
 def test_an_interrupted_worldmodels_training_continues_from_its_stored_cma_state(tmp_path, one_thread):
     from abshape_cli import CODE_VERSION
     from abshape_cli.config import apply_settings
+    from abshape_cli.pipeline.stages import train_stage
     from abshape_cli.presets import lpsa_preset
-    from abshape_cli.stages import train_stage
     from registry import RunStore
 
     settings = dict(pair.split("=") for pair in TINY_VAE[1::2] + TINY_WM[3::2] if "=" in pair)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from abshape_cli.abstraction.amdp import AMDP
-from abshape_cli.envs.flag_collection import GOAL_REWARD_PER_FLAG, Layout
+from abshape_cli.envs.layout import GOAL_REWARD_PER_FLAG, Layout
 
 FLAG_REWARD = 100.0
 
@@ -24,7 +24,7 @@ class RegionPartition:
     """Z_S for a gridworld: the region of the agent's cell × its flag bits; the last state is the goal.
 
     Example:
-        >>> from abshape_cli.envs.flag_collection import load_layout
+        >>> from abshape_cli.envs.layout import load_layout
         >>> p = tile_partition(load_layout("Standard"), 7)
         >>> p.n_regions, p.n_states                   # 3×2 tiles with open cells, × 2³ flags, + goal
         (6, 49)

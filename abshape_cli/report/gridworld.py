@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition
-from abshape_cli.envs.flag_collection import Layout
+from abshape_cli.envs.layout import Layout
 from abshape_cli.report.curves import mean_ci, plt, save_figure, smooth
 
 

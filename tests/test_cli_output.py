@@ -1,20 +1,21 @@
-"""Issue 20, a newcomer's first hour: help that shows defaults, readable runs, no surprises."""
+"""What the commands show: every default in the help, options grouped by method, local times and unique
+id prefixes, narrow terminals, figure names, exports."""
 
 import csv
 import re
-import subprocess
 from datetime import datetime
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
-from abshape_cli.cli import local_time, short_envs, short_ids
-from abshape_cli.errors import AbshapeError
+from abshape_cli.cli.runs_commands import local_time, short_envs, short_ids
 from abshape_cli.presets import LPSA_PROFILES, PRESETS
-from cli_helpers import SMALL, STORE, assert_user_error, run_json
+from cli_helpers import SMALL, run_json
 
 ROOT = Path(__file__).parent.parent
+
+
 STANDARD = "abshape/FlagCollection-Standard-v0"
 
 
@@ -27,8 +28,6 @@ def help_text(cli, monkeypatch, *command: str) -> str:
     return " ".join(" ".join(lines).split())
 
 
-# -- 1. every default shows in the help -------------------------------------------------------------
-
 def _per_domain(get) -> list[str]:
     names = {"MountainCar-v0": "Mountain Car", "abshape/PuddleWorld-v0": "Puddle World",
              "abshape/Catcher-v0": "Catcher"}
@@ -36,6 +35,8 @@ def _per_domain(get) -> list[str]:
 
 
 STORE_DEFAULTS = ["ABSHAPE_STORE", "./abshape-runs"]
+
+
 EXPECTED = {
     "train": [*_per_domain(lambda p: p.dqn.episodes), "Mountain Car 500", "Catcher 1000", "other tasks 300",
               "Flag Collection 1000", "small 60 / paper 8000",  # episodes
@@ -95,8 +96,6 @@ def test_the_map_option_points_at_the_map_format(cli, monkeypatch):
     assert "## Flag Collection (Chapter 3)" in (ROOT / "docs" / "environments.md").read_text()
 
 
-# -- 2. readable runs ------------------------------------------------------------------------------
-
 def test_times_are_local_iso_and_prefixes_unique():
     epoch = 1_797_194_363.8
     assert local_time(epoch) == datetime.fromtimestamp(epoch).astimezone().isoformat(timespec="seconds")
@@ -151,18 +150,6 @@ def test_runs_list_at_80_columns_and_runs_show(cli, tmp_path, monkeypatch):
     assert "e+09" not in out and "the computation, as the stage measured it" in out and "finished − started" in out
 
 
-# -- 3. no traceback on a CarRacing exploration -----------------------------------------------------
-
-def test_build_amdp_on_a_car_racing_exploration_is_a_one_line_error(cli, tmp_path):
-    car = run_json(cli, "explore", "--env", "abshape/CarRacingDiscrete-v0", "--episodes", "1",
-                   "--set", "rollouts.steps=2")
-    assert_user_error(cli, tmp_path / STORE, ["build-amdp", "--explore", car["id"][:8]], "feeds train-vae")
-    assert_user_error(cli, tmp_path / STORE, ["build-amdp", "--explore", car["id"], "--goal", "x > 0"],
-                      "CarRacing exploration")
-
-
-# -- 5. figures named by what they are -------------------------------------------------------------
-
 def test_default_figure_names_say_what_and_where(cli, tmp_path):
     run_json(cli, "train", "--method", "dqn", "--episodes", "2")
     run_json(cli, "train", "--method", "qlambda", "--env", STANDARD, "--tiling", "5", "--episodes", "3",
@@ -180,42 +167,6 @@ def test_default_figure_names_say_what_and_where(cli, tmp_path):
     assert all(files.values())
 
 
-# -- 6. flags that mislead -------------------------------------------------------------------------
-
-def test_seed_with_seeds_is_refused(cli, tmp_path):
-    run_json(cli, "explore", *SMALL, "--episodes", "2")
-    assert_user_error(cli, tmp_path / STORE, ["train", "--method", "dqn", "--seed", "3", "--seeds", "0-1"],
-                      "--seed 3 or --seeds 0-1, not both")
-
-
-# -- 7. reading never creates a store ---------------------------------------------------------------
-
-def test_reading_a_store_from_elsewhere_never_creates_one(tmp_path, monkeypatch):
-    import abshape_cli as abshape
-    from abshape_cli.store import existing_store, open_store
-
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.delenv("ABSHAPE_STORE", raising=False)
-    with pytest.raises(AbshapeError, match="no run store at abshape-runs"):
-        existing_store()
-    with pytest.raises(AbshapeError, match="no run store"):
-        abshape.load_potential("deadbeef")
-    assert list(tmp_path.iterdir()) == []
-    open_store().close()  # the writer's entry point creates it
-    assert (tmp_path / STORE / "index.db").exists()
-    assert existing_store().stages() == []
-
-
-# -- 9. small things --------------------------------------------------------------------------------
-
-def test_kind_messages_take_the_right_article(cli, tmp_path):
-    explored = run_json(cli, "explore", *SMALL, "--episodes", "2")
-    assert_user_error(cli, tmp_path / STORE, ["solve", "--amdp", explored["id"]],
-                      "is an explore stage, not an amdp stage")
-    assert_user_error(cli, tmp_path / STORE, ["runs", "list", "--kind", "vaes"],
-                      "explore, amdp, solve, vae, mdn-rnn, train")
-
-
 def test_metrics_csv_writes_whole_numbers_as_integers(cli, tmp_path):
     [run] = run_json(cli, "train", "--method", "dqn", "--episodes", "2")
     run_json(cli, "runs", "export", run["id"], "--out", "exp")
@@ -230,24 +181,3 @@ def test_metrics_csv_writes_whole_numbers_as_integers(cli, tmp_path):
 
     frame = integral(pd.DataFrame({"a": [1.0, 2.0], "b": [1.5, 2.0], "c": [3.0, float("nan")]}))
     assert frame.to_csv(index=False) == "a,b,c\n1,1.5,3\n2,2.0,\n"
-
-
-def test_no_tracked_file_is_ignored():
-    if not (ROOT / ".git").exists():
-        pytest.skip("not a git checkout")
-    try:
-        ignored = subprocess.run(["git", "ls-files", "-ci", "--exclude-standard"], cwd=ROOT, capture_output=True,
-                                 text=True, check=True).stdout.split()
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip("git is not available")
-    assert ignored == []
-
-
-def test_the_readme_says_how_to_reach_the_command_and_what_a_newcomer_needs():
-    text = (ROOT / "README.md").read_text()
-    first_command = text.index("\nabshape ")
-    assert text.index("source .venv/bin/activate") < first_command and ".venv/bin/abshape" in text[:first_command]
-    assert "runs export <vae-id>" in text
-    map_line = next(line for line in text.splitlines() if "--map my-map.txt" in line)
-    assert "docs/environments.md#flag-collection-chapter-3" in map_line
-    assert "about 10 minutes" not in text

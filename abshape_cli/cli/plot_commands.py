@@ -1,0 +1,108 @@
+"""``plot``: learning curves and the thesis's other figures from the run store, and ``--stats``'s table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from abshape_cli import requests
+from abshape_cli.cli.help import Abstraction, Json, MapFile, Store, Tiling
+from abshape_cli.cli.shell import user_errors, writing
+from abshape_cli.config import parse_settings
+from abshape_cli.envs import env_family
+from abshape_cli.errors import AbshapeError
+from abshape_cli.presets import flag_preset
+from abshape_cli.store import existing_store
+
+
+def results():
+    """:mod:`abshape_cli.results`, imported once the options are checked (it brings pandas and matplotlib)."""
+    from abshape_cli import results as reading
+
+    return reading
+
+
+def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs to plot (default: every finished one the filters keep).")] = None,
+         env: Annotated[str | None, typer.Option(help="Only runs on this environment.")] = None,
+         method: Annotated[list[str] | None, typer.Option("--method", help="Only runs of these methods (repeatable).")] = None,
+         where: Annotated[list[str] | None, typer.Option("--where", help="Only runs whose configuration has KEY=VALUE, e.g. --where dqn.learning_rate=3e-4 or --where explore.partitions=20,20 (repeatable).")] = None,
+         label: Annotated[list[str] | None, typer.Option("--label", help="Configuration keys the legend shows, e.g. --label shaping.omega (default: the keys in which the curves differ).")] = None,
+         merge_versions: Annotated[bool, typer.Option("--merge-versions", help="Draw runs of one configuration made by different code versions as one curve.")] = False,
+         out: Annotated[Path | None, typer.Option(help="Output path without suffix: writes .png and .pdf (default: figures/<env>-<figure>, e.g. figures/mountaincar-curves, figures/maps, figures/flagcollection-standard-partition-7).")] = None,
+         window: Annotated[int, typer.Option(help="Smoothing window in episodes (thesis: 25; Q(λ) runs: episodes/10).")] = 25,
+         figure: Annotated[str, typer.Option(help="curves (Fig 4.4, or 3.3 for Q(λ) runs), timing (Fig 3.4), "
+                                                  "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
+         stats: Annotated[bool, typer.Option("--stats", help="Also print each curve's statistics over its seeds: mean ± 95 % t interval, interquartile mean and probability of improvement over the baseline, with stratified bootstrap 95 % intervals (docs/statistics.md).")] = False,
+         baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: the unshaped learner, DQN or Q(λ), where present, else the first group).")] = None,
+         tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
+         store: Store = None, as_json: Json = False) -> None:
+    """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.
+
+    One curve per configuration (everything but the seed) and code version: runs that differ in any
+    value are never averaged together; the legend names the values in which the curves differ. With
+    --stats, a table of each curve's best 100-episode mean and mean return over the run."""
+    with user_errors(as_json):
+        if window < 1:
+            raise AbshapeError(f"--window must be at least 1, got {window}")
+        requests.check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where, "label": label,
+                                       "merge_versions": merge_versions or None, "stats": stats or None,
+                                       "baseline": baseline, "tiling": tiling, "abstraction": abstraction,
+                                       "map_file": map_file, "store": store})
+        if baseline is not None and not stats:
+            raise AbshapeError("--baseline chooses the group --stats compares with; add --stats")
+        groups: list = []
+        statistics: list[dict] | None = None
+        if figure == "maps":
+            paths = writing(out, lambda: results().plot_maps_stage(out or Path("figures/maps")))
+        elif figure == "partition":
+            if env is None or env_family(env) != "flag":
+                raise AbshapeError("--figure partition needs --env abshape/FlagCollection-<map>-v0")
+            cfg = flag_preset(env, map_file=map_file, abstraction=abstraction, tile=tiling).amdp
+            paths = writing(out, lambda: results().plot_partition_stage(
+                cfg, out or results().default_figure(env, f"partition-{cfg.tile or cfg.abstraction}")))
+        else:
+            filters = parse_settings(where or [], option="--where")
+            run_store = existing_store(store, read_only=True)
+            groups = results().plotted_groups(run_store, run_ids, env, figure, method=method, where=filters,
+                                            label_keys=label, merge_versions=merge_versions)
+            if stats:
+                statistics = results().group_statistics(run_store, groups, baseline)
+            paths = writing(out, lambda: results().draw_groups(run_store, groups, out, window, figure))
+    if as_json:
+        answer = {"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}
+        typer.echo(json.dumps(answer if statistics is None else {**answer, "statistics": statistics}, indent=2))
+    else:
+        typer.echo("\n".join([*(f"{g.label}: n={len(g.runs)}, seeds {','.join(map(str, g.seeds))}" for g in groups),
+                              *(f"wrote {p}" for p in paths)]))
+        if statistics is not None:
+            print_statistics(statistics)
+
+
+def print_statistics(statistics: list[dict]) -> None:
+    """``plot --stats``: a rich table per group, a row per score."""
+    scores = results().SCORES
+    def interval(estimate: dict | None, digits: int) -> str:
+        if estimate is None or estimate["value"] is None:
+            return "—"
+        if estimate["low"] is None:
+            return f"{estimate['value']:.{digits}f}"
+        return f"{estimate['value']:.{digits}f} [{estimate['low']:.{digits}f}, {estimate['high']:.{digits}f}]"
+
+    for row in statistics:
+        seeds = ",".join(map(str, row["seeds"]))
+        table = Table(title=escape(f"{row['label']} on {row['env']}: {len(row['seeds'])} seeds ({seeds}); 95 % intervals"),
+                      title_justify="left")
+        for column in ("score", "mean ± t", "IQM [bootstrap]", f"P(> {row['baseline']}) [bootstrap]"):
+            table.add_column(escape(column))
+        for key, name in scores.items():
+            score = row["scores"][key]
+            spread = "" if score["half_width"] is None else f" ± {score['half_width']:.1f}"
+            table.add_row(name, f"{score['mean']:.1f}{spread}", escape(interval(score["iqm"], 1)),
+                          escape(interval(score["improvement"], 2)))
+        Console().print(table)

@@ -1,0 +1,299 @@
+"""The trainings as pure computations: a method's preset, a seed and its upstream results in, a
+:class:`~abshape_cli.pipeline.records.StageResult` out (no run store: they run in worker processes too).
+:data:`abshape_cli.methods.METHODS` names them, with what each can do.
+
+Control tasks: the MLP DQN, plain or shaped by UPSA's or MRL's potential, for any number of seeds at once
+(:func:`train_control`). Chapter 3: Q(λ), plain or shaped (§3.3). Chapter 5: the abstract agent, the CNN
+DQN plain or shaped by LPSA, and World Models' controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import time
+from collections.abc import Callable
+from typing import cast
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.agents.batched_dqn import train_dqn_batched
+from abshape_cli.agents.checkpoint import Checkpoint
+from abshape_cli.agents.dqn import DQNResult, train_dqn
+from abshape_cli.agents.qlambda import train_qlambda as qlambda
+from abshape_cli.agents.world_models import (
+    ControllerResult,
+    EpisodeEvaluator,
+    MapFn,
+    controller_size,
+    failed_episode,
+    train_controller,
+)
+from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, FlagPreset, LPSAPreset
+from abshape_cli.envs.car_racing import ground_observations
+from abshape_cli.envs.make import make_env
+from abshape_cli.executors import Executor, TaskMap
+from abshape_cli.machine import this_machine
+from abshape_cli.methods import method, resolve
+from abshape_cli.pipeline.artifacts import long_metrics, npz_bytes, torch_bytes
+from abshape_cli.pipeline.records import (
+    AbstractAgent,
+    Abstraction,
+    Report,
+    SeedRun,
+    StageResult,
+    Upstream,
+    progress,
+)
+from abshape_cli.pipeline.upstream import configured_bounds
+from abshape_cli.report.statistics import trailing_means
+from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
+from abshape_cli.shaping.amdp_potential import potential_scale
+from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
+
+
+def _dqn_result(result: DQNResult, extra: dict | None = None, device: str = "cpu") -> StageResult:
+    ep = result.episodes
+    means = trailing_means(ep.episode_return, 100)
+    seconds = float(ep.time[-1])
+    return StageResult(
+        artifacts={"q_network.pt": torch_bytes(result.q_network)},
+        metrics=long_metrics({"return": ep.episode_return, "learner_return": ep.learner_return, "length": ep.length,
+                              "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
+                              "td_loss": ep.td_loss}),
+        summary={"episodes": len(ep.episode_return), "env_steps": int(ep.length.sum()), "train_seconds": seconds,
+                 "steps_per_s": float(ep.length.sum() / seconds),
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1]),
+                 **(extra or {})},
+        computed_on=this_machine(device),
+    )
+
+
+def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
+    def timed(*args, **kwargs) -> StageResult:
+        t0 = time.perf_counter()
+        out = train(*args, **kwargs)
+        out.duration_s = time.perf_counter() - t0
+        return out
+    timed.__name__, timed.__doc__ = train.__name__, train.__doc__
+    return timed
+
+
+
+def abstraction_potential(a: Abstraction, *, revise: bool, scale: str = "value") -> AMDPPotential:
+    """Φ from a solved abstraction, re-solved under the rules it was solved under (γ, reward mode, unseen
+    rule, tolerance); ``scale`` is ``shaping.scale``'s rule (:func:`potential_scale`)."""
+    return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
+                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise, scale=potential_scale(a.amdp, scale))
+
+
+def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:
+    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3),
+    in the ground reward's units under ``shaping.scale = auto``."""
+    return abstraction_potential(upstream.need("abstraction"), revise=preset.shaping.revise,
+                                 scale=preset.shaping.scale)
+
+
+def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
+    """MultiGrid RL's potential: coarse-tile values learned online by TD (§2.6.4, §4.4)."""
+    cfg = preset.explore
+    bounds = configured_bounds(cfg)
+    if bounds is None:  # a chain built wrongly: the method's check refuses such a preset before any stage runs
+        raise RuntimeError(f"MRL's tiles need bounds on every dimension of {cfg.env}")
+    return MRLPotential(UniformPartition(*bounds, cfg.partitions, cfg.names), gamma=preset.dqn.gamma,
+                        alpha=preset.mrl.alpha)
+
+
+def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
+    """What seeds must share to train in one batch (:func:`train_control`): the environment and the whole
+    DQN configuration; None for a method without a batched form. Seeds of different methods (plain,
+    UPSA, MRL; any ω) may share a batch: each has its own environment and shaping wrapper."""
+    if not isinstance(preset, ControlPreset) or not method(method_name).recipe(preset.env).batched:
+        return None
+    return (preset.env, preset.dqn)
+
+
+def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
+                  reports: list[Report | None]) -> list[StageResult]:
+    """The MLP DQN on a control task for each run's seed, shaped by its method's potential when it has one
+    (from the run's preset and upstream), each continuing from its checkpoint and reporting to its report.
+    One seed trains alone (:func:`train_dqn`); several (one :func:`batch_key`) train together, one batched
+    update for all (:func:`train_dqn_batched`: bit for bit the same runs, at a fraction of the cost)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    presets = [cast(ControlPreset, run.preset) for run in runs]  # batch_key: control tasks only
+    cfg = presets[0].dqn
+    if any(p.dqn != cfg or p.env != presets[0].env for p in presets):
+        raise ValueError("seeds of one batch need one environment and one DQN configuration (batch_key)")
+    potentials = []
+    envs: list[gym.Env] = []
+    for run, preset in zip(runs, presets):
+        shaper = method(run.method).recipe(preset.env).potential
+        potential = resolve(shaper)(preset, run.upstream) if shaper else None
+        shaping = preset.shaping
+        env = make_env(preset.env, action_repeat=shaping.action_repeat)
+        envs.append(env if potential is None else PotentialShaping(
+            env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
+        potentials.append(potential)
+    ticks = [progress(report, f"{run.method} seed {run.seed}", cfg.episodes) for run, report in zip(runs, reports)]
+    if len(runs) == 1:
+        results = [train_dqn(envs[0], cfg, seed=runs[0].seed, on_episode=ticks[0], checkpoint=checkpoints[0])]
+    else:
+        def on_episode(i: int, done: int) -> None:
+            tick = ticks[i]
+            if tick is not None:
+                tick(done)
+
+        results = train_dqn_batched(envs, cfg, seeds=[run.seed for run in runs], on_episode=on_episode,
+                                    checkpoints=checkpoints)
+    share = (time.perf_counter() - t0) / len(runs)  # a batched seed's duration: its share of the batch
+    batch = {"batch_seeds": len(runs)} if len(runs) > 1 else {}
+    outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)
+            for result, potential in zip(results, potentials)]
+    for out in outs:
+        out.duration_s = share
+    return outs
+
+
+@_timed
+def train_qlambda(preset: FlagPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """Watkins' Q(λ) on a Flag Collection map, unshaped or shaped by a solved AMDP (§3.3)."""
+    env = make_env(preset.env, layout=preset.amdp.layout)
+    if upstream.abstraction is not None:
+        potential = abstraction_potential(upstream.abstraction, revise=False)
+        env = PotentialShaping(env, potential, gamma=preset.qlambda.gamma, omega=preset.omega)
+    label = f"qlambda {preset.amdp.abstraction}{preset.amdp.tile or ''} seed {seed}"
+    result = qlambda(env, preset.qlambda, seed=seed, on_episode=progress(report, label, preset.qlambda.episodes))
+    means = trailing_means(result.episode_return, 100)
+    return StageResult(
+        artifacts={"q_table.npz": npz_bytes(q=result.q)},
+        metrics=long_metrics({"return": result.episode_return, "learner_return": result.learner_return,
+                              "length": result.length, "time_s": result.time,
+                              "env_steps": np.cumsum(result.length), "epsilon": result.epsilon}),
+        summary={"episodes": preset.qlambda.episodes, "env_steps": int(result.length.sum()),
+                 "train_seconds": float(result.time[-1]), "steps_per_s": float(result.length.sum() / result.time[-1]),
+                 "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
+    )
+
+
+def _car_dqn(env, cfg: DQNConfig, seed: int, label: str, report: Report | None, checkpoint: Checkpoint | None, *,
+             frames: bool, device: str) -> StageResult:
+    torch.set_num_threads(1)
+    result = train_dqn(env, cfg, seed=seed, frames=frames, device=device, checkpoint=checkpoint,
+                       on_episode=progress(report, f"{label} seed {seed}", cfg.episodes))
+    return _dqn_result(result, device=device)
+
+
+@_timed
+def train_abstract(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                   checkpoint: Checkpoint | None = None) -> StageResult:
+    """Chapter 5's abstract agent: a DQN on the last 4 latent means (§5.11), on the CPU."""
+    vae = upstream.need("vae")
+    env = LatentObservations(make_env(preset.env), LatentEncoder(vae.weights, vae.latent))
+    return _car_dqn(env, preset.abstract, seed, "abstract", report, checkpoint, frames=False, device="cpu")
+
+
+@_timed
+def train_cnn_dqn(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                  checkpoint: Checkpoint | None = None) -> StageResult:
+    """Chapter 5's ground agent, unshaped: the CNN DQN on grey frame stacks (§5.12.1)."""
+    env = ground_observations(make_env(preset.env))
+    return _car_dqn(env, preset.ground, seed, "dqn", report, checkpoint, frames=True, device=preset.device)
+
+
+@_timed
+def train_lpsa(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+               checkpoint: Checkpoint | None = None) -> StageResult:
+    """LPSA (§5.12): the CNN DQN shaped by V(z) = max_a Q_abstract(z, a) over the VAE's latents."""
+    vae, agent = upstream.need("vae"), upstream.need("abstract_agent")
+    weights = [w.numpy() for w in agent.weights.values()]
+    env = LatentShaping(make_env(preset.env), LatentEncoder(vae.weights, vae.latent), weights,
+                        gamma=preset.ground.gamma, omega=preset.omega)
+    return _car_dqn(ground_observations(env), preset.ground, seed, "lpsa", report, checkpoint, frames=True,
+                    device=preset.device)
+
+
+def compute_abstract_agent(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                           stage_id: str) -> tuple[StageResult, Upstream]:
+    """LPSA's first stage: the abstract agent, trained (or reused) before the shaped ground agent."""
+    out = train_abstract(preset, seed, upstream, report)
+    weights = torch.load(io.BytesIO(out.artifacts["q_network.pt"]))
+    return out, dataclasses.replace(upstream, abstract_agent=AbstractAgent(stage_id, weights))
+
+
+
+@_timed
+def train_world_models(preset: LPSAPreset, seed: int, upstream: Upstream, report: Report | None,
+                       checkpoint: Checkpoint | None = None, *,
+                       executor: Callable[[], Executor] | None = None) -> StageResult:
+    """World Models' C (§5.5.1, §5.13.1): CMA-ES over the linear controller on [z, h], on the real
+    CarRacing without the early stop. Each episode is one task of ``executor`` (started on first use; none:
+    here, one after another), with a stalled or lost episode run again once and then scored a failure.
+    ``checkpoint``: the state to resume from, and where a generation's end is saved when one is due
+    (:func:`controller_checkpoint`)."""
+    cfg, vae, mdn = preset.controller, upstream.need("vae"), upstream.need("mdn")
+    torch.set_num_threads(1)
+    hidden = int(mdn.weights["lstm.weight_hh_l0"].shape[1])
+    evaluate = EpisodeEvaluator(vae.weights, vae.latent, mdn.weights, env_id=preset.env, max_steps=cfg.max_steps)
+    tick = progress(report, f"worldmodels seed {seed}", cfg.generations)
+
+    def on_generation(generation, state) -> None:
+        if tick:
+            tick(generation.generation + 1)
+        if checkpoint is not None and checkpoint.due():
+            checkpoint.save(controller_checkpoint(generation.generation, cfg.generations, state()))
+
+    resumed = checkpoint.state if checkpoint is not None else None
+    tasks = TaskMap(executor, failed_episode, task_timeout_s=cfg.episode_timeout_s) if executor else None
+    map_fn: MapFn = tasks or map
+    try:
+        result = train_controller(evaluate, controller_size(vae.latent, hidden), cfg, seed=seed, map_fn=map_fn,
+                                  on_generation=on_generation, state=resumed["cma"] if resumed else None)
+    except BaseException:
+        if tasks:
+            tasks.close(stop=True)
+        raise
+    if tasks:
+        tasks.close()
+    return _controller_result(result, vae.latent, hidden)
+
+
+def controller_checkpoint(generation: int, generations: int, state: bytes) -> dict:
+    """What a World Models run keeps at the end of ``generation`` (of ``generations``): a plain dict,
+    ``cma`` the pickled run (the strategy with its generator, the best member, every generation's scores
+    and returns), from which :func:`~abshape_cli.agents.world_models.train_controller` goes on exactly as
+    if never stopped. Its progress, ``episode`` of ``episodes`` as every checkpoint says it, counts
+    generations here."""
+    return {"episode": generation + 1, "episodes": generations, "generation": generation, "cma": state}
+
+
+def _controller_result(result: ControllerResult, latent: int, hidden: int) -> StageResult:
+    g = result.generations
+    returns = np.concatenate([np.concatenate([members.ravel(), mean])
+                              for members, mean in zip(result.member_returns, result.mean_returns)])
+    played = result.member_returns[0].size + result.mean_returns[0].size
+    seconds = float(g.time[-1])
+    return StageResult(
+        artifacts={"controller.npz": npz_bytes(best=result.best, mean=result.mean, latent=np.array(latent),
+                                               hidden=np.array(hidden)),
+                   "cma_state.pkl": result.state},
+        metrics=long_metrics({"return": returns, "generation": np.repeat(np.arange(len(g.best)), played),
+                              "generation_best": g.best, "generation_mean": g.mean, "generation_cma_mean": g.cma_mean,
+                              "generation_sigma": g.sigma, "generation_failures": g.failures,
+                              "generation_episodes": g.episodes, "generation_env_steps": g.env_steps,
+                              "generation_time_s": g.time}),
+        summary={"generations": len(g.best), "episodes": int(g.episodes[-1]), "env_steps": int(g.env_steps[-1]),
+                 "train_seconds": seconds, "steps_per_s": float(g.env_steps[-1] / seconds),
+                 "episodes_per_s": float(g.episodes[-1] / seconds), "parameters": int(result.best.size),
+                 "best_score": _finite(result.best_score), "first_generation_best": _finite(g.best[0]),
+                 "final_generation_best": _finite(g.best[-1]), "first_cma_mean": _finite(g.cma_mean[0]),
+                 "final_cma_mean": _finite(g.cma_mean[-1]), "failed_members": int(g.failures.sum())},
+    )
+
+
+def _finite(value: float) -> float | None:
+    """A summary's number, or None where it is NaN (no CMA-mean episodes; every member failed)."""
+    return float(value) if np.isfinite(value) else None

@@ -1,0 +1,80 @@
+"""The pipeline end to end: any Gymnasium task, observed bounds, settings reaching the stored configuration,
+training on stages a user built, and the flat-potential refusal."""
+
+import json
+
+import pytest
+
+from cli_helpers import STORE, assert_user_error, run_json
+
+ACROBOT = ["--env", "Acrobot-v1", "--partitions", "3,3,3,3,3,3", "--explore-partitions", "2,2,2,2,2,2",
+           "--goal", "-x0 - (x0*x2 - x1*x3) > 1", "--episodes", "1", "--explore-episodes", "2",
+           "--allow-flat-potential"]
+
+
+def test_upsa_and_dqn_train_on_acrobot_from_the_cli(cli, tmp_path):
+    [upsa] = run_json(cli, "train", "--method", "upsa", *ACROBOT)
+    [dqn] = run_json(cli, "train", "--method", "dqn", *ACROBOT[:2], "--episodes", "1")
+    assert upsa["status"] == dqn["status"] == "done" and upsa["summary"]["episodes"] == 1
+    solve = run_json(cli, "runs", "show", upsa["parents"][0])
+    amdp = run_json(cli, "runs", "show", solve["parents"][0])
+    assert amdp["config"]["goal"] == "-x0 - (x0*x2 - x1*x3) > 1" and amdp["summary"]["abstract_states"] == 3 ** 6
+
+
+def test_unbounded_dimensions_take_the_explorations_observed_range(cli, tmp_path):
+    explored = run_json(cli, "explore", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
+                        "2,2,2,2", "--episodes", "2", "--names", "x,v,angle,spin")
+    partition = json.loads((tmp_path / STORE / "artifacts" / explored["id"] / "partition.json").read_text())["abstract"]
+    assert partition["names"] == ["x", "v", "angle", "spin"] and partition["low"][0] == pytest.approx(-4.8)
+    assert -10 < partition["low"][1] < 0 < partition["high"][1] < 10  # observed, not ±inf
+    # 4 bins over ±0.42 rad: the centres are ±0.105 and ±0.314, so "abs(angle) < 0.1" would select none
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "abs(angle) < 0.2")
+    assert amdp["status"] == "done"
+
+
+def test_set_and_config_file_reach_the_stored_configuration(cli, tmp_path):
+    (tmp_path / "mine.toml").write_text("[dqn]\nhidden = [32, 32]\nlearning_rate = 3e-4\n")
+    [run] = run_json(cli, "train", "--method", "dqn", "--episodes", "1", "--config", "mine.toml",
+                     "--set", "dqn.learning_rate=1e-4")
+    assert run["config"]["dqn"]["hidden"] == [32, 32] and run["config"]["dqn"]["learning_rate"] == 1e-4
+
+
+def test_train_on_the_stages_a_user_built(cli, tmp_path):
+    """explore → build-amdp → solve by hand, then `train --solve`; contradicting options refused."""
+    explored = run_json(cli, "explore", "--partitions", "10,10", "--explore-partitions", "5,5", "--episodes", "200",
+                        "--action-repeat", "16")
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"], "--goal", "position > 0.4", "--reward",
+                    "step-penalty")
+    solved = run_json(cli, "solve", "--amdp", amdp["id"])
+    assert amdp["summary"]["goal_states_reached"] > 0 and "warnings" not in solved["summary"]
+    [run] = run_json(cli, "train", "--method", "upsa", "--solve", solved["id"][:8], "--episodes", "1")
+    assert run["parents"] == [solved["id"]] and run["config"]["env"] == "MountainCar-v0"
+    [from_amdp] = run_json(cli, "train", "--method", "upsa", "--amdp", amdp["id"], "--episodes", "1")
+    assert from_amdp["id"] == run["id"] and from_amdp["reused"]  # the same solve, found again
+    [other_solve] = run_json(cli, "train", "--method", "upsa", "--amdp", amdp["id"], "--episodes", "1",
+                             "--set", "solve.tol=1e-3")
+    assert other_solve["parents"] != [solved["id"]]
+    for args, message in [
+        (["--solve", solved["id"], "--partitions", "20,20"], "--partitions contradicts --solve"),
+        (["--solve", solved["id"], "--goal", "position > 0"], "--goal contradicts --solve"),
+        (["--amdp", amdp["id"], "--set", "amdp.goal=position>0"], "contradicts --amdp"),
+        (["--solve", solved["id"], "--env", "abshape/Catcher-v0"], "contradicts --solve"),
+        (["--solve", amdp["id"]], "not a solve stage"),
+        (["--solve", solved["id"], "--amdp", amdp["id"]], "at most one of"),
+        (["--method", "mrl", "--solve", solved["id"]], "reads no solve stage"),
+    ]:
+        method = [] if "--method" in args else ["--method", "upsa"]
+        assert_user_error(cli, tmp_path / STORE, ["train", *method, *args], message)
+
+
+def test_a_flat_potential_is_reported_and_refused(cli, tmp_path):
+    explored = run_json(cli, "explore", "--partitions", "10,10", "--explore-partitions", "3,3", "--episodes", "2")
+    amdp = run_json(cli, "build-amdp", "--explore", explored["id"])
+    solved = run_json(cli, "solve", "--amdp", amdp["id"])
+    assert "never reached a goal" in amdp["summary"]["warnings"][0]
+    assert "same value" in solved["summary"]["warnings"][0]
+    code, _, err = cli("solve", "--amdp", amdp["id"], "--force")
+    assert code == 0 and err.count("warning:") == 1
+    assert_user_error(cli, tmp_path / STORE, ["train", "--solve", solved["id"], "--episodes", "1"], "same value")
+    [run] = run_json(cli, "train", "--solve", solved["id"], "--episodes", "1", "--allow-flat-potential")
+    assert run["status"] == "done"
