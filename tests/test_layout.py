@@ -4,15 +4,8 @@ the shipped maps fit every cap; episodes end at the step limit."""
 import gymnasium as gym
 import pytest
 
-from abshape_cli.envs.layout import (
-    MAPS,
-    MAX_EPISODE_STEPS,
-    MAX_GROUND_STATES,
-    MAX_SIDE,
-    env_id,
-    load_layout,
-    parse_layout,
-)
+from abshape_cli.envs import MAPS, env_id
+from abshape_cli.envs.layout import MAX_EPISODE_STEPS, MAX_GROUND_STATES, MAX_SIDE, load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
 from cli_helpers import STORE, assert_user_error
 
