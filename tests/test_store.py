@@ -1,3 +1,4 @@
+import json
 import multiprocessing
 import sqlite3
 import time
@@ -133,10 +134,12 @@ def test_a_store_of_the_first_schema_is_migrated_with_its_stages(tmp_path):
     reader.close()
     store = RunStore(tmp_path, code_version="t")
     assert store.get("a1")["status"] == "done" and store.get("a1")["progress"] is None
-    store.put_checkpoint("a1", b"state", {"episode": 3, "episodes": 10})
-    assert store.checkpoint("a1") == b"state" and store.get("a1")["progress"] == {"episode": 3, "episodes": 10}
-    store.finish("a1", computed_on={"cpu": "x"})
-    assert store.get("a1")["computed_on"] == {"cpu": "x"}
+    assert json.loads((tmp_path / "artifacts" / "a1" / "stage.json").read_text())["status"] == "done"  # its record
+    sid = store.start("train", {"seed": 0})
+    store.put_checkpoint(sid, b"state", {"episode": 3, "episodes": 10})
+    assert store.checkpoint(sid) == b"state" and store.get(sid)["progress"] == {"episode": 3, "episodes": 10}
+    store.finish(sid, computed_on={"cpu": "x"})
+    assert store.get(sid)["computed_on"] == {"cpu": "x"} and store.get("a1")["computed_on"] is None
 
 
 def test_checkpoints_outlive_a_restart_and_go_when_the_stage_is_done(fresh_store):
