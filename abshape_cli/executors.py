@@ -19,6 +19,7 @@ Nothing here imports torch: the CLI checks a user's ``--executor`` before it loa
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
 import os
@@ -180,18 +181,66 @@ def ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+PR_SET_PDEATHSIG = 1
+PARENT_POLL_S = 1.0
+"""How often a worker checks that its driver still lives, where the kernel cannot tell it (not Linux)."""
+
+
+def _exit_with_parent(parent: int) -> None:
+    while True:
+        if os.getppid() != parent:  # the driver died: this process was handed to init (or a subreaper)
+            os._exit(1)
+        time.sleep(PARENT_POLL_S)
+
+
+def worker_init(parent: int, death_signal: bool = True) -> None:
+    """In a worker process (a pool's worker, its manager): ignore Ctrl-C (the driver stops the workers
+    itself), and die with the driver ``parent``, however it ends (``kill -9`` included), instead of computing
+    on for no one. On Linux the kernel sends SIGKILL when the parent goes (``PR_SET_PDEATHSIG``, where
+    ``death_signal``: the process was started from the driver's main thread, whose end is the driver's); a
+    thread checks ``os.getppid()`` every second everywhere, which also covers a driver that died before this
+    ran."""
+    ignore_interrupts()
+    if death_signal and sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl in this libc: the thread below still watches
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=_exit_with_parent, args=(parent,), name="abshape-watch-driver", daemon=True).start()
+
+
+def _terminate_as_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 class PoolExecutor:
-    """``local`` with several jobs: spawned worker processes; messages come back through a manager queue."""
+    """``local`` with several jobs: spawned worker processes; messages come back through a manager queue.
+
+    The workers (and the manager) end with the driver: a driver killed (``kill -9``) takes them with it
+    (:func:`worker_init`), and while the pool runs, SIGTERM reaches the driver as Ctrl-C does (a
+    ``KeyboardInterrupt``: the running stages are marked interrupted and the workers stopped)."""
 
     def __init__(self, jobs: int) -> None:
         self.slots = jobs
         context = multiprocessing.get_context("spawn")  # fork and torch's threads do not mix
+        main = threading.current_thread() is threading.main_thread()
+        init = (os.getpid(), main)
         self._manager = SyncManager(ctx=context)
-        self._manager.start(ignore_interrupts)
-        self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=ignore_interrupts)
+        self._manager.start(worker_init, init)
+        self._pool = ProcessPoolExecutor(max_workers=jobs, mp_context=context, initializer=worker_init, initargs=init)
         self._messages = self._manager.Queue()
         self._futures: dict[Future, int] = {}
         self._handles = 0
+        self._sigterm: Any = None
+        if main and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:  # a caller's own handler stays
+            self._sigterm = signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+
+    def _restore_sigterm(self) -> None:
+        if self._sigterm is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._sigterm)
+            self._sigterm = None
 
     def submit(self, job: Job, args: tuple, resources: Resources) -> int:
         self._handles += 1
@@ -221,10 +270,12 @@ class PoolExecutor:
             process.terminate()
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._manager.shutdown()
+        self._restore_sigterm()
 
     def close(self) -> None:
         self._pool.shutdown()
         self._manager.shutdown()
+        self._restore_sigterm()
 
 
 # -- Ray ----------------------------------------------------------------------------------------------
