@@ -111,6 +111,15 @@ class DQNConfig:
     max_grad_norm: float | None = None
     """Gradient-norm clip, off by default. Ours: the Huber loss already bounds each sample's gradient,
     and the clip costs a fifth of an update on a network this small."""
+    eval_every: int = 10
+    """Greedy evaluation after every this many training episodes (0: none), on a separate, separately
+    seeded, unshaped copy of the task (the trainer's ``eval_env``). Ours: the thesis evaluates on the
+    training episodes only; a shaped learner's ε-greedy returns mix exploration into the score, and the
+    greedy policy is what a paper compares (SB3's EvalCallback convention). Every 10 episodes gives 50
+    points over a 500-episode run; on the control tasks the greedy episodes cost a few per cent of a run
+    (no updates). The training run is the same with it on or off, bit for bit."""
+    eval_episodes: int = 5
+    """Greedy episodes per evaluation, their mean returns recorded. Ours: SB3's EvalCallback default."""
 
     def __post_init__(self) -> None:
         # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
@@ -125,6 +134,8 @@ class DQNConfig:
         check(1 <= self.batch_size <= self.buffer_size, "1 <= batch_size <= buffer_size",
               (self.batch_size, self.buffer_size))
         check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
+        check(self.eval_every >= 0, "eval_every >= 0 (0: no evaluation)", self.eval_every)
+        check(self.eval_episodes >= 1, "eval_episodes >= 1", self.eval_episodes)
 
 
 @dataclass(frozen=True)

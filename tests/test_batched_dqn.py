@@ -15,7 +15,7 @@ from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import ConfigError
 
-METRICS = ("episode_return", "learner_return", "length", "epsilon", "td_loss")
+METRICS = ("episode_return", "learner_return", "length", "epsilon", "td_loss", "eval_return")
 """Every per-episode metric but the wall-clock time."""
 
 

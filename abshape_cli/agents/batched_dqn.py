@@ -43,7 +43,8 @@ import numpy as np
 import torch
 
 from abshape_cli.agents.checkpoint import Checkpoint, restore_env
-from abshape_cli.agents.dqn import DQNResult, Episodes, epsilon_at, greedy_action, q_network, training_state
+from abshape_cli.agents.dqn import (DQNResult, Episodes, epsilon_at, eval_seed, evaluate, evaluation_due,
+                                    greedy_action, load_metrics, new_metrics, q_network, training_state)
 from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check
@@ -215,6 +216,10 @@ class BatchedLearner:
         return losses
 
 
+def _greedy(weights: list[np.ndarray]) -> Callable[[np.ndarray], int]:
+    return lambda obs: greedy_action(weights, obs)
+
+
 def _clip(grads: list[torch.Tensor], max_norm: float) -> None:
     """``clip_grad_norm_(…, foreach=True)`` on one seed's gradients: the same norms, coefficient, scaling."""
     total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads, 2)), 2)
@@ -275,7 +280,8 @@ def _fields(replay: _Replay) -> tuple[np.ndarray, ...]:
 
 def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       on_episode: Callable[[int, int], None] | None = None,
-                      checkpoints: list[Checkpoint | None] | None = None) -> list[DQNResult]:
+                      checkpoints: list[Checkpoint | None] | None = None,
+                      eval_envs: list[gym.Env | None] | None = None) -> list[DQNResult]:
     """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i])`` for every i, in one process
     with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
     each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
@@ -285,11 +291,15 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
 
     Each seed resumes from its own checkpoint (the layout ``train_dqn`` writes, so either trainer resumes
     either's) and saves its own at its episode ends; seeds resumed at different points have different
-    step counts, and each updates when its own count says so."""
+    step counts, and each updates when its own count says so. ``eval_envs[i]``: seed i's unshaped
+    evaluation env (``train_dqn``'s ``eval_env``); its evaluations are ``train_dqn``'s, and the time
+    they take is charged to no seed."""
     check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
           (len(envs), len(seeds)))
     n_seeds = len(seeds)
     checkpoints = checkpoints or [None] * n_seeds
+    eval_envs = eval_envs or [None] * n_seeds
+    check(len(eval_envs) == n_seeds, "one evaluation env (or None) per seed", len(eval_envs))
     obs_shape = cast(gym.spaces.Box, envs[0].observation_space).shape
     n_actions = int(cast(gym.spaces.Discrete, envs[0].action_space).n)
     for env in envs:
@@ -302,7 +312,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     keys = list(nets[0].state_dict())
     rngs = [np.random.default_rng(seed) for seed in seeds]
     replay = _Replay(n_seeds, cfg.buffer_size, obs_shape, rngs)
-    metrics = [{key: np.zeros(cfg.episodes) for key in Episodes._fields} for _ in seeds]
+    metrics = [new_metrics(cfg) for _ in seeds]
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
     episode, steps, seconds = [0] * n_seeds, [0] * n_seeds, [0.0] * n_seeds
     learner_states = []
@@ -318,8 +328,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
         learner_states.append(saved["learner"])
         replay.load_state(s, saved["replay"])
         rngs[s].bit_generator.state = saved["rng"]
-        for key in Episodes._fields:
-            metrics[s][key][:episode[s]] = saved["metrics"][key]
+        load_metrics(metrics[s], saved["metrics"], episode[s])
         restore_env(envs[s], saved["env"])
         obs[s], _ = envs[s].reset()
     learner = BatchedLearner.from_states(learner_states, keys)
@@ -379,6 +388,13 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             for key, value in zip(Episodes._fields, row):
                 metrics[s][key][episode[s]] = value
             episode[s] += 1
+            eval_env = eval_envs[s]
+            if eval_env is not None and evaluation_due(episode[s], cfg):
+                began = time.perf_counter()
+                act = _greedy(weights[k])
+                metrics[s]["eval_return"][episode[s] - 1] = evaluate(act, eval_env, cfg.eval_episodes,
+                                                                     eval_seed(seeds[s], episode[s])).mean()
+                last += time.perf_counter() - began  # charged to no seed: the clocks count training only
             checkpoint = checkpoints[s]
             if checkpoint and episode[s] < cfg.episodes and checkpoint.due():
                 checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], learner.seed_state(k),

@@ -40,12 +40,65 @@ class Episodes(NamedTuple):
     epsilon: np.ndarray
     td_loss: np.ndarray
     """Mean Huber loss of the episode's updates (nan before learning starts)."""
+    eval_return: np.ndarray
+    """Mean unshaped return of the greedy evaluation run right after this training episode
+    (:func:`evaluate`, every ``cfg.eval_every`` episodes); nan after the episodes where none ran."""
+
+
+class Evaluations(NamedTuple):
+    """A run's greedy evaluations, in order."""
+
+    episode: np.ndarray
+    """Training episodes done when each evaluation ran (1-based: 10 is "after the 10th episode")."""
+    mean_return: np.ndarray
+    """The mean unshaped return of its ``eval_episodes`` greedy episodes."""
 
 
 class DQNResult(NamedTuple):
     q_network: dict
     """The online network's state_dict."""
     episodes: Episodes
+
+    @property
+    def evaluations(self) -> Evaluations:
+        """The evaluations of :attr:`Episodes.eval_return`, without the episodes where none ran."""
+        ran = np.flatnonzero(np.isfinite(self.episodes.eval_return))
+        return Evaluations(ran + 1, self.episodes.eval_return[ran])
+
+
+EVAL_STREAM = 0x6576616C
+"""Ours: the evaluation env's seeds are drawn from ``SeedSequence([seed, EVAL_STREAM, episode])``, a
+stream no training generator draws from (those are ``default_rng(seed)`` and ``env.reset(seed=seed)``)."""
+
+
+def eval_seed(seed: int, episode: int) -> int:
+    """The seed the evaluation after ``episode`` training episodes resets its env with: a function of the
+    run's seed and the episode alone, so an evaluation needs no state of its own (a resumed run, a batched
+    seed and a one-by-one run evaluate on the same episodes)."""
+    return int(np.random.SeedSequence([seed, EVAL_STREAM, episode]).generate_state(1)[0])
+
+
+def evaluation_due(episodes_done: int, cfg: DQNConfig) -> bool:
+    """Whether an evaluation runs once ``episodes_done`` training episodes have ended."""
+    return cfg.eval_every > 0 and episodes_done % cfg.eval_every == 0
+
+
+def evaluate(act: Callable[[Any], int], env: gym.Env, episodes: int, seed: int) -> np.ndarray:
+    """The returns of ``episodes`` greedy episodes on ``env`` (unshaped: the task's own rewards), the first
+    reset with ``seed`` and the others continuing its generator. ``act``: the trainer's greedy action
+    (argmax Q, ties to the first action, as the agent breaks them). Touches nothing of the training run:
+    no generator of the learner, replay or training env, no weights."""
+    returns = np.zeros(episodes)
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed if k == 0 else None)
+        done = False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            check("shaping" not in info, "an unshaped evaluation env (the task as made, no shaping wrapper)",
+                  "an env whose step adds a shaping term")
+            returns[k] += float(reward)
+            done = terminated or truncated
+    return returns
 
 
 def q_network(n_inputs: int, n_actions: int, hidden: tuple[int, ...]) -> nn.Sequential:
@@ -165,14 +218,18 @@ def load_learner_state(learner: QLearner, state: dict) -> None:
 
 
 def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
-              frames: bool = False, device: str = "cpu", checkpoint: Checkpoint | None = None) -> DQNResult:
+              frames: bool = False, device: str = "cpu", checkpoint: Checkpoint | None = None,
+              eval_env: gym.Env | None = None) -> DQNResult:
     """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
     ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
     network, and a replay that stores each frame once. ``device``: where that network learns (the replay
     stays in host memory; each batch goes over as uint8). The MLP agents stay on the CPU: they act on
     one observation per step, and a GPU round trip costs more than their whole forward pass.
     ``checkpoint``: continue from its state, and save new ones at episode ends as it asks
-    (:mod:`~abshape_cli.agents.checkpoint`); the run's metrics are the uninterrupted run's."""
+    (:mod:`~abshape_cli.agents.checkpoint`); the run's metrics are the uninterrupted run's.
+    ``eval_env``: the task made as ``env`` was but without shaping; with it, every ``cfg.eval_every``
+    episodes :func:`evaluate` plays ``cfg.eval_episodes`` greedy episodes there (``Episodes.eval_return``).
+    The training run is the same with or without it, bit for bit, and ``time`` leaves the evaluations out."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -192,7 +249,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         def act(obs):
             return greedy_action(weights, obs)
 
-    metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
+    metrics = new_metrics(cfg)
     start, steps, elapsed = 0, 0, 0.0
     obs, _ = env.reset(seed=seed)
     saved = checkpoint.state if checkpoint else None
@@ -201,8 +258,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         load_learner_state(learner, saved["learner"])
         buffer.load_state(saved["replay"])
         rng.bit_generator.state = saved["rng"]
-        for key in Episodes._fields:
-            metrics[key][:start] = saved["metrics"][key]
+        load_metrics(metrics, saved["metrics"], start)
         restore_env(env, saved["env"])
     t0 = time.perf_counter() - elapsed
     for episode in range(start, cfg.episodes):
@@ -231,6 +287,11 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
                float(np.mean(losses)) if losses else float("nan"))
         for key, value in zip(Episodes._fields, row):
             metrics[key][episode] = value
+        if eval_env is not None and evaluation_due(episode + 1, cfg):
+            began = time.perf_counter()
+            metrics["eval_return"][episode] = evaluate(act, eval_env, cfg.eval_episodes,
+                                                       eval_seed(seed, episode + 1)).mean()
+            t0 += time.perf_counter() - began  # the clock counts training only
         if checkpoint and episode + 1 < cfg.episodes and checkpoint.due():
             checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0,
                                            learner_state(learner), buffer.state(), rng, metrics, env))
@@ -238,6 +299,21 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             on_episode(episode + 1)
     state = {key: value.cpu() for key, value in learner.online.state_dict().items()}
     return DQNResult(q_network=state, episodes=Episodes(**metrics))
+
+
+def new_metrics(cfg: DQNConfig) -> dict[str, np.ndarray]:
+    """A run's per-episode metrics before its first episode: zeros, and nan for the evaluations."""
+    metrics = {key: np.zeros(cfg.episodes) for key in Episodes._fields}
+    metrics["eval_return"][:] = np.nan
+    return metrics
+
+
+def load_metrics(metrics: dict[str, np.ndarray], saved: dict[str, np.ndarray], episodes: int) -> None:
+    """A checkpoint's metrics of its first ``episodes`` episodes into ``metrics`` (a metric the checkpoint
+    lacks stays as :func:`new_metrics` made it)."""
+    for key in Episodes._fields:
+        if key in saved:
+            metrics[key][:episodes] = saved[key]
 
 
 def training_state(episode: int, episodes: int, steps: int, seconds: float, learner: dict, replay: dict,
