@@ -21,9 +21,9 @@ from abshape_cli.envs import env_family
 from abshape_cli.envs.flag_collection import MAPS, load_layout, parse_layout
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
-from abshape_cli.report.curves import RunCurve, mean_ci, plot_comparison
+from abshape_cli.report.curves import AXES, RunCurve, mean_ci, plot_comparison, plot_evaluation
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.report.statistics import iqm, probability_of_improvement, trailing_means
+from abshape_cli.report.statistics import evaluation_scores, iqm, probability_of_improvement, trailing_means
 from abshape_cli.report.world_models import GenerationCurve
 from abshape_cli.store import done_stage, env_name
 from registry import RunStore
@@ -141,15 +141,44 @@ def _matches(config: dict, where: dict[str, str]) -> bool:
     return all(key in values and where[key] in spellings(values[key]) for key in where)
 
 
+def _env_steps(frame: pd.DataFrame) -> np.ndarray:
+    """Cumulative environment steps at each episode's end: the ``env_steps`` metric, else the lengths summed."""
+    if "env_steps" in frame:
+        return frame["env_steps"].to_numpy(dtype=float)
+    return np.cumsum(frame["length"].to_numpy(dtype=float)) if "length" in frame else np.zeros(len(frame))
+
+
+def evaluations(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """A training run's greedy evaluations from its metrics: (training episodes done at each, 1-based;
+    mean greedy return). ``eval_return`` is stored at the episode after which the evaluation ran (none
+    elsewhere: the store keeps NULL for nan); empty arrays for a run without evaluations."""
+    if "eval_return" not in frame:
+        return np.zeros(0, dtype=int), np.zeros(0)
+    values = frame["eval_return"].to_numpy(dtype=float)
+    ran = np.flatnonzero(np.isfinite(values))
+    return frame.index.to_numpy()[ran].astype(int) + 1, values[ran]
+
+
 def run_curve(store: RunStore, train: dict, label: str) -> RunCurve:
+    """A training run's curve: its episodes, and before them its upstream stages' cost: their seconds
+    and, of an exploration stage, its episodes and environment steps (its ``env_steps`` summary)."""
     m = metrics_frame(store, train["id"])
     stages = upstream(store, train)
-    offset = sum(s["duration_s"] for s in stages)
-    explore = metrics_frame(store, stages[0]["id"]) if stages else pd.DataFrame({"return": [], "time_s": []})
+    explore = next((s for s in stages if s["kind"] == "explore"), None)
+    frame = metrics_frame(store, explore["id"]) if explore else pd.DataFrame()
+    explore_steps = _env_steps(frame) if not frame.empty else np.zeros(0)
+    offset_steps = (explore.get("summary") or {}).get("env_steps") if explore else 0
+    if offset_steps is None:
+        offset_steps = float(explore_steps[-1]) if len(explore_steps) else 0.0
+    eval_episodes, eval_returns = evaluations(m)
     return RunCurve(env=train["config"]["env"], label=label, seed=train["seed"],
-                    returns=m["return"].to_numpy(), times=offset + m["time_s"].to_numpy(),
-                    explore_returns=explore["return"].to_numpy(), explore_times=explore["time_s"].to_numpy(),
-                    explore_end=offset if stages else None)
+                    returns=m["return"].to_numpy(dtype=float), steps=_env_steps(m),
+                    seconds=m["time_s"].to_numpy(dtype=float),
+                    explore_returns=frame["return"].to_numpy(dtype=float) if not frame.empty else np.zeros(0),
+                    explore_steps=explore_steps,
+                    explore_seconds=frame["time_s"].to_numpy(dtype=float) if not frame.empty else np.zeros(0),
+                    offset_steps=float(offset_steps), offset_seconds=float(sum(s["duration_s"] for s in stages)),
+                    upstream=bool(stages), eval_episodes=eval_episodes, eval_returns=eval_returns)
 
 
 def episode_curve(store: RunStore, train: dict, label: str | None = None) -> EpisodeCurve:
@@ -190,21 +219,28 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, 
 
 # -- figures ----------------------------------------------------------------------------------------
 
-def _flag_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
+def _flag_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str,
+                 axis: str = AXES[0]) -> list[Path]:
     """Fig 3.3 (return against episodes) or, with ``timing``, Fig 3.4 (seconds per run)."""
     curves = [episode_curve(store, run, g.label) for g in groups for run in g.runs]
     return plot_timing(curves, out) if figure == "timing" else plot_episodes(curves, out)
 
 
-def _car_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
+def _car_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str,
+                axis: str = AXES[0]) -> list[Path]:
     """Fig 5.10 (return against episodes) and Table 5.3 (agent steps per second)."""
     curves = [episode_curve(store, run, g.label) for g in groups for run in g.runs]
     return plot_episodes(curves, out, window) + [steps_table(groups, out)]
 
 
-def _control_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str) -> list[Path]:
-    """Fig 4.4: return against wall-clock time (exploration included) and against episodes."""
-    return plot_comparison([run_curve(store, run, g.label) for g in groups for run in g.runs], out, window=window)
+def _control_curves(store: RunStore, groups: list[RunGroup], out: Path, window: int, figure: str,
+                    axis: str = AXES[0]) -> list[Path]:
+    """Fig 4.4: return against environment steps (``axis``, the default) and each run's own time,
+    exploration included, and against episodes (:mod:`abshape_cli.report.curves` gives the rules)."""
+    if axis not in AXES:
+        raise AbshapeError(f"unknown axis '{axis}'; choose one of: {', '.join(AXES)}")
+    return plot_comparison([run_curve(store, run, g.label) for g in groups for run in g.runs], out, window=window,
+                           axis=axis)
 
 
 FAMILY_FIGURES: dict[str, tuple[Callable[..., list[Path]], tuple[str, ...]]] = {
@@ -240,13 +276,28 @@ def plotted_groups(store: RunStore, run_ids: list[str] | None, env: str | None, 
 
 
 def draw_groups(store: RunStore, groups: list[RunGroup], out: Path | None, window: int,
-                figure: str = "curves") -> list[Path]:
-    """Draw :func:`plotted_groups`' groups; ``out`` None: :func:`default_figure`. Returns the files written."""
+                figure: str = "curves", axis: str = AXES[0]) -> list[Path]:
+    """Draw :func:`plotted_groups`' groups; ``out`` None: :func:`default_figure`. Returns the files written.
+    ``axis``: the x axis of a control task's return panels (``steps``, the default, or ``time``)."""
     if out is None:
         envs = sorted({g.config["env"] for g in groups})
         out = default_figure(envs[0] if len(envs) == 1 else None, figure)
     draw, _ = FAMILY_FIGURES[env_family(groups[0].config["env"])]
-    return draw(store, groups, out, window, figure)
+    return draw(store, groups, out, window, figure, axis)
+
+
+def draw_evaluation(store: RunStore, groups: list[RunGroup], out: Path | None = None) -> list[Path]:
+    """The greedy evaluations of :func:`plotted_groups`' groups (``plot --evaluation``): mean greedy
+    return against environment steps (exploration included) and against training episodes; ``out``
+    None: ``figures/<env>-evaluation``. Runs without evaluations are left out; none with any is an error."""
+    curves = [run_curve(store, run, g.label) for g in groups for run in g.runs
+              if env_family(run["config"]["env"]) == "control"]
+    if not any(len(c.eval_episodes) for c in curves):
+        raise AbshapeError("none of these runs has greedy evaluations; train with --set dqn.eval_every=N (N > 0)")
+    if out is None:
+        envs = sorted({g.config["env"] for g in groups})
+        out = default_figure(envs[0] if len(envs) == 1 else None, "evaluation")
+    return plot_evaluation(curves, out)
 
 
 def plot_stage(store: RunStore, run_ids: list[str] | None, env: str | None, out: Path | None, window: int,
@@ -265,12 +316,19 @@ SCORES = {"best_mean_100": "best 100-episode mean", "mean_return": "mean return 
 """The per-seed scores ``plot --stats`` summarises: the best trailing 100-episode mean (the whole run's
 mean where a run has fewer episodes) and the mean of every training episode's return (the area under
 the reward-per-episode curve, divided by the episodes)."""
+EVAL_SCORES = {"final_eval": "final greedy evaluation", "best_eval": "best greedy evaluation"}
+"""The scores of runs with greedy evaluations, beside :data:`SCORES`: the last evaluation's mean greedy
+return and the best one's (:func:`~abshape_cli.report.statistics.evaluation_scores`)."""
 
 
 def run_scores(store: RunStore, run: dict) -> dict[str, float]:
-    """A training run's :data:`SCORES`, from its unshaped returns."""
-    returns = metrics_frame(store, run["id"])["return"].to_numpy()
-    return {"best_mean_100": float(trailing_means(returns, 100).max()), "mean_return": float(returns.mean())}
+    """A training run's :data:`SCORES` from its unshaped returns, and its :data:`EVAL_SCORES` where it
+    has evaluations."""
+    frame = metrics_frame(store, run["id"])
+    returns = frame["return"].to_numpy(dtype=float)
+    scores = {"best_mean_100": float(trailing_means(returns, 100).max()), "mean_return": float(returns.mean())}
+    _, evaluated = evaluations(frame)
+    return scores | (evaluation_scores(evaluated) if len(evaluated) else {})
 
 
 UNSHAPED = ("dqn", "Q(λ)")
@@ -299,22 +357,26 @@ def baseline_groups(groups: list[RunGroup], baseline: str | None = None) -> dict
 def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | None = None) -> list[dict]:
     """Per group and :data:`SCORES` entry: mean ± the half-width of its 95 % t interval, the interquartile
     mean with its bootstrap 95 % interval, and P(a run of the group scores higher than one of the
-    environment's baseline group, :func:`baseline_groups`) with its interval (None for the baseline itself)."""
+    environment's baseline group, :func:`baseline_groups`) with its interval (None for the baseline itself,
+    and for an evaluation score the baseline lacks). The :data:`EVAL_SCORES` follow where a group's runs
+    have evaluations (its runs without any left out of them)."""
     bases = baseline_groups(groups, baseline)
     scores = {run["id"]: run_scores(store, run) for group in groups for run in group.runs}
 
     def of(group: RunGroup, key: str) -> np.ndarray:
-        return np.array([scores[run["id"]][key] for run in group.runs])
+        return np.array([scores[run["id"]].get(key, np.nan) for run in group.runs])
 
     table = []
     for group in groups:
         base = bases[group.config["env"]]
         row: dict = {"label": group.label, "env": group.config["env"], "method": group.config["method"],
                      "seeds": group.seeds, "baseline": base.label, "scores": {}}
-        for key in SCORES:
+        evaluated = [key for key in EVAL_SCORES if any(key in scores[run["id"]] for run in group.runs)]
+        for key in [*SCORES, *evaluated]:
             mine, theirs = of(group, key), of(base, key)
             mean, half = (float(v[0]) for v in mean_ci(mine[:, None]))
-            improvement = None if group is base else probability_of_improvement((mine, theirs)).as_json()
+            compared = group is not base and bool(np.isfinite(theirs).any())
+            improvement = probability_of_improvement((mine, theirs)).as_json() if compared else None
             row["scores"][key] = {"mean": mean, "half_width": half if np.isfinite(half) else None,
                                   "iqm": iqm(mine).as_json(), "improvement": improvement}
         table.append(row)

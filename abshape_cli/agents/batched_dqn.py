@@ -43,8 +43,19 @@ import numpy as np
 import torch
 
 from abshape_cli.agents.checkpoint import Checkpoint, restore_env
-from abshape_cli.agents.dqn import (DQNResult, Episodes, epsilon_at, eval_seed, evaluate, evaluation_due,
-                                    greedy_action, load_metrics, new_metrics, q_network, training_state)
+from abshape_cli.agents.dqn import (
+    DQNResult,
+    Episodes,
+    epsilon_at,
+    eval_seed,
+    evaluate,
+    evaluation_due,
+    greedy_action,
+    load_metrics,
+    new_metrics,
+    q_network,
+    training_state,
+)
 from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check

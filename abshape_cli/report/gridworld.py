@@ -14,7 +14,8 @@ import numpy as np
 
 from abshape_cli.abstraction.knowledge_amdp import RegionPartition
 from abshape_cli.envs.flag_collection import Layout
-from abshape_cli.report.curves import mean_ci, plt, save_figure, smooth
+from abshape_cli.report.colours import styles
+from abshape_cli.report.curves import Band, band_limits, mean_ci, plt, save_figure, smooth
 
 
 @dataclass(frozen=True)
@@ -77,18 +78,24 @@ def plot_episodes(curves: list[EpisodeCurve], out: Path, window: int | None = No
     for (smoothed_ax, raw_ax), env in zip(axes, envs):
         runs = [c for c in curves if c.env == env]
         window = window or max(min(len(c.returns) for c in runs) // 10, 1)
-        for i, label in enumerate(sorted({c.label for c in runs}, key=_label_order)):
+        bands: list[Band] = []
+        labels = sorted({c.label for c in runs}, key=_label_order)
+        look = styles(labels)
+        for label in labels:
             group = [c for c in runs if c.label == label]
             episodes = min(len(c.returns) for c in group)
             x = np.arange(1, episodes + 1)
             own = group[0].window or window
             seeds = ",".join(str(c.seed) for c in sorted(group, key=lambda c: c.seed))
             name = f"{label} (n={len(group)}; seeds {seeds}{f'; smoothed over {own}' if own != window else ''})"
-            colour = f"C{i % 10}"
+            colour, linestyle = look[label]
             mean, half = mean_ci(np.stack([smooth(c.returns[:episodes], own) for c in group]))
-            smoothed_ax.plot(x, mean, color=colour, label=name)
+            smoothed_ax.plot(x, mean, color=colour, linestyle=linestyle, label=name)
             smoothed_ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
-            raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour, linewidth=0.5)
+            bands.append(Band(mean, half))
+            raw_ax.plot(x, np.mean([c.returns[:episodes] for c in group], axis=0), color=colour,
+                        linestyle=linestyle, linewidth=0.5)
+        band_limits(smoothed_ax, bands)
         windows = {c.window or window for c in runs}
         smoothing = f"{window} episodes" if windows == {window} else f"{window} episodes, or as the legend says"
         smoothed_ax.set_title(f"{env}\nsmoothed (trailing mean of {smoothing}), mean ± 95 % CI (Student t)")

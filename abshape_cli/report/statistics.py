@@ -46,6 +46,14 @@ def reaching(returns: np.ndarray, seconds: np.ndarray, env_steps: np.ndarray, th
     return Reaching(True, i + 1, float(seconds[i]), int(env_steps[i]), best)
 
 
+def evaluation_scores(eval_returns: np.ndarray) -> dict[str, float]:
+    """A run's scores from its greedy evaluations (each the mean return of its greedy episodes, in
+    order): the final one, what the trained agent does, and the best one, the peak a paper reporting
+    "best evaluation" quotes (an optimistic choice: the best of many noisy points)."""
+    values = np.asarray(eval_returns, dtype=float)
+    return {"final_eval": float(values[-1]), "best_eval": float(values.max())}
+
+
 class Difference(NamedTuple):
     """mean(a) − mean(b) with the half-width of its Welch 95 % interval."""
 
