@@ -12,11 +12,14 @@ UPSA's revised AMDP uses them to extend and re-solve its AMDP, MRL to learn its 
 
 from __future__ import annotations
 
+import math
+import warnings
 from typing import Protocol
 
 import gymnasium as gym
 
 from abshape_cli.config import SHAPE_ON
+from abshape_cli.errors import AbshapeError
 
 
 class Potential(Protocol):
@@ -94,3 +97,54 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def restore_state(self, state: dict) -> None:
         """Back to a :meth:`checkpoint_state`, in place: whoever holds the potential sees the restored one."""
         vars(self.potential).update(vars(state["potential"]))
+
+
+# -- shaping another library's learner: episode statistics and the discount --------------------------
+
+def _has_wrapper(env: gym.Env, kind: type) -> bool:
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, kind):
+            return True
+        env = env.env
+    return False
+
+
+def with_episode_statistics(env: gym.Env) -> gym.Env:
+    """``env`` with its episode statistics recorded, to go *inside* a shaping wrapper, so that what a
+    learning library logs as the episode return is the task's, unshaped.
+
+    stable-baselines3 wraps an env in its ``Monitor`` only where none is in the wrapper chain already
+    (``stable_baselines3.common.env_util.is_wrapped``), and a ``Monitor`` (or Gymnasium's
+    ``RecordEpisodeStatistics``) put outside the shaping records the shaped return: ``ep_rew_mean`` would
+    then be the shaped return. So: a ``Monitor`` when stable-baselines3 is importable and ``env`` has none
+    (SB3 finds it under the shaping and adds no other), else ``RecordEpisodeStatistics`` when ``env`` has
+    none; ``env`` as it is when it already records them. Either puts ``info["episode"]`` (``r``, ``l``,
+    ``t``) at each episode's end, which the shaping wrapper passes on unchanged. Use it as
+    ``PotentialShaping(with_episode_statistics(env), potential, gamma=...)``; do not wrap the shaped env
+    in another recorder (an outer one would overwrite ``info["episode"]`` with the shaped return)."""
+    try:
+        from stable_baselines3.common.monitor import Monitor
+    except ImportError:
+        Monitor = None  # noqa: N806
+    if Monitor is not None:
+        return env if _has_wrapper(env, Monitor) else Monitor(env)
+    return env if _has_wrapper(env, gym.wrappers.RecordEpisodeStatistics) else gym.wrappers.RecordEpisodeStatistics(env)
+
+
+DISCOUNT_TOLERANCE = 1e-9
+"""Ours: γs this close are one (a γ written out and the same γ computed differ in the last bits)."""
+
+
+def check_discount(learner_gamma: float, potential_gamma: float, *, allow: bool = False) -> None:
+    """Refuse a learner whose discount is not the shaping's: F = γΦ(s') − Φ(s) keeps the optimal policy
+    only for a learner that discounts by the same γ (Ng, Harada & Russell 1999, Theorem 1); with another
+    γ' the shaped return differs from the true one by more than a constant per start state, so the
+    shaped optimum may be another policy. ``allow``: only warn (``UserWarning``), for a deliberate choice."""
+    if math.isclose(learner_gamma, potential_gamma, rel_tol=0.0, abs_tol=DISCOUNT_TOLERANCE):
+        return
+    message = (f"the learner discounts by γ = {learner_gamma:g} but the shaping by γ = {potential_gamma:g}: "
+               "potential-based shaping keeps the optimal policy only under the learner's own γ; give the "
+               f"learner gamma={potential_gamma:g} (or shape with the learner's γ)")
+    if not allow:
+        raise AbshapeError(message + ", or allow the difference knowingly")
+    warnings.warn(message, UserWarning, stacklevel=2)
