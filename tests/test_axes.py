@@ -140,7 +140,8 @@ def test_results_read_a_store_into_curves_and_statistics(tmp_path):
             if method == "upsa":
                 explore = store.start("explore", {"env": ENV, "seed": seed}, seed=seed)
                 store.add_metrics(explore, [{"step": i, "key": k, "value": v} for i in range(4) for k, v in
-                                            (("return", -200.0), ("time_s", 0.1 * (i + 1)), ("env_steps", 200 * (i + 1)))])
+                                            (("return", -200.0), ("time_s", 0.1 * (i + 1)),
+                                             ("env_steps", 200 * (i + 1)))])
                 store.finish(explore, summary={"env_steps": 800}, duration_s=0.4)
                 parents = [explore]
             sid = store.start("train", {"method": method, "env": ENV, "seed": seed}, parents, seed=seed)

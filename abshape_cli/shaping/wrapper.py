@@ -125,8 +125,8 @@ def with_episode_statistics(env: gym.Env) -> gym.Env:
     try:
         from stable_baselines3.common.monitor import Monitor
     except ImportError:
-        Monitor = None  # noqa: N806
-    if Monitor is not None:
+        pass
+    else:
         return env if _has_wrapper(env, Monitor) else Monitor(env)
     return env if _has_wrapper(env, gym.wrappers.RecordEpisodeStatistics) else gym.wrappers.RecordEpisodeStatistics(env)
 
