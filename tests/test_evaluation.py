@@ -119,3 +119,19 @@ def test_a_time_excludes_the_evaluations():
     cfg = DQNConfig(episodes=2, learning_starts=10_000, eval_every=1, eval_episodes=1)
     result = train_dqn(make("MountainCar-v0"), cfg, seed=0, eval_env=Slow(make("MountainCar-v0")))
     assert result.episodes.time[-1] < 0.2 * 2 * 200 * 0.001 + 0.3  # 0.4 s of sleeping in the evaluations
+
+
+def test_the_frame_agent_evaluates_alike():
+    """Chapter 5's CNN agent on frame stacks: greedy evaluations on its own frame env, training unchanged."""
+    from tests.test_checkpoint import RandomFrames
+
+    cfg = DQNConfig(episodes=4, learning_starts=10, buffer_size=20, batch_size=4, eval_every=2, eval_episodes=1)
+
+    def env():
+        return gym.wrappers.RecordEpisodeStatistics(gym.wrappers.FrameStackObservation(RandomFrames(), 4))
+
+    evaluated = train_dqn(env(), cfg, seed=0, frames=True, eval_env=env())
+    plain = train_dqn(env(), cfg, seed=0, frames=True)
+    for field in METRICS[:-1]:
+        np.testing.assert_array_equal(getattr(plain.episodes, field), getattr(evaluated.episodes, field))
+    assert list(evaluated.evaluations.episode) == [2, 4]
