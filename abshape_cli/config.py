@@ -26,6 +26,16 @@ of its nearest valued neighbours in the partition's grid (ours)."""
 POTENTIAL_SCALES = ("value", "auto")
 """Φ's scale: Φ = V, the AMDP's values as they are (the thesis), or ``auto``, V converted into the ground
 reward's units (ours, docs/upsa.md)."""
+BOUND_RULES = ("declared", "observed", "auto")
+"""The partition's bounds: the observation space's box (unbounded sides observed), the range random
+episodes observe, or per dimension the observed range where the box is missing or much wider (ours,
+:mod:`abshape_cli.abstraction.bounds`)."""
+POTENTIAL_OFFSETS = ("none", "terminal")
+"""Φ's offset: none (the thesis), or the shift that makes Φ 0 on average where the task terminates, the
+value PBRS gives terminal states (ours, :func:`abshape_cli.shaping.amdp_potential.potential_offset`)."""
+POTENTIAL_CLIPS = ("none", "returns")
+"""Φ's range: as solved (the thesis), or clipped to the range of the exploration's episode returns (ours,
+:func:`abshape_cli.shaping.amdp_potential.potential_clip`)."""
 EXPLORE_STOPS = ("episodes", "coverage")
 """When exploration ends: after ``explore.episodes`` (Table 4.1), or once coverage is enough (ours)."""
 SHAPE_ON = ("every-step", "abstract-change")
@@ -273,9 +283,11 @@ class ControllerConfig:
 class ExploreConfig:
     env: str
     partitions: tuple[int, ...]
-    """Abstract-state bins per dimension (Table 4.1, "Abs. Size"); empty where no preset gives them."""
+    """Abstract-state bins per dimension (Table 4.1, "Abs. Size"); empty where no preset gives them (then
+    ``abstract_states`` chooses them, :attr:`abstract_bins`)."""
     explore_partitions: tuple[int, ...]
-    """Exploration-state bins per dimension, coarser (Table 4.1, "Exp. Size"; §4.2.2)."""
+    """Exploration-state bins per dimension, coarser (Table 4.1, "Exp. Size"; §4.2.2); empty: chosen by
+    ``explore_states``."""
     episodes: int
     """Exploration episodes (Table 4.1, "Exp. Episodes")."""
     action_repeat: int
@@ -293,6 +305,32 @@ class ExploreConfig:
     range_episodes: int = 10
     """Ours: random-action episodes that measure the range of unbounded dimensions before exploring
     (only where a bound is ``None``): enough to see the states a start-up policy reaches."""
+    bounds: str = "declared"
+    """The partition's bounds (:mod:`abshape_cli.abstraction.bounds`): ``declared`` (the observation space's
+    box, unbounded sides from ``range_episodes`` random episodes: the thesis's domains, whose boxes are
+    their state spaces), ``observed`` (every dimension from the visited states) or ``auto`` (ours, the
+    default of a task without a preset: the observed range where the box is missing or more than
+    ``bounds_ratio`` times wider)."""
+    bounds_quantile: float = 0.01
+    """Ours (``bounds`` observed or auto): the observed range runs from the q to the 1 − q quantile of the
+    visited values, so that one excursion in a thousand steps does not stretch every bin."""
+    bounds_margin: float = 0.1
+    """Ours (``bounds`` observed or auto): the observed range is widened by this fraction of its width on
+    each side, for the states a learner reaches beyond random play."""
+    bounds_ratio: float = 2.5
+    """Ours (``bounds = auto``): a declared width more than this many times the observed one is replaced by
+    the observed range, since then at most 40 % of that dimension's bins hold what the task visits. Under
+    10 random episodes (seed 100) the ratio is 3–6 on LunarLander-v3's velocities and angle and 3.2–3.7 on
+    Acrobot-v1's velocities (observed), 1.5–2 on Mountain Car's, Puddle World's, Catcher's and CartPole's
+    declared bounds (kept)."""
+    abstract_states: int = 0
+    """Ours: the budget of abstract states that chooses ``partitions`` where they are empty
+    (:func:`abshape_cli.abstraction.partition.auto_bins`: ⌊budget^(1/d)⌋ bins per dimension, at least 2);
+    0: no automatic partition, the user gives it. A task without a preset takes 2 500, the size of the
+    thesis's two-dimensional domains (Table 4.1: 50×50), which their exploration budgets covered."""
+    explore_states: int = 0
+    """Ours: the budget of exploration states that chooses ``explore_partitions`` where they are empty; 0:
+    none. A task without a preset takes 25, the thesis's two-dimensional exploration partition (5×5)."""
     stop: str = "episodes"
     """``episodes``: explore ``episodes`` episodes (Table 4.1; the default, the thesis's). ``coverage``
     (ours, docs/upsa.md): stop once the goal abstract states have been entered ``goal_visits`` times and
@@ -329,17 +367,48 @@ class ExploreConfig:
         check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
         check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
         check_count(self.range_episodes, "range episodes")
+        check(self.bounds in BOUND_RULES, f"explore.bounds in {BOUND_RULES}", self.bounds)
+        check_finite(self.bounds_quantile, "explore.bounds_quantile")
+        check(0.0 <= self.bounds_quantile < 0.5, "0 <= explore.bounds_quantile < 0.5", self.bounds_quantile)
+        check_finite(self.bounds_margin, "explore.bounds_margin")
+        check(self.bounds_margin >= 0.0, "explore.bounds_margin >= 0", self.bounds_margin)
+        check_finite(self.bounds_ratio, "explore.bounds_ratio")
+        check(self.bounds_ratio >= 1.0, "explore.bounds_ratio >= 1", self.bounds_ratio)
+        for option, budget in (("explore.abstract_states", self.abstract_states),
+                               ("explore.explore_states", self.explore_states)):
+            check_count(budget, option, low=0, high=MAX_ABSTRACT_STATES)
         check(self.stop in EXPLORE_STOPS, f"explore.stop in {EXPLORE_STOPS}", self.stop)
         check(self.goal_visits >= 1, "explore.goal_visits >= 1", self.goal_visits)
         check_count(self.patience, "explore.patience")
         check_finite(self.min_growth, "explore.min_growth")
         check(0.0 <= self.min_growth <= 1.0, "0 <= explore.min_growth <= 1", self.min_growth)
 
+    @property
+    def abstract_bins(self) -> tuple[int, ...]:
+        """The abstract partition's bins: ``partitions``, or where empty those ``abstract_states`` chooses
+        (empty when it is 0)."""
+        from abshape_cli.abstraction.partition import auto_bins  # numpy: not loaded for a configuration alone
+
+        return self.partitions or (auto_bins(len(self.names), self.abstract_states) if self.abstract_states else ())
+
+    @property
+    def exploration_bins(self) -> tuple[int, ...]:
+        """The exploration partition's bins: ``explore_partitions``, or those ``explore_states`` chooses, never
+        finer than the abstract partition's on any dimension (empty when neither is known)."""
+        if self.explore_partitions:
+            return self.explore_partitions
+        from abshape_cli.abstraction.partition import auto_bins
+
+        if not self.explore_states or not self.abstract_bins:
+            return ()
+        return tuple(min(e, a) for e, a in zip(auto_bins(len(self.names), self.explore_states), self.abstract_bins))
+
     def require_partitions(self, *, exploration: bool = True) -> None:
         """UPSA needs both partitions, MRL the abstract one (``exploration=False``); a task without a
-        preset has none until the user gives them."""
-        needed = (("--partitions", self.partitions),) + ((("--explore-partitions", self.explore_partitions),)
-                                                         if exploration else ())
+        preset has none until the user gives them or a budget (``abstract_states``, ``explore_states``)
+        chooses them."""
+        needed = (("--partitions", self.abstract_bins),) + ((("--explore-partitions", self.exploration_bins),)
+                                                            if exploration else ())
         for option, bins in needed:
             if not bins:
                 raise AbshapeError(f"{self.env} has no preset partition: give {option} with one bin count per "
@@ -356,16 +425,25 @@ class AMDPConfig:
     reward_mode: str
     """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
     goal: str
-    """Goal predicate on abstract-state centres (§4.6.1–4.6.3)."""
+    """Goal predicate on abstract-state centres (§4.6.1–4.6.3). Empty: a goal-free AMDP (ours,
+    :func:`abshape_cli.abstraction.amdp.terminal_states`), whose terminal abstract states are those in which
+    exploration episodes terminated, with ``mean-return`` rewards, so that V is the task's own return."""
 
     def __post_init__(self) -> None:
         check(self.reward_mode in REWARD_MODES, f"reward mode in {REWARD_MODES}", self.reward_mode)
 
+    @property
+    def goal_free(self) -> bool:
+        """True without a goal expression: the AMDP's terminal states are where the task terminated."""
+        return not self.goal.strip()
+
     def require_goal(self, env: str) -> None:
-        """UPSA's AMDP needs a goal; a task without a preset has none until the user gives one."""
-        if not self.goal.strip():
-            raise AbshapeError(f"{env} has no preset goal: give --goal, a condition on the state's dimensions "
-                               "(e.g. --goal \"x0 > 0.5\")")
+        """A goal-free AMDP needs the ground rewards: under a step penalty its terminal states, where the task
+        ends, would be the best states even where ending is failure (CartPole, Catcher)."""
+        if self.goal_free and self.reward_mode != "mean-return":
+            raise AbshapeError(f"{env}: an AMDP without a goal needs --set amdp.reward_mode=mean-return (its "
+                               "terminal states are where the task ended, good or bad); or give --goal, a "
+                               "condition on the state's dimensions (e.g. --goal \"x0 > 0.5\")")
 
 
 @dataclass(frozen=True)
@@ -404,6 +482,18 @@ class ShapingConfig:
     reward| over an observed abstract transition for a ``step-penalty`` one — so that Φ, the learner's
     effective initial Q (Wiewiora 2003), is on the scale of the ground returns. Default ``value``: the
     presets are the thesis's settings."""
+    offset: str = "none"
+    """Φ's offset. ``none``: Φ = c·V (the thesis). ``terminal`` (ours, the default of a task without a
+    preset; :func:`abshape_cli.shaping.amdp_potential.potential_offset`): Φ = c·(V − V̄_end), with V̄_end the
+    mean of V over the abstract states in which exploration episodes terminated, so that Φ is about 0 where
+    the task ends, as PBRS's Φ(terminal) = 0 is; otherwise termination pays −Φ, a bonus for ending where V < 0
+    (a failure such as Catcher's last life under a step penalty)."""
+    clip: str = "none"
+    """Φ's range. ``none``: as solved (the thesis). ``returns`` (ours, the default of a task without a preset;
+    :func:`abshape_cli.shaping.amdp_potential.potential_clip`): clipped to the range of the exploration's
+    episode returns (and 0), since Φ is the learner's effective initial Q and no Q is beyond the returns
+    the task pays; it cuts the values of positive cycles that the AMDP's best-successor choice finds in
+    mean ground rewards (LunarLander-v3's own shaping: V up to 2 500 where an episode returns −200)."""
     shape_on: str = "every-step"
     """Ours: shape every transition (standard PBRS); ``abstract-change`` is the thesis's wording (§4.3)."""
     revise: bool = True
@@ -416,6 +506,8 @@ class ShapingConfig:
     def __post_init__(self) -> None:
         check_omega(self.omega)
         check(self.scale in POTENTIAL_SCALES, f"shaping.scale in {POTENTIAL_SCALES}", self.scale)
+        check(self.offset in POTENTIAL_OFFSETS, f"shaping.offset in {POTENTIAL_OFFSETS}", self.offset)
+        check(self.clip in POTENTIAL_CLIPS, f"shaping.clip in {POTENTIAL_CLIPS}", self.clip)
         check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
         check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
 

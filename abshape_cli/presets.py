@@ -81,24 +81,57 @@ def _thesis_presets() -> dict[str, ControlPreset]:
 PRESETS = _thesis_presets()
 
 
+AUTO_ABSTRACT_STATES = 2500
+"""Ours: the abstract-state budget of a task without a preset: the thesis's two-dimensional domains' 50×50
+(Table 4.1), which their exploration budgets covered; ⌊2500^(1/d)⌋ bins per dimension, at least 2."""
+AUTO_EXPLORE_STATES = 25
+"""Ours: the exploration-state budget of a task without a preset: the thesis's two-dimensional 5×5."""
+
+
+def automatic(chosen: ControlPreset) -> ControlPreset:
+    """``chosen`` with every hand-set part of UPSA replaced by a rule (ours): partitions from the state-space
+    budgets (:func:`abshape_cli.abstraction.partition.auto_bins`), bounds from the states the task visits
+    where its box is missing or much wider (``explore.bounds = auto``), no goal (the AMDP's terminal states
+    are where exploration episodes terminated, its rewards the task's own: ``mean-return``), and Φ in the
+    ground reward's units, offset to 0 where the task ends and clipped to the episode returns exploration
+    saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``). Everything else (episodes,
+    γ, the DQN) stays ``chosen``'s."""
+    return override(
+        chosen,
+        explore=override(chosen.explore, partitions=(), explore_partitions=(), bounds="auto",
+                         abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES),
+        amdp=AMDPConfig(reward_mode="mean-return", goal=""),
+        shaping=override(chosen.shaping, scale="auto", offset="terminal", clip="returns"),
+    )
+
+
 def task_preset(env: str | EnvSpec, names: tuple[str, ...] | None = None) -> ControlPreset:
     """A Gymnasium task the thesis never used (an id, or the spec of an environment object): every value
-    ours, chosen before any run on such a task. The partitions and the goal are the user's (they depend
-    on the task); the rest are the usual small-control defaults."""
+    ours, chosen before any run on such a task. Nothing is left to the user: the partitions, their bounds,
+    the AMDP's terminal states and Φ's scale and offset come from the rules of :func:`automatic`; the rest
+    are the usual small-control defaults. ``--partitions``, ``--goal`` and the settings still override."""
     spec = env_spec(env, names) if isinstance(env, str) else env
-    return ControlPreset(
+    return automatic(ControlPreset(
         # ours: 200 exploration episodes, each action held for 4 steps — Mountain Car showed that
         # least-count exploration without a repeat dithers in place (docs/readings.md)
         explore=_explore(spec, (), (), episodes=200, action_repeat=4),
-        # ours: −1 per abstract transition, the reward that needs no knowledge of the task's reward scale
-        amdp=AMDPConfig(reward_mode="step-penalty", goal=""),
+        amdp=AMDPConfig(reward_mode="mean-return", goal=""),
         solve=SolveConfig(gamma=0.99),
         shaping=ShapingConfig(omega=1.0),
         # ours: γ 0.99 and α 1e-3 (SB3's and CleanRL's defaults for classic control), ε 1 → 0.05 since a
         # task without a preset gives no reason to start greedy; 300 episodes
         dqn=DQNConfig(episodes=300, learning_rate=1e-3, gamma=0.99, tau=1e-2, epsilon_start=1.0,
                       epsilon_end=0.05),
-    )
+    ))
+
+
+def automatic_preset(env: str, names: tuple[str, ...] | None = None) -> ControlPreset:
+    """The rules of :func:`automatic` on any control task, the thesis's domains included (their budgets of
+    episodes, γ and DQN kept from Table 4.1): what UPSA does there with nothing hand-set."""
+    chosen = PRESETS.get(env)
+    if chosen is None:
+        return task_preset(env, names)
+    return automatic(chosen if names is None else override(chosen, explore=override(chosen.explore, names=names)))
 
 
 # -- Chapter 3: Flag Collection -----------------------------------------------------------------------

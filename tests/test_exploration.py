@@ -25,7 +25,7 @@ def test_exploration_is_seeded():
     fine, coarse = mountain_car_partitions()
     a = explore(gym.make("MountainCar-v0"), fine, coarse, episodes=3, epsilon=0.2, action_repeat=4, seed=7)
     b = explore(gym.make("MountainCar-v0"), fine, coarse, episodes=3, epsilon=0.2, action_repeat=4, seed=7)
-    assert all(np.array_equal(x, y) for x, y in zip(a[:-2], b[:-2]))  # all but the timings
+    assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in a._fields if k != "episode_time")
 
 
 def test_least_count_policy_spreads_actions_evenly_in_one_exploration_state(corridor):

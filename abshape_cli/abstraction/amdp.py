@@ -2,7 +2,8 @@
 
 A(s̄) = {s̄' : s̄ → s̄' was observed}; P is deterministic; the reward of an abstract transition is either
 a step penalty of −1 (Puddle World, Catcher) or the mean ground reward accumulated over it (Mountain
-Car, §4.6.4). Goal states are given by a mask (a predicate on abstract-state centres, §4.2.4).
+Car, §4.6.4). Goal states are given by a mask (a predicate on abstract-state centres, §4.2.4), or, in a
+goal-free AMDP (ours), are the abstract states in which the task terminated (:func:`terminal_states`).
 The AMDP is stored as an edge list sorted by source: ``src``, ``dst``, ``reward``.
 """
 
@@ -65,6 +66,29 @@ def build_amdp(
     # np.unique sorts the keys, so the edges come out sorted by source
     return AMDP(n_states=n_states, src=keys // n_states, dst=keys % n_states, reward=edge_reward,
                 goal=np.asarray(goal, dtype=bool), seen=seen, reward_unit=unit)
+
+
+def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: np.ndarray) -> np.ndarray:
+    """A goal-free AMDP's terminal states (ours): the abstract states in which an exploration episode
+    *terminated*, bool (n_states,). An episode cut by the time limit ends nowhere in particular, so its
+    last abstract state is not terminal. Given to :func:`build_amdp` as its goal mask, with
+    ``mean-return`` rewards: V(s̄) is then the best return of the task's own rewards from s̄ to where the
+    task ends. Where termination is the goal (Mountain Car, Acrobot, Puddle World) the terminal states are
+    the goal's; where it is failure and the rewards are positive (CartPole's +1 a step), V ≥ 0 rises with
+    the reward collected before the end, so the terminal states, fixed at 0, are the lowest, not an
+    attractor. A step penalty would make them the highest, which :meth:`AMDPConfig.require_goal` refuses.
+
+    Example:
+        >>> terminal_states(4, np.array([3, 1, 3]), np.array([True, False, True])).tolist()
+        [False, False, False, True]
+    """
+    episode_end, episode_terminated = np.asarray(episode_end), np.asarray(episode_terminated, dtype=bool)
+    if len(episode_end) != len(episode_terminated):
+        raise ValueError(f"Expect one end per episode, actually: {len(episode_end)} ends, "
+                         f"{len(episode_terminated)} episodes")
+    mask = np.zeros(n_states, dtype=bool)
+    mask[episode_end[episode_terminated]] = True
+    return mask
 
 
 def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:

@@ -42,7 +42,22 @@ class Exploration(NamedTuple):
     episode_time: np.ndarray
     """Seconds since exploration began, at the end of each episode."""
     episode_terminated: np.ndarray
-    """True where the episode ended by termination (the task's goal), not by the time limit."""
+    """True where the episode ended by termination (the task's goal or failure), not by the time limit."""
+    episode_end: np.ndarray = np.empty(0, dtype=np.int64)
+    """Abstract state of each episode's last observation, int64 (n_episodes,): with ``episode_terminated``
+    it says where the task ends, which a goal-free AMDP takes as its terminal abstract states. Empty in an
+    exploration stored before it was recorded (:meth:`from_arrays`); :attr:`has_episode_ends` tells."""
+
+    @classmethod
+    def from_arrays(cls, arrays) -> Exploration:
+        """An exploration from its stored arrays (``transitions.npz``); one stored before ``episode_end`` was
+        recorded loads with it empty."""
+        return cls(**{k: arrays[k] for k in cls._fields if k in arrays})
+
+    @property
+    def has_episode_ends(self) -> bool:
+        """True when ``episode_end`` holds one abstract state per episode."""
+        return len(self.episode_end) == len(self.starts)
 
 
 @dataclass(frozen=True)
@@ -85,7 +100,7 @@ def explore(
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
     src, dst, reward, steps = [], [], [], []
-    starts, returns, lengths, times, terminated_flags = [], [], [], [], []
+    starts, ends, returns, lengths, times, terminated_flags = [], [], [], [], [], []
     z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
     seen = bytearray(partition.n_states)  # coverage, for the stop rule
     is_goal = bytes(stop.goal.astype(np.uint8)) if stop else bytes(partition.n_states)
@@ -133,6 +148,7 @@ def explore(
         lengths.append(ep_length + acc_steps)
         times.append(time.perf_counter() - t0)
         terminated_flags.append(terminated)
+        ends.append(z)  # z is the abstract state of the last observation
         seen_after.append(n_seen)
         if on_episode:
             on_episode(episode + 1)
@@ -143,7 +159,7 @@ def explore(
         reward=np.array(reward, dtype=np.float64), steps=np.array(steps, dtype=np.int64),
         starts=np.array(starts, dtype=np.int64), episode_return=np.array(returns, dtype=np.float64),
         episode_length=np.array(lengths, dtype=np.int64), episode_time=np.array(times, dtype=np.float64),
-        episode_terminated=np.array(terminated_flags, dtype=bool),
+        episode_terminated=np.array(terminated_flags, dtype=bool), episode_end=np.array(ends, dtype=np.int64),
     )
 
 

@@ -107,3 +107,24 @@ def parse_bins(text: str) -> tuple[int, ...]:
     if any(n < 1 for n in bins):
         raise AbshapeError(f"partition '{text}' has a bin count below 1; every count must be a positive integer")
     return bins
+
+
+def auto_bins(d: int, budget: int, *, minimum: int = 2) -> tuple[int, ...]:
+    """Bins per dimension for a ``d``-dimensional state and a budget of about ``budget`` abstract states
+    (ours): the same count n = ⌊budget^(1/d)⌋ on every dimension (a uniform partition knows no reason to
+    cut one dimension finer than another), at least ``minimum``, so that n^d ≤ budget wherever
+    ``minimum``^d ≤ budget. On the thesis's two-dimensional domains a budget of 2 500 gives their 50×50
+    (Table 4.1) and 25 their exploration's 5×5.
+
+    Example:
+        >>> auto_bins(2, 2500), auto_bins(4, 2500), auto_bins(8, 2500), auto_bins(2, 25)
+        ((50, 50), (7, 7, 7, 7), (2, 2, 2, 2, 2, 2, 2, 2), (5, 5))
+    """
+    if d < 1 or budget < 1 or minimum < 1:
+        raise ValueError(f"Expect d, budget and minimum >= 1, actually: {d}, {budget}, {minimum}")
+    n = int(round(budget ** (1.0 / d)))
+    while n > 1 and n ** d > budget:  # floor of the d-th root, safe from floating-point error
+        n -= 1
+    while (n + 1) ** d <= budget:
+        n += 1
+    return (max(n, minimum),) * d

@@ -18,18 +18,25 @@ class AMDPPotential:
     abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
     reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
 
-    Φ(s) = ``scale``·V(Z(s)): 1 is the thesis's potential; :func:`potential_scale` gives the factor of a rule.
+    Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
+    thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
+    those of a rule. Offset and bounds are fixed when the potential is made and kept through the revisions.
     """
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
-                 reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0):
-        self.partition, self.amdp, self.scale = partition, amdp, scale
-        self.values = (scale * values).tolist()  # list indexing is faster than numpy scalar indexing
+                 reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0,
+                 offset: float = 0.0, bounds: tuple[float, float] | None = None):
+        self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
+        self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
         self.revisions = 0
+
+    def _potential(self, values: np.ndarray) -> list[float]:
+        phi = self.scale * (values + self.offset)
+        return (phi if self.bounds is None else np.clip(phi, *self.bounds)).tolist()
 
     def abstract_state(self, obs) -> int:
         return self.partition.index(obs)
@@ -37,7 +44,8 @@ class AMDPPotential:
     def summary(self) -> dict:
         """What the revision did over a training run, for the stage's summary."""
         return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src)),
-                "potential_scale": self.scale}
+                "potential_scale": self.scale, "potential_offset": self.offset,
+                "potential_bounds": None if self.bounds is None else list(self.bounds)}
 
     def value(self, z: int) -> float:
         return self.values[z]
@@ -54,7 +62,7 @@ class AMDPPotential:
         self._known.update(self._pending)
         self._pending.clear()
         solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
-        self.values = (self.scale * solved.values).tolist()
+        self.values = self._potential(solved.values)
         self.revisions += 1
 
 
@@ -68,3 +76,69 @@ def potential_scale(amdp: AMDP, rule: str) -> float:
         raise AbshapeError("this AMDP was stored before its reward unit was recorded, which shaping.scale=auto "
                            "needs; rebuild it (train without --amdp/--solve, or build-amdp --force)")
     return amdp.reward_unit
+
+
+def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_terminated: np.ndarray, rule: str) -> float:
+    """The offset b of Φ = c·(V + b) under ``shaping.offset = rule`` (in V's units): 0 for ``none`` (the
+    thesis); for ``terminal`` minus the mean of V over the abstract states in which exploration episodes
+    terminated (one term per terminated episode), 0 where none terminated (ours).
+
+    Why (PBRS, Ng et al. 1999): the shaping is F = γΦ(s') − Φ(s) with Φ(s') = 0 when s' is terminal, so the
+    step that ends an episode pays −Φ(s), and Φ should be about 0 where the task ends. A solved AMDP whose
+    goal is where the task terminates (Mountain Car, Puddle World, a goal-free AMDP) already has V = 0
+    there, and b is 0 or nearly. Where the goal is not where the task ends (Catcher's goal is the paddle
+    under the fruit, its episodes end when the lives run out) V is negative at the end, and the last step
+    pays the learner +|V|: a bonus for ending, dwarfing the game's own penalty. Shifting by b removes it.
+
+    The shift keeps the optimal policy: on every step that does not end the episode it adds −(1 − γ)·c·b,
+    on the step that ends it −c·b, and from any state these sum, discounted, to −c·b whichever way and
+    whenever the episode ends (and in the limit for one that never ends, γ < 1) — a constant, like any
+    potential with Φ(terminal) = 0. With γ = 1 the non-ending steps add nothing and only ending pays −c·b,
+    so the shift then favours or disfavours ending; the thesis's domains and our defaults have γ < 1.
+    What it changes is learning: the shaped learner is an unshaped one whose Q starts at Φ (Wiewiora
+    2003), and the shift moves that start to agree with the 0 that terminal states have in every update.
+
+    Example:
+        >>> ends, terminated = np.array([2, 2, 0]), np.array([True, True, False])
+        >>> potential_offset(np.array([-5.0, -2.0, -9.0]), ends, terminated, "terminal")
+        9.0
+    """
+    if rule == "none":
+        return 0.0
+    if rule != "terminal":
+        raise ValueError(f"Expect rule in ('none', 'terminal'), actually: {rule!r}")
+    episode_end, episode_terminated = np.asarray(episode_end), np.asarray(episode_terminated, dtype=bool)
+    if len(episode_end) != len(episode_terminated):
+        raise AbshapeError("this exploration was stored before the abstract state of each episode's end was "
+                           "recorded, which shaping.offset=terminal needs; re-explore (explore --force)")
+    ends = episode_end[episode_terminated]
+    return float(-np.asarray(values)[ends].mean()) if len(ends) else 0.0
+
+
+def potential_clip(episode_return: np.ndarray, rule: str) -> tuple[float, float] | None:
+    """The range Φ is clipped to under ``shaping.clip = rule``: None for ``none`` (the thesis); for
+    ``returns`` (ours) from the smallest to the largest episode return the exploration observed, widened to
+    include 0 (the potential of the states where the task ends).
+
+    Why: Φ is the shaped learner's effective initial Q (Wiewiora 2003) and no return the task pays lies
+    outside what its episodes pay, so a Φ beyond that range is an initial Q the learner must unlearn. It
+    arises where the AMDP's rewards are mean ground rewards: V takes the best successor of every abstract
+    state, so two abstract states whose mean rewards into each other sum to more than 0 form a cycle worth
+    r/(1 − γ), though no ground policy can earn it (LunarLander-v3, whose rewards are themselves a
+    potential's differences: V up to 2 562 on seed 100, episodes around −200). Clipping is a potential like
+    any other, so policy invariance holds. Exploration returns are the random-like policy's, so the upper
+    end is low for tasks a learner masters (CartPole: about 50 against 500): states better than any the
+    exploration saw share the top value.
+
+    Example:
+        >>> potential_clip(np.array([-200.0, -120.0, -180.0]), "returns")
+        (-200.0, 0.0)
+    """
+    if rule == "none":
+        return None
+    if rule != "returns":
+        raise ValueError(f"Expect rule in ('none', 'returns'), actually: {rule!r}")
+    returns = np.asarray(episode_return, dtype=np.float64)
+    if not len(returns):
+        return None
+    return float(min(returns.min(), 0.0)), float(max(returns.max(), 0.0))

@@ -1,0 +1,109 @@
+"""Cheap diagnostics of UPSA's potential, no training: explore, build and solve the AMDP for a preset on
+some seeds, and report what the learner would meet.
+
+For each seed: the abstract states seen and terminal; Φ's range; the mean Φ over the abstract states in
+which exploration episodes terminated (the step that ends an episode pays −ω·Φ there); and the local
+maxima of Φ over the partition's grid that are neither goal nor terminal (states whose every grid
+neighbour has a lower potential: a learner following Φ is held there).
+
+    python benchmarks/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
+        [--set shaping.scale=auto ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from abshape_cli.abstraction.amdp import build_amdp, terminal_states
+from abshape_cli.abstraction.bounds import resolve_bounds
+from abshape_cli.abstraction.exploration import explore
+from abshape_cli.abstraction.goal import goal_mask
+from abshape_cli.abstraction.partition import UniformPartition
+from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.config import apply_settings, parse_seeds, parse_settings
+from abshape_cli.envs import make_env
+from abshape_cli.presets import automatic_preset, preset
+from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
+
+
+def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[int, int]:
+    """(strict, plateau): states not in ``exempt`` whose potential is above every face neighbour's in the
+    grid (strict), or at least every neighbour's with one equal and some neighbour lower (plateau)."""
+    v = phi.reshape(grid)
+    above = np.ones(v.shape, dtype=bool)
+    at_least = np.ones(v.shape, dtype=bool)
+    some_lower = np.zeros(v.shape, dtype=bool)
+    for axis in range(v.ndim):
+        for shift in (1, -1):
+            rolled = np.roll(v, shift, axis=axis)
+            edge = [slice(None)] * v.ndim
+            edge[axis] = 0 if shift == 1 else -1
+            rolled[tuple(edge)] = -np.inf  # no neighbour beyond the grid's edge
+            above &= v > rolled
+            at_least &= v >= rolled
+            some_lower |= v > rolled
+    free = ~exempt.reshape(grid)
+    strict = above & free
+    plateau = at_least & ~above & some_lower & free
+    return int(strict.sum()), int(plateau.sum())
+
+
+def diagnose(chosen, seed: int) -> dict:
+    cfg = chosen.explore
+    t0 = time.perf_counter()
+    (low, high), record = resolve_bounds(cfg, seed, make_env(cfg.env))
+    partition = UniformPartition(low, high, cfg.abstract_bins, cfg.names)
+    explore_partition = UniformPartition(low, high, cfg.exploration_bins, cfg.names)
+    result = explore(make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
+                     action_repeat=cfg.action_repeat, seed=seed)
+    n = partition.n_states
+    ends = terminal_states(n, result.episode_end, result.episode_terminated)
+    goal = ends if chosen.amdp.goal_free else goal_mask(chosen.amdp.goal, partition.names, partition.centres())
+    amdp = build_amdp(n, result.src, result.dst, result.reward, result.starts, goal, chosen.amdp.reward_mode)
+    solved = value_iteration(amdp, chosen.solve.gamma, tol=chosen.solve.tol, unseen=chosen.solve.unseen,
+                             grid=partition.bins)
+    scale = potential_scale(amdp, chosen.shaping.scale)
+    offset = potential_offset(solved.values, result.episode_end, result.episode_terminated, chosen.shaping.offset)
+    phi = scale * (solved.values + offset)
+    clip = potential_clip(result.episode_return, chosen.shaping.clip)
+    if clip is not None:
+        phi = np.clip(phi, *clip)
+    omega = chosen.shaping.omega
+    terminated = result.episode_terminated
+    end_phi = phi[result.episode_end[terminated]]
+    strict, plateau = local_maxima(phi, partition.bins, goal | ends)
+    seen_strict, _ = local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, goal | ends | ~amdp.seen)
+    return {
+        "seed": seed, "bins": list(partition.bins), "bounds": record["source"],
+        "low": [round(x, 3) for x in low], "high": [round(x, 3) for x in high],
+        "states_seen": int(amdp.seen.sum()), "states": n, "terminal_states": int(ends.sum()),
+        "goal_states_reached": int((goal & amdp.seen).sum()), "reach_goal": int(solved.reaches_goal.sum()),
+        "episodes_terminated": int(terminated.sum()), "episodes": len(terminated),
+        "explore_return_mean": float(result.episode_return.mean()),
+        "scale": scale, "offset": offset, "phi_min": float(phi.min()), "phi_max": float(phi.max()),
+        "phi_seen_min": float(phi[amdp.seen].min()), "phi_seen_max": float(phi[amdp.seen].max()),
+        "termination_shaping_mean": float(-omega * end_phi.mean()) if len(end_phi) else None,
+        "local_maxima_strict": strict, "local_maxima_plateau": plateau, "local_maxima_seen_strict": seen_strict,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--env", required=True)
+    parser.add_argument("--seeds", default="100-104")
+    parser.add_argument("--automatic", action="store_true", help="the automatic rules (automatic_preset)")
+    parser.add_argument("--set", action="append", default=[], dest="settings")
+    args = parser.parse_args()
+    chosen = automatic_preset(args.env) if args.automatic else preset(args.env)
+    chosen = apply_settings(chosen, parse_settings(args.settings))
+    for seed in parse_seeds(None, args.seeds):
+        print(json.dumps(diagnose(chosen, seed)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
