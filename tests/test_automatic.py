@@ -1,0 +1,299 @@
+"""UPSA with nothing hand-set: bounds from visited states, partitions from a budget, the goal-free AMDP,
+Φ's offset and clip — and the thesis presets untouched by them."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from abshape_cli.abstraction.amdp import build_amdp, terminal_states
+from abshape_cli.abstraction.bounds import choose_bounds, observed_states, resolve_bounds, robust_range
+from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
+from abshape_cli.abstraction.partition import UniformPartition, auto_bins
+from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.config import AMDPConfig, ExploreConfig, ShapingConfig, apply_settings
+from abshape_cli.errors import AbshapeError
+from abshape_cli.presets import PRESETS, automatic_preset, task_preset
+from abshape_cli.shaping.amdp_potential import AMDPPotential, potential_clip, potential_offset
+from abshape_cli.shaping.wrapper import PotentialShaping
+
+# -- bounds from data --------------------------------------------------------------------------------
+
+
+def test_lunar_lander_declared_bounds_leave_most_bins_empty_and_auto_replaces_them():
+    cfg = dataclasses.replace(task_preset("LunarLander-v3").explore, range_episodes=5)
+    (low, high), record = resolve_bounds(cfg, 100, gym.make("LunarLander-v3"))
+    assert record["rule"] == "auto"
+    declared = np.array(cfg.high) - np.array(cfg.low)
+    chosen = np.array(high) - np.array(low)
+    for i in (2, 3, 4):  # velocities ±10 and the angle ±2π: the visited range is a small part
+        assert record["source"][i] == "observed"
+        assert chosen[i] < declared[i] / cfg.bounds_ratio
+    assert record["source"][6:] == ["declared", "declared"]  # the leg contacts' 0 … 1 is what they visit
+    # most of the declared velocity bins would hold nothing a random episode visits
+    states = observed_states(gym.make("LunarLander-v3"), episodes=5, seed=100, action_repeat=cfg.action_repeat)
+    declared_bins = np.floor((states[:, 2] + 10.0) / 20.0 * 10).astype(int)
+    assert len(np.unique(declared_bins)) <= 4  # of 10
+
+
+def test_declared_rule_is_exactly_the_old_resolution():
+    cartpole = dataclasses.replace(task_preset("CartPole-v1").explore, bounds="declared")
+    assert not cartpole.bounded  # its velocities are unbounded
+    (low, high), record = resolve_bounds(cartpole, 3, gym.make("CartPole-v1"))
+    seen_low, seen_high = observed_range(gym.make("CartPole-v1"), episodes=cartpole.range_episodes, seed=3)
+    assert low == (cartpole.low[0], float(seen_low[1]), cartpole.low[2], float(seen_low[3]))
+    assert high == (cartpole.high[0], float(seen_high[1]), cartpole.high[2], float(seen_high[3]))
+    assert record["source"] == ["declared", "observed", "declared", "observed"]
+    for name, chosen in PRESETS.items():  # bounded: the declared box, nothing run
+        assert resolve_bounds(chosen.explore, 0, gym.make(name))[0] == (chosen.explore.low, chosen.explore.high)
+
+
+def test_a_none_bound_takes_the_observed_range_and_a_tight_declared_one_is_kept():
+    seen_low, seen_high = np.array([-0.5, -3.0, 0.0]), np.array([0.5, 3.0, 1.0])
+    (low, high), source = choose_bounds((None, -100.0, 0.0), (None, 100.0, 1.5), seen_low, seen_high,
+                                        rule="auto", ratio=2.5)
+    assert (low, high) == ((-0.5, -3.0, 0.0), (0.5, 3.0, 1.5))
+    assert source == ("observed", "observed", "declared")
+    (low, _), source = choose_bounds((None, -100.0, 0.0), (None, 100.0, 1.5), seen_low, seen_high,
+                                     rule="declared", ratio=2.5)
+    assert low == (-0.5, -100.0, 0.0) and source == ("declared",) * 3
+
+
+def test_robust_range_ignores_a_rare_excursion_and_widens_by_the_margin():
+    states = np.c_[np.r_[np.linspace(-1, 1, 999), 50.0], np.ones(1000), np.r_[np.zeros(995), np.ones(5)]]
+    low, high = robust_range(states, quantile=0.01, margin=0.1)
+    assert high[0] < 1.3 and low[0] < -1.0  # the excursion to 50 is cut, the margin widens
+    assert low[1] < 1.0 < high[1]  # a constant column still gets a width
+    assert low[2] <= 0.0 and high[2] >= 1.0  # a rare flag: quantiles coincide, its min and max are used
+
+
+# -- partitions from a budget ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("d", "budget", "bins"), [(2, 2500, (50, 50)), (4, 2500, (7, 7, 7, 7)), (6, 2500, (3,) * 6),
+                                                   (8, 2500, (2,) * 8), (2, 25, (5, 5)), (3, 1000, (10, 10, 10)),
+                                                   (4, 25, (2, 2, 2, 2)), (20, 100, (2,) * 20)])
+def test_auto_bins(d, budget, bins):
+    assert auto_bins(d, budget) == bins
+    if 2 ** d <= budget:
+        assert np.prod(bins) <= budget < np.prod([b + 1 for b in bins])
+
+
+def test_partitions_come_from_the_budgets_unless_given():
+    cfg = task_preset("CartPole-v1").explore
+    assert cfg.partitions == () and cfg.abstract_bins == (7, 7, 7, 7) and cfg.exploration_bins == (2, 2, 2, 2)
+    cfg.require_partitions()  # nothing to give
+    given = dataclasses.replace(cfg, partitions=(4, 5, 6, 7))
+    assert given.abstract_bins == (4, 5, 6, 7)
+    fine = dataclasses.replace(cfg, abstract_states=16, explore_states=2500)
+    assert fine.exploration_bins == (2, 2, 2, 2)  # never finer than the abstract partition
+    with pytest.raises(AbshapeError, match="no preset partition"):
+        dataclasses.replace(cfg, abstract_states=0).require_partitions()
+    with pytest.raises(AbshapeError, match="abstract_states"):
+        apply_settings(task_preset("CartPole-v1"), {"explore.abstract_states": "-1"})
+    with pytest.raises(AbshapeError, match="explore.bounds"):
+        apply_settings(task_preset("CartPole-v1"), {"explore.bounds": "guess"})
+
+
+# -- the goal-free AMDP ------------------------------------------------------------------------------
+
+
+def test_exploration_records_where_each_episode_ended():
+    env = gym.make("CartPole-v1", max_episode_steps=10)  # some episodes fall, some are cut at 10 steps
+    partition = UniformPartition((-2.4, -3.0, -0.21, -3.0), (2.4, 3.0, 0.21, 3.0), (3, 3, 5, 3),
+                                 ("x", "v", "angle", "w"))
+    coarse = UniformPartition(partition.low, partition.high, (1, 1, 2, 1), partition.names)
+    result = explore(env, partition, coarse, episodes=40, epsilon=1.0, action_repeat=4, seed=1)
+    assert result.has_episode_ends and result.episode_end.dtype == np.int64
+    assert result.episode_terminated.any() and not result.episode_terminated.all()
+    mask = terminal_states(partition.n_states, result.episode_end, result.episode_terminated)
+    fell = set(result.episode_end[result.episode_terminated].tolist())
+    assert set(np.flatnonzero(mask).tolist()) == fell
+    angle_bin = (np.flatnonzero(mask) // 3) % 5
+    assert set(angle_bin.tolist()) <= {0, 4}  # CartPole falls at the angle's edge bins
+    # a state where only time-cut episodes ended is not terminal
+    cut_only = set(result.episode_end[~result.episode_terminated].tolist()) - fell
+    assert not mask[list(cut_only)].any()
+
+
+def test_old_explorations_load_without_episode_ends():
+    arrays = {k: np.zeros(2, dtype=np.int64) for k in Exploration._fields if k != "episode_end"}
+    old = Exploration.from_arrays(arrays)
+    assert not old.has_episode_ends and len(old.episode_end) == 0
+    with pytest.raises(AbshapeError, match="re-explore"):
+        potential_offset(np.zeros(3), old.episode_end, old.episode_terminated, "terminal")
+
+
+def chain(reward_per_step: float, reward_mode: str):
+    """A CartPole-like AMDP: from state 1 the pole falls into state 0 (where the episodes terminate),
+    from 2 it can only go to 1, from 3 it can go to 2 or to 4, and 3 ⇄ 4 keeps it up. Each abstract
+    transition takes 3 ground steps at ``reward_per_step``."""
+    src = np.array([1, 2, 3, 3, 4])
+    dst = np.array([0, 1, 2, 4, 3])
+    reward = np.full(len(src), 3 * reward_per_step)
+    ends, terminated = np.array([0, 0, 0]), np.array([True, True, True])
+    goal = terminal_states(5, ends, terminated)
+    return build_amdp(5, src, dst, reward, np.array([3]), goal, reward_mode)
+
+
+def test_goal_free_amdp_ranks_surviving_states_above_the_fall_under_positive_rewards():
+    v = value_iteration(chain(+1.0, "mean-return"), 0.9).values
+    assert v[0] == 0.0  # the terminal state: the lowest, not an attractor
+    assert v[1] == pytest.approx(3.0) and v[2] == pytest.approx(3.0 + 0.9 * 3.0)  # the sooner it must fall, the lower
+    assert v[3] == pytest.approx(30.0, abs=1e-3) and v[4] == pytest.approx(v[3])  # kept up: 3 / (1 − γ)
+    # a step penalty would turn the fall into the best state: refused without a goal
+    penalty = value_iteration(chain(+1.0, "step-penalty"), 0.9).values
+    assert penalty[0] == penalty.max() and penalty[1] > penalty[2]
+    with pytest.raises(AbshapeError, match="mean-return"):
+        AMDPConfig(reward_mode="step-penalty", goal="").require_goal("CartPole-v1")
+    AMDPConfig(reward_mode="mean-return", goal="").require_goal("CartPole-v1")
+
+
+def test_goal_free_amdp_of_a_goal_task_has_its_best_states_at_the_goal():
+    # Mountain Car-like: −1 a step, the episodes end at the goal (state 0)
+    v = value_iteration(chain(-1.0, "mean-return"), 0.99).values
+    assert v[0] == 0.0 and np.all(np.diff(v) < 0)  # the goal the highest, the farther the lower
+
+
+# -- Φ's offset and clip -----------------------------------------------------------------------------
+
+
+class Tabular:
+    """A potential over CartPole's pole angle (5 bins), V given per bin."""
+
+    def __init__(self, values):
+        self.values = list(values)
+
+    def abstract_state(self, obs):
+        return int(np.clip((obs[2] + 0.21) / 0.42 * 5, 0, 4))
+
+    def value(self, z):
+        return self.values[z]
+
+    def observe(self, *args):
+        pass
+
+    def end_episode(self):
+        pass
+
+
+def shaped_return(values, gamma, seed, actions):
+    env = PotentialShaping(gym.make("CartPole-v1"), Tabular(values), gamma=gamma)
+    env.reset(seed=seed)
+    total, discount = 0.0, 1.0
+    for action in actions:
+        _, reward, terminated, truncated, info = env.step(action)
+        total += discount * info["shaping"]
+        discount *= gamma
+        if terminated or truncated:
+            return total, terminated
+    raise AssertionError("the episode did not end")
+
+
+def test_an_offset_shifts_every_shaped_return_by_the_same_constant():
+    values = np.array([-5.0, -2.0, -1.0, -2.5, -4.0])
+    for seed, actions in ((0, [1] * 50), (1, [0] * 50), (2, [0, 1] * 10 + [1] * 40)):
+        plain, terminated = shaped_return(values, 0.95, seed, actions)
+        shifted, _ = shaped_return(values + 7.0, 0.95, seed, actions)
+        assert terminated
+        assert shifted == pytest.approx(plain - 7.0)  # −b from the start state, whichever way it ended
+
+
+def test_terminal_offset_makes_phi_zero_on_average_where_the_task_ends():
+    values = np.array([-6.0, -1.0, 0.0, -4.0])
+    ends, terminated = np.array([0, 3, 0, 1]), np.array([True, True, True, False])
+    b = potential_offset(values, ends, terminated, "terminal")
+    assert b == pytest.approx(16.0 / 3)
+    assert np.mean((values + b)[ends[terminated]]) == pytest.approx(0.0)
+    assert potential_offset(values, ends, terminated, "none") == 0.0
+    assert potential_offset(values, ends, np.zeros(4, dtype=bool), "terminal") == 0.0  # nothing terminated
+
+
+def test_without_the_offset_a_failure_ending_pays_a_bonus_and_with_it_none():
+    # Catcher-like: the goal is not where the episode ends; V < 0 at the ends, so the last step pays −Φ > 0
+    values = np.array([-8.0, -8.0, -3.0, 0.0, -3.0])
+    ends, terminated = np.array([0, 1, 0]), np.array([True, True, True])
+    bonus = -values[ends].mean()
+    assert bonus > 0
+    b = potential_offset(values, ends, terminated, "terminal")
+    assert -(values + b)[ends].mean() == pytest.approx(0.0)
+
+
+def test_clip_bounds_phi_by_the_exploration_returns_and_keeps_it_through_revisions():
+    assert potential_clip(np.array([-3.0, 12.0, 40.0]), "returns") == (-3.0, 40.0)
+    assert potential_clip(np.array([-200.0, -150.0]), "returns") == (-200.0, 0.0)
+    assert potential_clip(np.array([5.0]), "none") is None
+    amdp = build_amdp(3, np.array([1, 2, 1]), np.array([0, 1, 2]), np.array([50.0, 50.0, 50.0]), np.array([2]),
+                      np.array([True, False, False]), "mean-return")
+    solved = value_iteration(amdp, 0.9)
+    assert solved.values.max() > 100  # a positive cycle 1 ⇄ 2
+    partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
+    phi = AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
+                        tol=1e-9, revise=True, offset=0.0, bounds=(0.0, 60.0))
+    assert max(phi.values) == 60.0 and phi.value(0) == 0.0
+    phi.observe(0, 2, 1.0, 1, False)
+    phi.end_episode()
+    assert phi.revisions == 1 and max(phi.values) == 60.0
+    assert phi.summary()["potential_bounds"] == [0.0, 60.0]
+
+
+# -- the presets ------------------------------------------------------------------------------------
+
+THESIS = {  # the stage configurations the thesis presets had before the automatic rules existed
+    "MountainCar-v0": {"explore": {"env": "MountainCar-v0", "partitions": [50, 50], "explore_partitions": [5, 5], "episodes": 500, "action_repeat": 64, "names": ["position", "velocity"], "low": [-1.2, -0.07], "high": [0.6, 0.07], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "mean-return", "goal": "position > 0.5"}, "solve": {"gamma": 0.995, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
+    "abshape/PuddleWorld-v0": {"explore": {"env": "abshape/PuddleWorld-v0", "partitions": [50, 50], "explore_partitions": [5, 5], "episodes": 1000, "action_repeat": 64, "names": ["x", "y"], "low": [0.0, 0.0], "high": [1.0, 1.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "x > 0.9 and y > 0.9"}, "solve": {"gamma": 0.99, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
+    "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
+}
+TODAYS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0},
+                    "shaping": {"offset": "none", "clip": "none"}}
+"""The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
+
+
+@pytest.mark.parametrize("env", sorted(THESIS))
+def test_thesis_presets_keep_their_configuration(env):
+    chosen = PRESETS[env]
+    for section, old in THESIS[env].items():
+        now = json.loads(json.dumps(dataclasses.asdict(getattr(chosen, section))))
+        added = {k: v for k, v in now.items() if k not in old}
+        assert {k: now[k] for k in old} == old
+        # what is added either is at today's behaviour or tunes a rule the preset does not use
+        for key, value in TODAYS_BEHAVIOUR.get(section, {}).items():
+            assert added.pop(key) == value
+        assert set(added) <= {"bounds_quantile", "bounds_margin", "bounds_ratio"}
+    assert chosen.explore.abstract_bins == chosen.explore.partitions
+    assert chosen.explore.exploration_bins == chosen.explore.explore_partitions
+
+
+@pytest.mark.parametrize("env", [*sorted(THESIS), "CartPole-v1", "Acrobot-v1"])
+def test_automatic_rules_need_nothing_hand_set(env):
+    chosen = automatic_preset(env)
+    assert chosen.amdp.goal_free and chosen.amdp.reward_mode == "mean-return"
+    assert chosen.explore.bounds == "auto" and chosen.explore.partitions == ()
+    assert chosen.shaping == ShapingConfig(omega=chosen.shaping.omega, scale="auto", offset="terminal", clip="returns")
+    chosen.explore.require_partitions()
+    chosen.amdp.require_goal(env)
+    d = len(chosen.explore.names)
+    assert chosen.explore.abstract_bins == auto_bins(d, 2500)
+    if env in THESIS:  # the thesis's budgets of episodes, γ and DQN stay
+        assert chosen.explore.episodes == PRESETS[env].explore.episodes and chosen.dqn == PRESETS[env].dqn
+        assert chosen.solve == PRESETS[env].solve
+
+
+def test_task_preset_is_the_automatic_one_and_user_settings_still_override():
+    assert task_preset("CartPole-v1") == automatic_preset("CartPole-v1")
+    chosen = apply_settings(task_preset("CartPole-v1"), {"explore.partitions": "4,4,4,4", "amdp.goal": "x0 > 0",
+                                                         "amdp.reward_mode": "step-penalty"})
+    assert chosen.explore.abstract_bins == (4, 4, 4, 4) and not chosen.amdp.goal_free
+    chosen.amdp.require_goal("CartPole-v1")
+
+
+def test_explore_config_still_validates_its_bounds_fields():
+    base = task_preset("CartPole-v1").explore
+    for bad in ({"bounds_quantile": 0.5}, {"bounds_margin": -0.1}, {"bounds_ratio": 0.5}):
+        with pytest.raises(AbshapeError):
+            dataclasses.replace(base, **bad)
+    assert isinstance(base, ExploreConfig)
