@@ -54,11 +54,13 @@ def test_an_abstraction_function_of_ones_own_and_its_goal_predicate(corridor):
     env = gym.wrappers.TimeLimit(corridor(6), 30)
     potential = abshape.upsa_potential(env, goal=lambda z: z == 2, abstract_state=lambda obs: int(obs[0]) // 2,
                                        n_states=3, explore_episodes=10, action_repeat=1, reward_mode="step-penalty")
-    assert [potential.value(z) for z in range(3)] == pytest.approx([-1.99, -1.0, 0.0])
+    # V in abstract steps (Φ = scale·V: a task without a preset puts V into the ground reward's units)
+    assert [potential.value(z) / potential.scale for z in range(3)] == pytest.approx([-1.99, -1.0, 0.0])
     shaped = abshape.shaped(env, potential, omega=2.0)
     shaped.reset(seed=0)
     _, reward, *_, info = shaped.step(1)
-    assert info["raw_reward"] == -1.0 and reward == pytest.approx(-1.0 + 2.0 * (0.99 * -1.99 + 1.99))
+    c = potential.scale
+    assert info["raw_reward"] == -1.0 and reward == pytest.approx(-1.0 + 2.0 * c * (0.99 * -1.99 + 1.99))
 
 
 def test_mrl_and_the_errors_a_user_can_make(tmp_path):
