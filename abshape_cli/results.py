@@ -1,6 +1,6 @@
 """Reading results out of the run store: metrics, learning curves, figures, tables and exports.
 
-The writers are :mod:`abshape_cli.stages`; this module only reads (it changes for other reasons: a new
+The writers are :mod:`abshape_cli.pipeline.writing`; this module only reads (it changes for other reasons: a new
 figure, a new table). The figures themselves are drawn by :mod:`abshape_cli.report`.
 """
 

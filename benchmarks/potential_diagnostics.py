@@ -25,7 +25,7 @@ from abshape_cli.abstraction.goal import goal_mask
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
-from abshape_cli.envs import make_env
+from abshape_cli.envs.make import make_env
 from abshape_cli.presets import automatic_preset, preset
 from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
 

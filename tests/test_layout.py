@@ -66,7 +66,7 @@ def test_flag_collection_has_a_step_limit_that_can_be_changed():
 
 def test_qlambda_ends_episodes_at_the_step_limit():
     from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
-    from abshape_cli.envs import make_env
+    from abshape_cli.envs.make import make_env
 
     env = make_env(env_id("Big"), max_episode_steps=50)  # Big's first episodes take thousands of steps
     result = train_qlambda(env, QLambdaConfig(episodes=3), seed=0)

@@ -158,7 +158,7 @@ def test_a_stage_whose_process_was_killed_is_taken_over_at_once(tmp_path):
 
 HARNESS = """
 import sys
-import abshape_cli.stages  # torch and the rest: imported before the two start together
+import abshape_cli.pipeline.stages  # torch and the rest: imported before the two start together
 from abshape_cli.cli import app
 print("ready", flush=True)
 sys.stdin.readline()
