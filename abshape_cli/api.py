@@ -28,12 +28,13 @@ import gymnasium as gym
 import numpy as np
 
 from abshape_cli.abstraction.partition import StateAbstraction, UniformPartition
-from abshape_cli.config import ControlPreset, apply_settings, override
-from abshape_cli.envs import EnvSpec, env_spec
-from abshape_cli.errors import AbshapeError
+from abshape_cli.config import SHAPE_ON, ControlPreset, apply_settings, check_omega, override
+from abshape_cli.envs import EnvSpec, env_family, env_spec
+from abshape_cli.errors import AbshapeError, check
 from abshape_cli.pipeline.records import Upstream
-from abshape_cli.presets import preset, task_preset
+from abshape_cli.presets import automatic_preset, preset, task_preset
 from abshape_cli.shaping import AMDPPotential, MRLPotential, Potential, PotentialShaping
+from abshape_cli.shaping.wrapper import check_discount, with_episode_statistics
 
 STORE_DEFAULT = "default"
 """``store=STORE_DEFAULT``: the CLI's store (``./abshape-runs`` or ``$ABSHAPE_STORE``)."""
@@ -54,27 +55,34 @@ class FunctionAbstraction:
         return {"type": "function", "n_states": self.n_states}
 
 
-def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool], partitions: tuple[int, ...] | None = None,
-                   explore_partitions: tuple[int, ...] | None = None, names: tuple[str, ...] | None = None,
-                   explore_episodes: int | None = None, action_repeat: int | None = None, gamma: float | None = None,
-                   reward_mode: str | None = None, seed: int = 0, settings: dict | None = None,
+def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool] | None = None,
+                   partitions: tuple[int, ...] | None = None, explore_partitions: tuple[int, ...] | None = None,
+                   names: tuple[str, ...] | None = None, explore_episodes: int | None = None,
+                   action_repeat: int | None = None, gamma: float | None = None, reward_mode: str | None = None,
+                   seed: int = 0, settings: dict | None = None, automatic: bool = False,
                    abstract_state: Callable[[np.ndarray], int] | None = None, n_states: int | None = None,
                    store: str | Path | None = STORE_DEFAULT, revise: bool = True) -> AMDPPotential:
     """UPSA's potential for ``env`` (thesis Chapter 4): explore, build the AMDP, solve it.
 
     ``env`` is a registered id (its preset, Table 4.1 for the thesis's domains, gives every value not
-    given here) or an environment object (an id's defaults are then used where it has a spec). ``goal``
-    is a goal expression on abstract-state centres (``"position > 0.5"``), or, with ``abstract_state``,
-    a predicate on abstract-state indices. ``settings`` are ``--set``-style keys (``{"solve.tol": 1e-8}``).
+    given here) or an environment object (an id's defaults are then used where it has a spec). A task
+    without a thesis preset needs nothing more: its partition, bounds, terminal states and Φ's scale
+    come from UPSA's automatic rules (docs/upsa.md), which ``automatic=True`` applies to the thesis's
+    domains too. ``goal`` replaces them with a goal expression on abstract-state centres
+    (``"position > 0.5"``), or, with ``abstract_state``, a predicate on abstract-state indices.
+    ``settings`` are ``--set``-style keys (``{"solve.tol": 1e-8}``).
     """
-    cfg = _preset(env, names)
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(f"upsa_potential() needs an environment id or a Gymnasium environment, got {env!r}")
+    cfg = _preset(env, names, automatic)
+    goal_text = goal if isinstance(goal, str) else None
     cfg = override(cfg, explore=override(cfg.explore, partitions=partitions, explore_partitions=explore_partitions,
                                          episodes=explore_episodes, action_repeat=action_repeat),
-                   amdp=override(cfg.amdp, goal=goal if isinstance(goal, str) else None, reward_mode=reward_mode),
+                   amdp=override(cfg.amdp, goal=goal_text, reward_mode=reward_mode),
                    solve=override(cfg.solve, gamma=gamma), shaping=override(cfg.shaping, revise=revise))
     cfg = apply_settings(cfg, settings or {})
-    if isinstance(env, str) and store is not None and abstract_state is None and isinstance(goal, str):
-        return load_potential(_stored_solve(env, cfg, seed, store), store=store, revise=revise)
+    if isinstance(env, str) and store is not None and abstract_state is None and not callable(goal):
+        return _stored(env, cfg, seed, store)
     return _in_memory(env, cfg, seed, goal, abstract_state, n_states)
 
 
@@ -102,13 +110,52 @@ def mrl_potential(env: str | gym.Env, *, partitions: tuple[int, ...], gamma: flo
 
 
 def shaped(env: gym.Env, potential: Potential, *, omega: float = 1.0, gamma: float | None = None,
-           shape_on: str = "every-step") -> PotentialShaping:
-    """``env`` whose reward is r + ω(γΦ(s') − Φ(s)), γ the potential's own unless given; the raw reward
-    stays in ``info["raw_reward"]``."""
-    discount = gamma if gamma is not None else getattr(potential, "gamma", None)
-    if discount is None:
+           shape_on: str = "every-step", allow_discount: bool = False,
+           episode_statistics: bool = True) -> PotentialShaping:
+    """``env`` whose reward is r + ω(γΦ(s') − Φ(s)); the raw reward stays in ``info["raw_reward"]``.
+
+    ``gamma`` is the learner's discount: PBRS keeps the optimal policy only when it is the potential's,
+    so another one is refused (``allow_discount``: only warned about); left out, the potential's own is
+    used. With ``episode_statistics`` the episode statistics are recorded *inside* the shaping
+    (:func:`~abshape_cli.shaping.wrapper.with_episode_statistics`), so that what a library logs as the
+    episode return (SB3's ``ep_rew_mean``, Gymnasium's ``RecordEpisodeStatistics``) is the task's own."""
+    if not isinstance(env, gym.Env):
+        raise TypeError(f"shaped() needs a Gymnasium environment, got {type(env).__name__}")
+    if not all(callable(getattr(potential, name, None)) for name in ("abstract_state", "value")):
+        raise TypeError(f"shaped() needs a potential (upsa_potential, load_potential, mrl_potential or one with "
+                        f"abstract_state(obs) and value(z)), got {type(potential).__name__}")
+    check_omega(_number(omega, "omega"))
+    own = getattr(potential, "gamma", None)
+    if gamma is None and own is None:
         raise AbshapeError("this potential has no γ of its own; give shaped(..., gamma=...)")
-    return PotentialShaping(env, potential, gamma=discount, omega=omega, shape_on=shape_on)
+    discount = _number(gamma if gamma is not None else own, "gamma")
+    check(0.0 < discount <= 1.0, "0 < gamma <= 1", discount)
+    if gamma is not None and own is not None:
+        check_discount(discount, own, allow=allow_discount)
+    check(shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", shape_on)
+    _check_observations(env, potential)
+    inner = with_episode_statistics(env) if episode_statistics else env
+    return PotentialShaping(inner, potential, gamma=discount, omega=float(omega), shape_on=shape_on)
+
+
+def _number(value, name: str) -> float:
+    """A real number (not text, not a bool), finite."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    if not np.isfinite(value):
+        raise ValueError(f"Expect a finite {name}, actually: {value}")
+    return float(value)
+
+
+def _check_observations(env: gym.Env, potential: Potential) -> None:
+    """The environment's observations must be the ones the potential's partition cuts: as many dimensions."""
+    partition = getattr(potential, "partition", None)
+    names = getattr(partition, "names", None)
+    space = env.observation_space
+    if names and isinstance(space, gym.spaces.Box) and space.shape != (len(names),):
+        raise AbshapeError(f"this potential's abstract states cut {len(names)} dimensions ({', '.join(names)}) "
+                           f"but the environment's observations have shape {space.shape}: give the environment "
+                           "the potential was made for")
 
 
 def lpsa_shaped(env: gym.Env, abstract_agent_id: str, *, omega: float = 2.5e-3,
@@ -132,9 +179,10 @@ def lpsa_shaped(env: gym.Env, abstract_agent_id: str, *, omega: float = 2.5e-3,
 
 # -- helpers ------------------------------------------------------------------------------------------
 
-def _preset(env: str | gym.Env, names: tuple[str, ...] | None) -> ControlPreset:
+def _preset(env: str | gym.Env, names: tuple[str, ...] | None, automatic: bool) -> ControlPreset:
     if isinstance(env, str):
-        chosen = preset(env, names=names)
+        automatic = automatic and env_family(env) == "control"
+        chosen = automatic_preset(env, names) if automatic else preset(env, names=names)
         if not isinstance(chosen, ControlPreset):
             raise AbshapeError(f"{env} is not a control task; UPSA's potential needs a Box observation")
         return chosen
@@ -148,6 +196,8 @@ def _spec_of(env: str | gym.Env):
     space = env.observation_space
     if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
         raise AbshapeError(f"UPSA needs a flat Box observation, got {space}")
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise AbshapeError(f"UPSA explores and shapes over discrete actions, got {env.action_space}")
 
     def bound(v):
         return float(v) if np.isfinite(v) else None
@@ -156,20 +206,24 @@ def _spec_of(env: str | gym.Env):
                    tuple(bound(v) for v in space.low), tuple(bound(v) for v in space.high))
 
 
-def _stored_solve(env: str, cfg: ControlPreset, seed: int, store: str | Path) -> str:
-    """Run or reuse the CLI's explore → amdp → solve stages; the solve stage's id."""
+def _stored(env: str, cfg: ControlPreset, seed: int, store: str | Path) -> AMDPPotential:
+    """Run or reuse the CLI's explore → amdp → solve stages, checked before the store is opened (and so
+    created); the potential from what they stored."""
+    from abshape_cli.pipeline.loaders import load
     from abshape_cli.pipeline.stages import check_upstream_stage, run_stage
+    from abshape_cli.pipeline.training import upsa_potential as potential_of
     from abshape_cli.store import open_store
 
-    check_upstream_stage("explore", cfg)  # before the store is opened, and so created
+    check_upstream_stage("explore", cfg)
     check_upstream_stage("amdp", cfg)
     run_store = open_store(None if store == STORE_DEFAULT else store)
     explored = run_stage(run_store, "explore", cfg, seed)
     built = run_stage(run_store, "amdp", cfg, parent=explored["id"])
-    return run_stage(run_store, "solve", cfg, parent=built["id"])["id"]
+    solved = run_stage(run_store, "solve", cfg, parent=built["id"])
+    return potential_of(cfg, load(run_store, solved["id"], "solve")[1])
 
 
-def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Callable[[int], bool],
+def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Callable[[int], bool] | None,
                abstract_state: Callable[[np.ndarray], int] | None, n_states: int | None) -> AMDPPotential:
     """The same three stages, their checks included, computed in memory: on an environment object, or with
     an abstraction of your own (``abstract_state`` over ``n_states``, ``goal`` a predicate on them)."""
@@ -190,7 +244,7 @@ def _in_memory(env: str | gym.Env, cfg: ControlPreset, seed: int, goal: str | Ca
         function = FunctionAbstraction(abstract_state, n_states)
         abstraction, goals = (function, function), np.array([bool(goal(z)) for z in range(n_states)])
     else:
-        if not isinstance(goal, str):
+        if callable(goal):
             raise AbshapeError("a goal predicate on abstract states needs abstract_state=; on a partition give "
                                "a goal expression, e.g. goal=\"x0 > 0.5\"")
         check_explore(cfg, Upstream())

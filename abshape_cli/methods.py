@@ -105,7 +105,7 @@ def _qlambda_label(config: dict) -> str:
     return {"none": "Q(λ)", "rooms": "rooms"}.get(amdp["abstraction"], f"{amdp['tile']}×{amdp['tile']} tiles")
 
 
-_MRL_TILES = ("explore.partitions", "explore.names", "explore.low", "explore.high")
+_MRL_TILES = ("explore.partitions", "explore.abstract_states", "explore.names", "explore.low", "explore.high")
 """MRL's coarse tiles are the preset's abstract partition, "the same way that we do" (thesis §4.4)."""
 
 

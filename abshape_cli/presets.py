@@ -160,9 +160,11 @@ def flag_preset(env: str, *, map_file: str | None = None, abstraction: str | Non
 
 def _table_5_2(**ours) -> DQNConfig:
     """Table 5.2's DQN settings (both agents): α 4e−4, γ 0.95, τ 1e−2, ε 0.1 → 0.01, batch 128,
-    8 000 episodes, 10 000 warm-up steps; the rest ours."""
+    8 000 episodes, 10 000 warm-up steps; the rest ours. Ours: no evaluation episodes — five greedy
+    CarRacing episodes every ten would add up to half of a run's environment time, and Fig 5.10 is drawn
+    against training episodes."""
     return override(DQNConfig(episodes=8000, learning_rate=4e-4, gamma=0.95, tau=1e-2, epsilon_start=0.1,
-                              epsilon_end=0.01, batch_size=128, learning_starts=10_000), **ours)
+                              epsilon_end=0.01, batch_size=128, learning_starts=10_000, eval_every=0), **ours)
 
 
 LPSA_PROFILES: dict[str, LPSAPreset] = {

@@ -22,7 +22,7 @@ from abshape_cli.config import AnyPreset, apply_settings, flatten, parse_seeds, 
 from abshape_cli.envs import FAMILIES, env_family
 from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import Recipe, fixed_sections, method, read_sections, reads
-from abshape_cli.presets import preset
+from abshape_cli.presets import automatic_preset, preset
 from abshape_cli.store import existing_store, stored_preset
 
 TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
@@ -31,7 +31,7 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
                 "names": None, "explore_action_repeat": "explore.action_repeat",
                 "action_repeat": "shaping.action_repeat", "unseen": "solve.unseen", "revise": "shaping.revise",
                 "shape_on": "shaping.shape_on", "omega": "shaping.omega", "scale": "shaping.scale", "goal": "amdp.goal",
-                "reward": "amdp.reward_mode"},
+                "reward": "amdp.reward_mode", "bounds": "explore.bounds", "preset": None},
     "flag": {"episodes": "{agent}.episodes", "omega": "omega", "tiling": None, "abstraction": None, "map_file": None},
     "car": {"episodes": "{agent}.episodes", "abstract_episodes": "abstract.episodes", "omega": "omega",
             "device": "device", "vae": None, "profile": None, "generations": "controller.generations",
@@ -40,20 +40,42 @@ TRAIN_OPTIONS: dict[str, dict[str, str | None]] = {
 """Which ``train`` option sets which setting, per environment family (``{agent}``: the method's learner
 section; None: an option that chooses the preset itself, e.g. the map)."""
 
-OWN_OPTIONS = {"names": "explore.names", "tiling": "amdp", "abstraction": "amdp", "map_file": "amdp"}
+OWN_OPTIONS = {"names": "explore.names", "tiling": "amdp", "abstraction": "amdp", "map_file": "amdp",
+               "preset": "explore"}
 """The setting each ``train`` option that chooses the preset itself configures, for
 :func:`check_method_options` (``--profile`` chooses every CarRacing setting; ``--vae`` is an input)."""
 
 EXPLORE_OPTIONS: dict[str, tuple[str, dict[str, str | None]]] = {
     "control": ("explore", {"partitions": "explore.partitions", "explore_partitions": "explore.explore_partitions",
                             "episodes": "explore.episodes", "epsilon": "explore.epsilon",
-                            "action_repeat": "explore.action_repeat", "names": None}),
+                            "action_repeat": "explore.action_repeat", "names": None, "bounds": "explore.bounds",
+                            "preset": None}),
     "car": ("rollouts", {"episodes": "rollouts.episodes"}),
 }
 """The exploration stage of each family that has one, and which ``explore`` option sets which setting."""
 
 BUILT = ("explore", "amdp", "solve")
 """The stored stages ``train`` may start after (``--explore``, ``--amdp``, ``--solve``)."""
+
+
+PRESET_RULES = ("thesis", "auto")
+"""``--preset``: ``thesis`` (Table 4.1 on the thesis's domains; every other task gets the automatic rules)
+or ``auto`` (UPSA's automatic rules everywhere: :func:`abshape_cli.presets.automatic`)."""
+
+
+def base_preset(env: str, *, rules: str | None = None, names_text: str | None = None, map_file: str | None = None,
+                abstraction: str | None = None, tile: int | None = None, profile: str | None = None) -> AnyPreset:
+    """The preset a command starts from: ``env``'s (:func:`abshape_cli.presets.preset`), or with ``rules``
+    ``auto`` the automatic rules on a control task (:func:`abshape_cli.presets.automatic_preset`)."""
+    if rules is not None and rules not in PRESET_RULES:
+        raise AbshapeError(f"--preset {rules} is unknown; choose one of: {', '.join(PRESET_RULES)}")
+    if rules == "auto":
+        if env_family(env) != "control":
+            raise AbshapeError(f"--preset auto chooses UPSA's partition, bounds, terminal states and scale; {env} is "
+                               f"{FAMILIES[env_family(env)]}, which UPSA does not train on")
+        return automatic_preset(env, names(names_text))
+    return preset(env, names=names(names_text), map_file=map_file, abstraction=abstraction, tile=tile,
+                  profile=profile or "small")
 
 
 def option(name: str) -> str:
@@ -224,9 +246,9 @@ def train_request(method_name: str, env: str | None, chosen: list[int], options:
         env = base.env
     else:
         env = env or "MountainCar-v0"
-        base = preset(env, names=names(options.get("names")), map_file=options.get("map_file"),
-                      abstraction=options.get("abstraction"), tile=options.get("tiling"),
-                      profile=options.get("profile") or "small")
+        base = base_preset(env, rules=options.get("preset"), names_text=options.get("names"),
+                           map_file=options.get("map_file"), abstraction=options.get("abstraction"),
+                           tile=options.get("tiling"), profile=options.get("profile"))
     recipe = method(method_name).recipe(env)
     keys = {name: key and key.format(agent=recipe.agent) for name, key in TRAIN_OPTIONS[env_family(env)].items()}
     options = {**options, "vae": vae}
@@ -280,11 +302,13 @@ def _tuple_setting(configs: list[AnyPreset], key: str) -> bool:
 
 
 def sweep_requests(methods: list[str], envs: list[str], *, episodes: int | None, profile: str,
-                   config_file: Path | None, settings: list[str] | None) -> list[tuple[str, AnyPreset]]:
-    """``sweep``'s methods × environments, each with its configuration (``--episodes`` its learner's)."""
+                   config_file: Path | None, settings: list[str] | None,
+                   rules: str | None = None) -> list[tuple[str, AnyPreset]]:
+    """``sweep``'s methods × environments, each with its configuration (``--episodes`` its learner's;
+    ``rules``: ``--preset``)."""
     requests = []
     for env_id in envs or ["MountainCar-v0"]:
-        base = preset(env_id, profile=profile)
+        base = base_preset(env_id, rules=rules, profile=profile)
         for name in methods or ["upsa"]:
             agent = method(name).recipe(env_id).agent
             config, _ = configure(base, env_id, {"episodes": episodes}, {"episodes": f"{agent}.episodes"},
@@ -297,7 +321,7 @@ def sweep_requests(methods: list[str], envs: list[str], *, episodes: int | None,
 
 FIGURE_OPTIONS = {"maps": (), "partition": ("env", "tiling", "abstraction", "map_file"),
                   "curves": ("run_ids", "env", "method", "where", "label", "merge_versions", "stats", "baseline",
-                             "store")}
+                             "store", "axis", "evaluation")}
 """The options each ``plot --figure`` reads (``timing`` as ``curves``); every other one is refused."""
 
 

@@ -40,17 +40,27 @@ def existing_store(path: str | Path | None = None, *, read_only: bool = False) -
     SQLite's schema setup, so a read-only store can be read. It never creates a store: where there is none
     it raises :class:`AbshapeError` ("no run store at …"), as the CLI says."""
     root = store_path(path)
-    if not (root / "index.db").is_file():
-        raise AbshapeError(f"no run store at {root}; run a stage first, or give the store's path (--store PATH, "
-                           f"{STORE_ENV}, or existing_store(PATH) in Python)")
     from registry import RunStore
 
-    return RunStore(root, code_version=CODE_VERSION, read_only=read_only)
+    if not (root / "index.db").is_file() and not (root / "artifacts").is_dir():
+        raise AbshapeError(f"no run store at {root}; run a stage first, or give the store's path (--store PATH, "
+                           f"{STORE_ENV}, or existing_store(PATH) in Python)")
+    return RunStore(root, code_version=CODE_VERSION, read_only=read_only)  # a lost index beside stages: it says so
 
 
 def store_exists(path: str | Path | None = None) -> bool:
-    """Whether there is a store at ``path`` (default as :func:`open_store`) already."""
-    return (store_path(path) / "index.db").is_file()
+    """Whether there is a store at ``path`` (default as :func:`open_store`) already: an index, or stage
+    folders whose index was lost (opening it then says how to rebuild it)."""
+    root = store_path(path)
+    return (root / "index.db").is_file() or (root / "artifacts").is_dir()
+
+
+def rebuild_index(path: str | Path | None = None) -> dict:
+    """Rebuild the lost index of the store at ``path`` from its stages' folders
+    (:meth:`registry.RunStore.rebuild_index`)."""
+    from registry import RunStore
+
+    return RunStore.rebuild_index(store_path(path))
 
 
 def env_name(env: str) -> str:

@@ -22,7 +22,7 @@ from machine import describe
 
 def exploration_rate(episodes: int, action_repeat: int) -> float:
     cfg = preset("MountainCar-v0").explore
-    fine, coarse = partitions(cfg)
+    fine, coarse = partitions(cfg, cfg.low, cfg.high)
     t0 = time.perf_counter()
     result = explore(make_env(cfg.env), fine, coarse, episodes=episodes, epsilon=cfg.epsilon,
                      action_repeat=action_repeat, seed=0)

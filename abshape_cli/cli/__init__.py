@@ -11,7 +11,7 @@ about the options stay fast.
 * :mod:`~abshape_cli.cli.stage_commands`: ``explore``, ``build-amdp``, ``solve``, ``train-vae``
 * :mod:`~abshape_cli.cli.train_commands`: ``train``, ``sweep``
 * :mod:`~abshape_cli.cli.plot_commands`: ``plot``
-* :mod:`~abshape_cli.cli.runs_commands`: ``runs list``, ``runs show``, ``runs export``
+* :mod:`~abshape_cli.cli.runs_commands`: ``runs list``, ``runs show``, ``runs export``, ``runs rebuild-index``
 * :mod:`~abshape_cli.cli.help`: the defaults the help shows and the shared option declarations
 """
 
@@ -34,4 +34,5 @@ runs = typer.Typer(cls=OneLineErrors, no_args_is_help=True, help="List, show and
 runs.command("list")(runs_commands.runs_list)
 runs.command("show")(runs_commands.runs_show)
 runs.command("export")(runs_commands.runs_export)
+runs.command("rebuild-index")(runs_commands.runs_rebuild_index)
 app.add_typer(runs, name="runs")

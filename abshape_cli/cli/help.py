@@ -113,3 +113,13 @@ RAY_ADDRESS_HELP = ("--executor ray: the address of a running Ray cluster, e.g. 
 GRID_HELP = ("KEY=V1,V2,…: a configuration key (as --set takes it) and the values to sweep; repeatable: every "
              "combination runs. A key whose value is a tuple separates its values with | (or ;), e.g. "
              "--grid 'explore.partitions=20,20|50,50'.")
+
+PRESET_HELP = ("thesis: Table 4.1 on the thesis's domains, and UPSA's automatic rules on any other task; auto: the "
+               "automatic rules everywhere (a partition from a budget of abstract states, bounds from the states "
+               "the task visits, the AMDP's terminal states where episodes ended, Φ in the reward's units; "
+               "docs/upsa.md) (default: thesis).")
+BOUNDS_HELP = (f"The partition's bounds: declared (the observation space's; unbounded sides observed), observed or "
+               f"auto (observed where the declared box is missing or much wider than what the task visits) "
+               f"(default: {control(lambda p: p.explore.bounds)}).")
+Preset = Annotated[str | None, typer.Option("--preset", help=PRESET_HELP)]
+Bounds = Annotated[str | None, typer.Option("--bounds", help=BOUNDS_HELP)]

@@ -40,9 +40,11 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
          stats: Annotated[bool, typer.Option("--stats", help="Also print each curve's statistics over its seeds: mean ± 95 % t interval, interquartile mean and probability of improvement over the baseline, with stratified bootstrap 95 % intervals (docs/statistics.md).")] = False,
          baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: the unshaped learner, DQN or Q(λ), where present, else the first group).")] = None,
+         axis: Annotated[str, typer.Option(help="The x axis of a control task's return panels: steps (every environment step each method spent, exploration included) or time (each run's own time: its steps × its method's measured cost per step).")] = "steps",
+         evaluation: Annotated[bool, typer.Option("--evaluation", help="Draw the greedy evaluation returns (every dqn.eval_every training episodes) against environment steps and training episodes, instead of the training returns.")] = False,
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
          store: Store = None, as_json: Json = False) -> None:
-    """Reward against time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.
+    """Reward against environment steps, time and episodes (Figs 4.4, 3.3, 5.10; mean ± 95 % CI), or Figs 3.1, 3.2, 3.4.
 
     One curve per configuration (everything but the seed) and code version: runs that differ in any
     value are never averaged together; the legend names the values in which the curves differ. With
@@ -50,10 +52,12 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
     with user_errors(as_json):
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
-        requests.check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where, "label": label,
-                                       "merge_versions": merge_versions or None, "stats": stats or None,
-                                       "baseline": baseline, "tiling": tiling, "abstraction": abstraction,
-                                       "map_file": map_file, "store": store})
+        requests.check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where,
+                                               "label": label, "merge_versions": merge_versions or None,
+                                               "stats": stats or None, "baseline": baseline, "tiling": tiling,
+                                               "abstraction": abstraction, "map_file": map_file, "store": store,
+                                               "axis": None if axis == "steps" else axis,
+                                               "evaluation": evaluation or None})
         if baseline is not None and not stats:
             raise AbshapeError("--baseline chooses the group --stats compares with; add --stats")
         groups: list = []
@@ -73,7 +77,10 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                                             label_keys=label, merge_versions=merge_versions)
             if stats:
                 statistics = results().group_statistics(run_store, groups, baseline)
-            paths = writing(out, lambda: results().draw_groups(run_store, groups, out, window, figure))
+            if evaluation:
+                paths = writing(out, lambda: results().draw_evaluation(run_store, groups, out))
+            else:
+                paths = writing(out, lambda: results().draw_groups(run_store, groups, out, window, figure, axis))
     if as_json:
         answer = {"files": [str(p) for p in paths], "groups": [g.as_json() for g in groups]}
         typer.echo(json.dumps(answer if statistics is None else {**answer, "statistics": statistics}, indent=2))
@@ -86,7 +93,8 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
 
 def print_statistics(statistics: list[dict]) -> None:
     """``plot --stats``: a rich table per group, a row per score."""
-    scores = results().SCORES
+    scores = results().SCORES | results().EVAL_SCORES
+
     def interval(estimate: dict | None, digits: int) -> str:
         if estimate is None or estimate["value"] is None:
             return "—"
@@ -101,6 +109,8 @@ def print_statistics(statistics: list[dict]) -> None:
         for column in ("score", "mean ± t", "IQM [bootstrap]", f"P(> {row['baseline']}) [bootstrap]"):
             table.add_column(escape(column))
         for key, name in scores.items():
+            if key not in row["scores"]:
+                continue  # evaluation scores: only where the group's runs were evaluated
             score = row["scores"][key]
             spread = "" if score["half_width"] is None else f" ± {score['half_width']:.1f}"
             table.add_row(name, f"{score['mean']:.1f}{spread}", escape(interval(score["iqm"], 1)),

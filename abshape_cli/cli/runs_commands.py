@@ -17,7 +17,7 @@ from rich.table import Table
 from abshape_cli.cli.help import Json, Store
 from abshape_cli.cli.shell import cell, user_errors, writing
 from abshape_cli.errors import AbshapeError
-from abshape_cli.store import env_name, existing_store
+from abshape_cli.store import env_name, existing_store, rebuild_index
 
 KINDS = ("explore", "amdp", "solve", "vae", "mdn-rnn", "train")
 """The stored stage kinds (CarRacing's rollouts are explore stages, its abstract agent a train stage)."""
@@ -194,3 +194,20 @@ def runs_export(run_id: Annotated[str, typer.Argument(help="Stage id (a unique p
         typer.echo(json.dumps([str(p) for p in paths]))
     else:
         typer.echo("\n".join(f"wrote {p}" for p in paths))
+
+
+def runs_rebuild_index(store: Store = None, as_json: Json = False) -> None:
+    """Rebuild a run store's lost or emptied index from its stages' folders: every finished stage comes back
+    with its configuration, lineage, artifacts (checksums verified) and metrics. Unfinished stages cannot
+    come back; their folders are kept and a rerun computes them again."""
+    with user_errors(as_json):
+        answer = rebuild_index(store)
+    if as_json:
+        typer.echo(json.dumps(answer, indent=2))
+        return
+    typer.echo(f"rebuilt the index: {answer['stages']} stages, {answer['metrics']} metric rows")
+    if answer["skipped"]:
+        typer.echo(f"skipped {len(answer['skipped'])} unfinished stage folders (rerun their commands)")
+    if answer["damaged"]:
+        typer.echo(f"damaged, whose files no longer match their records (rerun with --force): "
+                   f"{', '.join(answer['damaged'])}")

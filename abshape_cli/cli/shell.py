@@ -92,8 +92,9 @@ def user_errors(as_json: bool = False):
         )
 
         if isinstance(error, sqlite3.DatabaseError):  # an index damaged where opening it did not read
-            fail(AbshapeError(f"the run store's index is unreadable ({error}): it is damaged; move it away "
-                              "(a new store starts empty) or restore it from a backup"), as_json)
+            fail(AbshapeError(f"the run store's index is unreadable ({error}): it is damaged; move it away and "
+                              "rebuild it from the stages' folders (abshape runs rebuild-index), or restore it "
+                              "from a backup"), as_json)
         if not isinstance(error, StoreError):
             raise
         fail(error, as_json)

@@ -18,6 +18,7 @@ from abshape_cli.cli.help import (
     TASK,
     UNSEEN_HELP,
     Abstraction,
+    Bounds,
     ConfigFile,
     Env,
     ExplorePartitions,
@@ -26,6 +27,7 @@ from abshape_cli.cli.help import (
     MapFile,
     Names,
     Partitions,
+    Preset,
     Profile,
     Seed,
     Settings,
@@ -46,7 +48,7 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
             episodes: Annotated[int | None, typer.Option(help=f"Exploration episodes (default, Table 4.1: {control(lambda p: p.explore.episodes)}; CarRacing rollouts, by profile: {profiles(lambda p: p.rollouts.episodes)}).")] = None,
             epsilon: Annotated[float | None, typer.Option(help=f"ε of the least-count policy (default: {text(TASK.explore.epsilon)}, ours).")] = None,
             action_repeat: Annotated[int | None, typer.Option(help=EXPLORE_REPEAT_HELP)] = None,
-            names: Names = None,
+            names: Names = None, bounds: Bounds = None, preset_rules: Preset = None,
             profile: Annotated[str, typer.Option("--profile", rich_help_panel="CarRacing", help=PROFILE_HELP)] = "small",
             settings: Settings = None,
             config_file: ConfigFile = None,
@@ -61,8 +63,9 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
         stage, keys = requests.EXPLORE_OPTIONS[env_family(env)]
         options = {"partitions": requests.bins(partitions, "partitions"),
                    "explore_partitions": requests.bins(explore_partitions, "explore_partitions"),
-                   "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names}
-        base = preset(env, names=requests.names(names), profile=profile)
+                   "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names,
+                   "bounds": bounds, "preset": preset_rules}
+        base = requests.base_preset(env, rules=preset_rules, names_text=names, profile=profile)
         cfg, _ = requests.configure(base, env, options, keys, config_file, settings)
         pipeline().check_upstream_stage(stage, cfg)  # before the store is opened (and so created)
         with progress_bars(as_json) as report:

@@ -12,6 +12,7 @@ from rich.table import Table
 from abshape_cli import CODE_VERSION, requests
 from abshape_cli.cli.help import (
     ABSTRACTION_HELP,
+    BOUNDS_HELP,
     BUILT,
     CAR,
     CONTROL,
@@ -28,6 +29,7 @@ from abshape_cli.cli.help import (
     NAMES_HELP,
     OMEGA_HELP,
     PARTITIONS_HELP,
+    PRESET_HELP,
     PROFILE_HELP,
     RAY_ADDRESS_HELP,
     REWARD_HELP,
@@ -67,6 +69,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           partitions: Annotated[str | None, typer.Option("--partitions", rich_help_panel=CONTROL, help=PARTITIONS_HELP)] = None,
           names: Annotated[str | None, typer.Option("--names", rich_help_panel=CONTROL, help=NAMES_HELP)] = None,
           action_repeat: Annotated[int | None, typer.Option(rich_help_panel=CONTROL, help=f"Ground steps per learner action (default: {TASK.shaping.action_repeat}).")] = None,
+          preset_rules: Annotated[str | None, typer.Option("--preset", rich_help_panel=UPSA, help=PRESET_HELP)] = None,
+          bounds: Annotated[str | None, typer.Option("--bounds", rich_help_panel=UPSA, help=BOUNDS_HELP)] = None,
           shape_on: Annotated[str | None, typer.Option(rich_help_panel=CONTROL, help=f"When the shaping is paid: every-step or abstract-change (default: {TASK.shaping.shape_on}).")] = None,
           explore_episodes: Annotated[int | None, typer.Option(rich_help_panel=UPSA, help=f"Exploration episodes (default, Table 4.1: {control(lambda p: p.explore.episodes)}).")] = None,
           explore_partitions: Annotated[str | None, typer.Option("--explore-partitions", rich_help_panel=UPSA, help=EXPLORE_PARTITIONS_HELP)] = None,
@@ -106,7 +110,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                    "action_repeat": action_repeat, "unseen": unseen, "revise": revise, "shape_on": shape_on,
                    "omega": omega, "scale": scale, "tiling": tiling, "abstraction": abstraction, "map_file": map_file,
                    "abstract_episodes": abstract_episodes, "device": device, "profile": profile,
-                   "generations": generations, "population": population, "episodes_per_member": episodes_per_member}
+                   "generations": generations, "population": population, "episodes_per_member": episodes_per_member,
+                   "bounds": bounds, "preset": preset_rules}
         request = requests.train_request(method, env, chosen, options, config_file=config_file, settings=settings,
                                          built={"explore": explore_id, "amdp": amdp_id, "solve": solve_id, "vae": vae},
                                          store=store)
@@ -136,6 +141,7 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
           checkpoint_every: CheckpointEvery = 60.0,
           allow_flat_potential: Annotated[bool, typer.Option("--allow-flat-potential", help="upsa, qlambda: train even when a solved AMDP's values are all equal.")] = False,
           dry_run: Annotated[bool, typer.Option("--dry-run", help="List every stage the sweep would run and every one it would reuse; write nothing.")] = False,
+          preset_rules: Annotated[str | None, typer.Option("--preset", help=PRESET_HELP)] = None,
           profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
           vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
           settings: Settings = None, config_file: ConfigFile = None,
@@ -150,7 +156,8 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
         chosen = requests.seeds(seed, seeds)
         requests.check_executor(jobs, executor, ray_address)
         asked = requests.sweep_requests(requests.listed(method), requests.listed(env), episodes=episodes,
-                                        profile=profile, config_file=config_file, settings=settings)
+                                        profile=profile, config_file=config_file, settings=settings,
+                                        rules=preset_rules)
         points = pipeline_sweep().sweep_points(asked, requests.grid(grid or [], [config for _, config in asked]))
         run_store = _sweep_store(store, dry_run, vae is not None)  # the grid's values checked: now a store
         with progress_bars(as_json or dry_run, prune=True) as report:

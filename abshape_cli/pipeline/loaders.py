@@ -35,7 +35,7 @@ def _load_explore(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
         return dataclasses.replace(upstream, frames=rollouts["frames"], rollout_steps=steps)
     arrays = load_npz(store.read_artifact(sid, "transitions.npz"), f"exploration {sid}")
     partition = UniformPartition.from_dict(json.loads(store.read_artifact(sid, "partition.json"))["abstract"])
-    exploration = Exploration(**{k: arrays[k] for k in Exploration._fields})
+    exploration = Exploration.from_arrays(arrays)
     return dataclasses.replace(upstream, explored=Explored(sid, exploration, partition))
 
 
@@ -46,16 +46,19 @@ def _load_amdp(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
     shape = RegionPartition if partition.get("type") == "regions" else UniformPartition
     # Chapter 3's AMDPs (domain knowledge) have no reward mode: theirs is per transition (§3.2)
     reward_mode = stage["config"].get("reward_mode", "step-penalty")
+    if stage["parents"]:  # a UPSA AMDP: the exploration it was built from, which Φ's offset and range read
+        upstream = _load_explore(store, done_stage(store, stage["parents"][0], "explore"), upstream)
     return dataclasses.replace(upstream, amdp=BuiltAMDP(sid, amdp, shape.from_dict(partition), reward_mode))
 
 
 def _load_solve(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:
     sid = stage["id"]
     values = load_npz(store.read_artifact(sid, "values.npz"), f"values {sid}")["values"]
-    built = _load_amdp(store, done_stage(store, stage["parents"][0], "amdp"), upstream).need("amdp")
+    upstream = _load_amdp(store, done_stage(store, stage["parents"][0], "amdp"), upstream)
+    built = upstream.need("amdp")
     abstraction = Abstraction(sid, built.partition, built.amdp, values, SolveConfig(**stage["config"]),
                               built.reward_mode)
-    return dataclasses.replace(upstream, amdp=built, abstraction=abstraction)
+    return dataclasses.replace(upstream, abstraction=abstraction)
 
 
 def _load_vae(store: RunStore, stage: dict, upstream: Upstream) -> Upstream:

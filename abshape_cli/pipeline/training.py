@@ -32,9 +32,10 @@ from abshape_cli.agents.world_models import (
     failed_episode,
     train_controller,
 )
-from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, FlagPreset, LPSAPreset
+from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, FlagPreset, LPSAPreset, ShapingConfig
 from abshape_cli.envs.car_racing import ground_observations
 from abshape_cli.envs.make import make_env
+from abshape_cli.errors import AbshapeError
 from abshape_cli.executors import Executor, TaskMap
 from abshape_cli.machine import this_machine
 from abshape_cli.methods import method, resolve
@@ -42,6 +43,7 @@ from abshape_cli.pipeline.artifacts import long_metrics, npz_bytes, torch_bytes
 from abshape_cli.pipeline.records import (
     AbstractAgent,
     Abstraction,
+    Explored,
     Report,
     SeedRun,
     StageResult,
@@ -51,7 +53,7 @@ from abshape_cli.pipeline.records import (
 from abshape_cli.pipeline.upstream import configured_bounds
 from abshape_cli.report.statistics import trailing_means
 from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
-from abshape_cli.shaping.amdp_potential import potential_scale
+from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
 from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
 
 
@@ -59,15 +61,18 @@ def _dqn_result(result: DQNResult, extra: dict | None = None, device: str = "cpu
     ep = result.episodes
     means = trailing_means(ep.episode_return, 100)
     seconds = float(ep.time[-1])
+    evaluations = result.evaluations
+    evaluated = ({"final_eval_return": float(evaluations.mean_return[-1]),
+                  "best_eval_return": float(evaluations.mean_return.max())} if len(evaluations.episode) else {})
     return StageResult(
         artifacts={"q_network.pt": torch_bytes(result.q_network)},
         metrics=long_metrics({"return": ep.episode_return, "learner_return": ep.learner_return, "length": ep.length,
                               "time_s": ep.time, "env_steps": np.cumsum(ep.length), "epsilon": ep.epsilon,
-                              "td_loss": ep.td_loss}),
+                              "td_loss": ep.td_loss, "eval_return": ep.eval_return}),
         summary={"episodes": len(ep.episode_return), "env_steps": int(ep.length.sum()), "train_seconds": seconds,
                  "steps_per_s": float(ep.length.sum() / seconds),
                  "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1]),
-                 **(extra or {})},
+                 **evaluated, **(extra or {})},
         computed_on=this_machine(device),
     )
 
@@ -83,18 +88,32 @@ def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
 
 
 
-def abstraction_potential(a: Abstraction, *, revise: bool, scale: str = "value") -> AMDPPotential:
+def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfig | None = None,
+                          explored: Explored | None = None) -> AMDPPotential:
     """Φ from a solved abstraction, re-solved under the rules it was solved under (γ, reward mode, unseen
-    rule, tolerance); ``scale`` is ``shaping.scale``'s rule (:func:`potential_scale`)."""
+    rule, tolerance), in the units, offset and range ``shaping``'s rules give (:func:`potential_scale`,
+    :func:`potential_offset`, :func:`potential_clip`; the defaults: Φ = V, the thesis's). The offset and
+    the range read the exploration the AMDP was built from (``explored``)."""
+    shaping = shaping or ShapingConfig()
+    offset, bounds = 0.0, None
+    if shaping.offset != "none" or shaping.clip != "none":
+        if explored is None:
+            raise AbshapeError(f"shaping.offset={shaping.offset} and shaping.clip={shaping.clip} read the exploration "
+                               f"the AMDP was built from; solve {a.stage_id} has none (a Flag Collection AMDP): use "
+                               "--set shaping.offset=none --set shaping.clip=none")
+        e = explored.exploration
+        offset = potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
+        bounds = potential_clip(e.episode_return, shaping.clip)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
-                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise, scale=potential_scale(a.amdp, scale))
+                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
+                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds)
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:
     """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3),
-    in the ground reward's units under ``shaping.scale = auto``."""
-    return abstraction_potential(upstream.need("abstraction"), revise=preset.shaping.revise,
-                                 scale=preset.shaping.scale)
+    under the preset's shaping rules (``shaping.scale``, ``offset``, ``clip``)."""
+    return abstraction_potential(upstream.need("abstraction"), revise=preset.shaping.revise, shaping=preset.shaping,
+                                 explored=upstream.explored)
 
 
 def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
@@ -103,7 +122,7 @@ def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
     bounds = configured_bounds(cfg)
     if bounds is None:  # a chain built wrongly: the method's check refuses such a preset before any stage runs
         raise RuntimeError(f"MRL's tiles need bounds on every dimension of {cfg.env}")
-    return MRLPotential(UniformPartition(*bounds, cfg.partitions, cfg.names), gamma=preset.dqn.gamma,
+    return MRLPotential(UniformPartition(*bounds, cfg.abstract_bins, cfg.names), gamma=preset.dqn.gamma,
                         alpha=preset.mrl.alpha)
 
 
@@ -138,9 +157,12 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
         envs.append(env if potential is None else PotentialShaping(
             env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
         potentials.append(potential)
+    # greedy evaluation episodes on the unshaped task, seeded apart from training (it changes no training step)
+    eval_envs = [make_env(p.env, action_repeat=p.shaping.action_repeat) if cfg.eval_every else None for p in presets]
     ticks = [progress(report, f"{run.method} seed {run.seed}", cfg.episodes) for run, report in zip(runs, reports)]
     if len(runs) == 1:
-        results = [train_dqn(envs[0], cfg, seed=runs[0].seed, on_episode=ticks[0], checkpoint=checkpoints[0])]
+        results = [train_dqn(envs[0], cfg, seed=runs[0].seed, on_episode=ticks[0], checkpoint=checkpoints[0],
+                             eval_env=eval_envs[0])]
     else:
         def on_episode(i: int, done: int) -> None:
             tick = ticks[i]
@@ -148,7 +170,7 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
                 tick(done)
 
         results = train_dqn_batched(envs, cfg, seeds=[run.seed for run in runs], on_episode=on_episode,
-                                    checkpoints=checkpoints)
+                                    checkpoints=checkpoints, eval_envs=eval_envs)
     share = (time.perf_counter() - t0) / len(runs)  # a batched seed's duration: its share of the batch
     batch = {"batch_seeds": len(runs)} if len(runs) > 1 else {}
     outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)

@@ -18,8 +18,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from abshape_cli.abstraction.amdp import build_amdp, coverage
-from abshape_cli.abstraction.exploration import CoverageStop, explore, observed_range
+from abshape_cli.abstraction.amdp import build_amdp, coverage, terminal_states
+from abshape_cli.abstraction.bounds import resolve_bounds
+from abshape_cli.abstraction.exploration import CoverageStop, explore
 from abshape_cli.abstraction.goal import goal_mask, parse_goal
 from abshape_cli.abstraction.knowledge_amdp import knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.mdn_rnn import encode_frames, split_episodes, train_mdn_rnn
@@ -49,11 +50,11 @@ from abshape_cli.pipeline.records import (
 from abshape_cli.report.vae import loss_figure, reconstruction_figure
 
 
-def partitions(cfg: ExploreConfig, low=None, high=None) -> tuple[UniformPartition, UniformPartition]:
-    """The abstract and the exploration partition, over the configured bounds (or ``low``/``high``)."""
-    low, high = low if low is not None else cfg.low, high if high is not None else cfg.high
-    return (UniformPartition(low, high, cfg.partitions, cfg.names),
-            UniformPartition(low, high, cfg.explore_partitions, cfg.names))
+def partitions(cfg: ExploreConfig, low, high) -> tuple[UniformPartition, UniformPartition]:
+    """The abstract and the exploration partition over ``low``/``high``: the configured bins, or those the
+    state budgets choose (:attr:`ExploreConfig.abstract_bins`)."""
+    return (UniformPartition(low, high, cfg.abstract_bins, cfg.names),
+            UniformPartition(low, high, cfg.exploration_bins, cfg.names))
 
 
 def configured_bounds(cfg: ExploreConfig) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
@@ -61,20 +62,6 @@ def configured_bounds(cfg: ExploreConfig) -> tuple[tuple[float, ...], tuple[floa
     if not cfg.bounded:
         return None
     return tuple(b for b in cfg.low if b is not None), tuple(b for b in cfg.high if b is not None)
-
-
-def resolved_bounds(cfg: ExploreConfig, seed: int,
-                    env: gym.Env | None = None) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The configured bounds, with each unbounded dimension's replaced by the range that
-    ``cfg.range_episodes`` random episodes of ``env`` (default: ``cfg.env`` made anew) observe,
-    widened by 1 where a dimension never moved."""
-    bounds = configured_bounds(cfg)
-    if bounds is not None:
-        return bounds
-    seen_low, seen_high = observed_range(env or make_env(cfg.env), episodes=cfg.range_episodes, seed=seed)
-    low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
-    high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
-    return low, tuple(h if h > lo else lo + 1.0 for lo, h in zip(low, high))
 
 
 # -- the upstream stages: (preset, seed, upstream, report) -> (result, upstream) ----------------------
@@ -87,9 +74,12 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
     replace the configured ones: the Python API's in-memory runs."""
     cfg = preset.explore
     t0 = time.perf_counter()
-    # an abstraction of one's own stands in for the partition (it has no centres: its goal comes as a mask)
-    partition, explore_partition = (cast(tuple[UniformPartition, UniformPartition], abstraction) if abstraction
-                                    else partitions(cfg, *resolved_bounds(cfg, seed, env)))
+    bounds_record: dict = {}
+    if abstraction:  # an abstraction of one's own stands in for the partition (no centres: its goal is a mask)
+        partition, explore_partition = cast(tuple[UniformPartition, UniformPartition], abstraction)
+    else:
+        bounds, bounds_record = resolve_bounds(cfg, seed, env or make_env(cfg.env))
+        partition, explore_partition = partitions(cfg, *bounds)
     stop = None
     if cfg.stop == "coverage":
         stop = CoverageStop(goal_mask(preset.amdp.goal, partition.names, partition.centres()), cfg.goal_visits,
@@ -112,7 +102,8 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
                  "fraction_seen": float(seen.mean()), "seconds": duration,
                  "env_steps": int(result.episode_length.sum()), "goal_episodes": int(result.episode_terminated.sum()),
                  "steps_per_s": float(result.episode_length.sum() / duration),
-                 **({"goal_entries": int(stop.goal[result.dst].sum())} if stop else {})},
+                 **({"goal_entries": int(stop.goal[result.dst].sum())} if stop else {}),
+                 **({"bounds": bounds_record} if bounds_record else {})},
         duration_s=duration,
     )
     return out, dataclasses.replace(upstream, explored=Explored(stage_id, result, partition))
@@ -125,15 +116,23 @@ def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: R
     cfg, explored = preset.amdp, upstream.need("explored")
     t0 = time.perf_counter()
     partition, exploration = explored.partition, explored.exploration
-    if goal is None:
+    if goal is None and cfg.goal_free:  # the task's own ends (ours): where exploration episodes terminated
+        if not exploration.has_episode_ends:
+            raise AbshapeError(f"exploration {explored.stage_id} was stored before the abstract state of each "
+                               "episode's end was recorded, which an AMDP without a goal needs; re-explore "
+                               "(explore --force)")
+        goal = terminal_states(partition.n_states, exploration.episode_end, exploration.episode_terminated)
+    elif goal is None:
         goal = goal_mask(cfg.goal, partition.names, partition.centres())
     amdp = build_amdp(partition.n_states, exploration.src, exploration.dst, exploration.reward,
                       exploration.starts, goal, cfg.reward_mode)
     summary = coverage(amdp)
     if not summary["goal_states_reached"]:
-        summary["warnings"] = ["the exploration never reached a goal abstract state: no seen state has a path to a "
-                               "goal, so the potential will be flat; explore longer, coarser, or with a larger "
-                               "--action-repeat, or check the goal"]
+        summary["warnings"] = [("no exploration episode terminated: the AMDP has no terminal state, and its values "
+                                "are the returns of its cycles" if cfg.goal_free else
+                                "the exploration never reached a goal abstract state: no seen state has a path "
+                                "to a goal, so the potential will be flat; explore longer, coarser, or with a "
+                                "larger --action-repeat, or check the goal")]
     out = StageResult(artifacts={"amdp.npz": npz_bytes(**amdp.to_arrays()),
                                  "partition.json": json.dumps(partition.to_dict()).encode()},
                       summary=summary, duration_s=time.perf_counter() - t0)
@@ -253,6 +252,9 @@ def compute_mdn_rnn(preset: LPSAPreset, seed: int, upstream: Upstream, report: R
 def check_explore(preset: ControlPreset, upstream: Upstream) -> None:
     preset.explore.require_partitions()
     if preset.explore.stop == "coverage":  # it stops on the goal: refuse a bad one before exploring
+        if preset.amdp.goal_free:
+            raise AbshapeError("--set explore.stop=coverage stops on entries into the goal; an AMDP without a goal "
+                               "has none: give --goal, or explore a fixed number of episodes (explore.stop=episodes)")
         check_amdp(preset, upstream)
 
 
@@ -262,11 +264,13 @@ def check_amdp(preset: ControlPreset, upstream: Upstream) -> None:
     its bounds coming from the exploration, only the expression is checked)."""
     cfg = preset.explore
     preset.amdp.require_goal(preset.env)
+    if preset.amdp.goal_free:  # its terminal states are where exploration episodes terminated
+        return
     bounds = configured_bounds(cfg)
     if upstream.explored:
         partition = upstream.explored.partition
-    elif bounds is not None and cfg.partitions:
-        partition = UniformPartition(*bounds, cfg.partitions, cfg.names)
+    elif bounds is not None and cfg.bounds == "declared" and cfg.abstract_bins:
+        partition = UniformPartition(*bounds, cfg.abstract_bins, cfg.names)
     else:
         parse_goal(preset.amdp.goal, cfg.names)
         return
