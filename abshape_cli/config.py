@@ -152,6 +152,52 @@ class DQNConfig:
 
 
 @dataclass(frozen=True)
+class SB3Config:
+    """stable-baselines3's DQN as the learner (``--method sb3dqn``, ``sb3upsa``): a strong baseline of another
+    library, shaped through :func:`abshape_cli.api.shaped`. Field for field SB3's ``DQN`` arguments; the
+    values per task are rl-baselines3-zoo's tuned ones where the zoo has the task (:data:`abshape_cli.presets.ZOO`)."""
+
+    n_timesteps: int = 100_000
+    """Environment steps of training (the zoo's ``n_timesteps``)."""
+    learning_rate: float = 6.3e-4
+    batch_size: int = 128
+    buffer_size: int = 50_000
+    learning_starts: int = 0
+    gamma: float = 0.99
+    """SB3's discount; a shaped run's potential must be solved with the same γ (PBRS keeps the optimal
+    policy only then)."""
+    target_update_interval: int = 250
+    train_freq: int = 4
+    gradient_steps: int = -1
+    """Gradient steps per rollout (-1: as many as environment steps, SB3's convention)."""
+    exploration_fraction: float = 0.12
+    exploration_final_eps: float = 0.1
+    net_arch: tuple[int, ...] = (256, 256)
+    eval_every: int = 10
+    """Greedy evaluation after every this many training episodes (0: none), as the DQN's ``eval_every``."""
+    eval_episodes: int = 5
+
+    def __post_init__(self) -> None:
+        check_count(self.n_timesteps, "sb3.n_timesteps", high=10 ** 9)
+        check_finite(self.learning_rate, "sb3.learning_rate")
+        check(self.learning_rate > 0, "sb3.learning_rate > 0", self.learning_rate)
+        check(1 <= self.batch_size <= self.buffer_size, "1 <= sb3.batch_size <= sb3.buffer_size",
+              (self.batch_size, self.buffer_size))
+        check(self.learning_starts >= 0, "sb3.learning_starts >= 0", self.learning_starts)
+        check(0.0 < self.gamma <= 1.0, "0 < sb3.gamma <= 1", self.gamma)
+        check(self.target_update_interval >= 1, "sb3.target_update_interval >= 1", self.target_update_interval)
+        check(self.train_freq >= 1, "sb3.train_freq >= 1", self.train_freq)
+        check(self.gradient_steps == -1 or self.gradient_steps >= 1, "sb3.gradient_steps -1 or >= 1",
+              self.gradient_steps)
+        check(0.0 < self.exploration_fraction <= 1.0, "0 < sb3.exploration_fraction <= 1", self.exploration_fraction)
+        check(0.0 <= self.exploration_final_eps <= 1.0, "0 <= sb3.exploration_final_eps <= 1",
+              self.exploration_final_eps)
+        check(all(width >= 1 for width in self.net_arch), "sb3.net_arch widths >= 1", self.net_arch)
+        check(self.eval_every >= 0, "sb3.eval_every >= 0 (0: no evaluation)", self.eval_every)
+        check(self.eval_episodes >= 1, "sb3.eval_episodes >= 1", self.eval_episodes)
+
+
+@dataclass(frozen=True)
 class QLambdaConfig:
     episodes: int = 1000
     """Episodes per run. The thesis tunes them per map and does not print them (§3.4; 10 000 on Standard
@@ -571,6 +617,8 @@ class ControlPreset:
     shaping: ShapingConfig
     dqn: DQNConfig
     mrl: MRLConfig = MRLConfig()
+    sb3: SB3Config = SB3Config()
+    """stable-baselines3's DQN, the strong baseline (``sb3dqn``, ``sb3upsa``)."""
 
     @property
     def env(self) -> str:

@@ -118,6 +118,14 @@ def _check_mrl_tiles(preset: AnyPreset) -> None:
             raise AbshapeError(f"MRL's tiles need bounds on every dimension of {cfg.env}; give them with "
                                f"--set explore.low=... --set explore.high=... ({len(cfg.names)} values each)")
 
+def _check_sb3_discount(preset: AnyPreset) -> None:
+    """PBRS keeps the optimal policy only for a learner with the potential's γ: SB3's must be the solve's."""
+    if isinstance(preset, ControlPreset) and preset.solve.gamma != preset.sb3.gamma:
+        raise AbshapeError(f"SB3's γ is {preset.sb3.gamma:g} on {preset.env} but the AMDP is solved with "
+                           f"{preset.solve.gamma:g}; shaping keeps the optimal policy only with one γ: "
+                           f"--set solve.gamma={preset.sb3.gamma:g} (or --set sb3.gamma={preset.solve.gamma:g})")
+
+
 _MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat")
 """What MRL reads of the shaping section (``pipeline.train_control``'s wrapper)."""
 
@@ -134,6 +142,13 @@ METHODS: dict[str, Method] = {m.name: m for m in (
         # the shaping wrapper's fields only: UPSA's scale and revision mean nothing to MRL's learned potential
         "control": Recipe("training.train_control", "dqn", ("dqn", *_MRL_SHAPING, "mrl", *_MRL_TILES),
                           check=_check_mrl_tiles, batched=True, potential="training.mrl_potential"),
+    }),
+    Method("sb3dqn", "stable-baselines3's DQN, unshaped, at rl-baselines3-zoo's tuned values: a strong baseline", {
+        "control": Recipe("training.train_sb3", "sb3", ("sb3",), resumable=False),
+    }),
+    Method("sb3upsa", "stable-baselines3's DQN shaped by UPSA's potential (through abshape.shaped)", {
+        "control": Recipe("training.train_sb3", "sb3", ("sb3", "shaping"), _always("explore", "amdp", "solve"),
+                          check=_check_sb3_discount, resumable=False),
     }),
     Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
         "flag": Recipe("training.train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream, resumable=False),

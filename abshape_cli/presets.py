@@ -23,6 +23,7 @@ from abshape_cli.config import (
     MDNRNNConfig,
     QLambdaConfig,
     RolloutConfig,
+    SB3Config,
     ShapingConfig,
     SolveConfig,
     VAEConfig,
@@ -77,7 +78,31 @@ def _thesis_presets() -> dict[str, ControlPreset]:
     }
 
 
-PRESETS = _thesis_presets()
+ZOO: dict[str, SB3Config] = {
+    # rl-baselines3-zoo's tuned DQN hyper-parameters (hyperparams/dqn.yml), field for field
+    "CartPole-v1": SB3Config(n_timesteps=50_000, learning_rate=2.3e-3, batch_size=64, buffer_size=100_000,
+                             learning_starts=1_000, gamma=0.99, target_update_interval=10, train_freq=256,
+                             gradient_steps=128, exploration_fraction=0.16, exploration_final_eps=0.04),
+    "MountainCar-v0": SB3Config(n_timesteps=120_000, learning_rate=4e-3, batch_size=128, buffer_size=10_000,
+                                learning_starts=1_000, gamma=0.98, target_update_interval=600, train_freq=16,
+                                gradient_steps=8, exploration_fraction=0.2, exploration_final_eps=0.07),
+    "Acrobot-v1": SB3Config(n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000,
+                            learning_starts=0, gamma=0.99, target_update_interval=250, train_freq=4,
+                            gradient_steps=-1, exploration_fraction=0.12, exploration_final_eps=0.1),
+    # the zoo's LunarLander values (tuned on v2; v3 changed no dynamics the DQN sees)
+    "LunarLander-v3": SB3Config(n_timesteps=100_000, learning_rate=6.3e-4, batch_size=128, buffer_size=50_000,
+                                learning_starts=0, gamma=0.99, target_update_interval=250, train_freq=4,
+                                gradient_steps=-1, exploration_fraction=0.12, exploration_final_eps=0.1),
+}
+"""The SB3 learner's settings where rl-baselines3-zoo has the task; elsewhere :class:`SB3Config`'s defaults,
+ours: the zoo's Acrobot and LunarLander values (its settings for small classic-control tasks)."""
+
+
+def _with_zoo(chosen: ControlPreset) -> ControlPreset:
+    return override(chosen, sb3=ZOO.get(chosen.env, chosen.sb3))
+
+
+PRESETS = {env: _with_zoo(chosen) for env, chosen in _thesis_presets().items()}
 
 
 AUTO_ABSTRACT_STATES = 2500
@@ -110,7 +135,7 @@ def task_preset(env: str | EnvSpec, names: tuple[str, ...] | None = None) -> Con
     the AMDP's terminal states and Φ's scale and offset come from the rules of :func:`automatic`; the rest
     are the usual small-control defaults. ``--partitions``, ``--goal`` and the settings still override."""
     spec = env_spec(env, names) if isinstance(env, str) else env
-    return automatic(ControlPreset(
+    return _with_zoo(automatic(ControlPreset(
         # ours: 200 exploration episodes, each action held for 4 steps — Mountain Car showed that
         # least-count exploration without a repeat dithers in place (docs/readings.md)
         explore=_explore(spec, (), (), episodes=200, action_repeat=4),
@@ -121,7 +146,7 @@ def task_preset(env: str | EnvSpec, names: tuple[str, ...] | None = None) -> Con
         # task without a preset gives no reason to start greedy; 300 episodes
         dqn=DQNConfig(episodes=300, learning_rate=1e-3, gamma=0.99, tau=1e-2, epsilon_start=1.0,
                       epsilon_end=0.05),
-    ))
+    )))
 
 
 def automatic_preset(env: str, names: tuple[str, ...] | None = None) -> ControlPreset:

@@ -118,7 +118,7 @@ def test_options_that_apply_still_work(cli):
 @pytest.mark.parametrize("args, message", [
     (["train", "--env", "abshape/CarRacingDiscrete-v0", "--method", "dqn", "--device", "tpu"], "device"),
     (["train", "--env", "abshape/CarRacingDiscrete-v0", "--method", "lpsa"], "needs --vae"),
-    (["explore", "--env", "Acrobot-v1"], "no preset partition"),
+    (["explore", "--env", "Acrobot-v1", "--set", "explore.abstract_states=0"], "no preset partition"),
     (["build-amdp", "--env", "abshape/FlagCollection-Standard-v0"], "needs an abstraction"),
     (["train", "--method", "mrl", "--env", "CartPole-v1", "--partitions", "2,2,2,2"], "bounds on every dimension"),
 ])
@@ -151,9 +151,15 @@ def test_export_refuses_a_folder_with_files_unless_forced(cli, tmp_path, explore
 
 
 @pytest.mark.parametrize("args, message", [
-    (["train", "--method", "upsa", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
-      "2,2,2,2"], "no preset goal"),
-    (["train", "--method", "upsa", "--env", "CartPole-v1", "--goal", "x0 > 0"], "no preset partition"),
+    (["train", "--method", "upsa", "--env", "CartPole-v1", "--set", "amdp.reward_mode=step-penalty"],
+     "an AMDP without a goal needs --set amdp.reward_mode=mean-return"),
+    (["train", "--method", "upsa", "--env", "CartPole-v1", "--goal", "x0 > 0", "--set", "explore.abstract_states=0"],
+     "no preset partition"),
+    (["train", "--method", "upsa", "--env", "CartPole-v1", "--preset", "fancy"], "--preset fancy is unknown"),
+    (["train", "--method", "qlambda", "--env", "abshape/FlagCollection-Standard-v0", "--preset", "auto"],
+     "--preset auto"),
+    (["train", "--method", "sb3upsa", "--env", "MountainCar-v0"], "--set solve.gamma=0.98"),
+    (["train", "--method", "sb3dqn", "--episodes", "3"], "--episodes does not apply to --method sb3dqn"),
     (["train", "--method", "mrl", "--env", "CartPole-v1", "--partitions", "4,4,4,4"], "need bounds"),
     (["train", "--method", "dqn", "--env", "ALE/Pong-v5"], "unknown environment"),
     (["train", "--method", "dqn", "--env", "CarRacing-v3"], "Box observation and Discrete actions"),

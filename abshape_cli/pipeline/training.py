@@ -22,7 +22,7 @@ import torch
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.checkpoint import Checkpoint
-from abshape_cli.agents.dqn import DQNResult, train_dqn
+from abshape_cli.agents.dqn import DQNResult, eval_seed, evaluate, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda as qlambda
 from abshape_cli.agents.world_models import (
     ControllerResult,
@@ -55,6 +55,7 @@ from abshape_cli.report.statistics import trailing_means
 from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
 from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
 from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
+from abshape_cli.shaping.wrapper import with_episode_statistics
 
 
 def _dqn_result(result: DQNResult, extra: dict | None = None, device: str = "cpu") -> StageResult:
@@ -198,6 +199,79 @@ def train_qlambda(preset: FlagPreset, seed: int, upstream: Upstream, report: Rep
         summary={"episodes": preset.qlambda.episodes, "env_steps": int(result.length.sum()),
                  "train_seconds": float(result.time[-1]), "steps_per_s": float(result.length.sum() / result.time[-1]),
                  "best_mean_return_100": float(means.max()), "final_mean_return_100": float(means[-1])},
+    )
+
+
+@_timed
+def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Report | None) -> StageResult:
+    """stable-baselines3's DQN at the preset's ``sb3`` values (rl-baselines3-zoo's where the zoo has the task):
+    unshaped, or, where the chain solved an AMDP, shaped by UPSA's potential through
+    :func:`abshape_cli.api.shaped` — the potential's γ checked against SB3's, the episode statistics recorded
+    inside the shaping, so the returns logged are the task's own."""
+    try:
+        from stable_baselines3 import DQN
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError:
+        raise AbshapeError("--method sb3dqn and sb3upsa train stable-baselines3's DQN, which is not installed: "
+                           "pip install stable-baselines3") from None
+    from abshape_cli.api import shaped
+
+    torch.set_num_threads(1)
+    cfg = preset.sb3
+    potential = upsa_potential(preset, upstream) if upstream.abstraction is not None else None
+    env = make_env(preset.env)
+    shaping = preset.shaping
+    learner_env = (with_episode_statistics(env) if potential is None else
+                   shaped(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
+    eval_env = make_env(preset.env)
+    tick = progress(report, f"{'sb3upsa' if potential else 'sb3dqn'} seed {seed}", cfg.n_timesteps)
+    episodes: dict[str, list[float]] = {"return": [], "length": [], "time_s": [], "eval_return": []}
+    t0 = time.perf_counter()
+
+    class Record(BaseCallback):
+        """Each episode's raw return and length (from the statistics inside the shaping), and every
+        ``eval_every`` episodes the mean of ``eval_episodes`` greedy episodes on an unshaped copy."""
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" not in info:
+                    continue
+                episodes["return"].append(float(info["episode"]["r"]))
+                episodes["length"].append(float(info["episode"]["l"]))
+                episodes["time_s"].append(time.perf_counter() - t0)
+                done = len(episodes["return"])
+                evaluated = np.nan
+                if cfg.eval_every and done % cfg.eval_every == 0:
+                    def act(obs) -> int:
+                        return int(self.model.predict(obs, deterministic=True)[0])
+                    evaluated = float(evaluate(act, eval_env, cfg.eval_episodes, eval_seed(seed, done)).mean())
+                episodes["eval_return"].append(evaluated)
+            if tick and (self.num_timesteps % 1000 == 0 or self.num_timesteps == cfg.n_timesteps):
+                tick(self.num_timesteps)
+            return True
+
+    model = DQN("MlpPolicy", learner_env, learning_rate=cfg.learning_rate, batch_size=cfg.batch_size,
+                buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, gamma=cfg.gamma,
+                target_update_interval=cfg.target_update_interval, train_freq=cfg.train_freq,
+                gradient_steps=cfg.gradient_steps, exploration_fraction=cfg.exploration_fraction,
+                exploration_final_eps=cfg.exploration_final_eps, policy_kwargs={"net_arch": list(cfg.net_arch)},
+                seed=seed, device="cpu", verbose=0)
+    model.learn(total_timesteps=cfg.n_timesteps, callback=Record())
+    columns = {key: np.array(values) for key, values in episodes.items()}
+    if not len(columns["return"]):
+        raise AbshapeError(f"sb3.n_timesteps={cfg.n_timesteps} ended before the first episode; give more steps")
+    means = trailing_means(columns["return"], 100)
+    ran = columns["eval_return"][np.isfinite(columns["eval_return"])]
+    seconds = time.perf_counter() - t0
+    steps = float(columns["length"].sum())
+    return StageResult(
+        artifacts={"q_network.pt": torch_bytes(model.q_net.state_dict())},
+        metrics=long_metrics({**columns, "env_steps": np.cumsum(columns["length"])}),
+        summary={"episodes": len(columns["return"]), "env_steps": int(steps), "train_seconds": seconds,
+                 "steps_per_s": steps / seconds, "best_mean_return_100": float(means.max()),
+                 "final_mean_return_100": float(means[-1]),
+                 **({"final_eval_return": float(ran[-1]), "best_eval_return": float(ran.max())} if len(ran) else {}),
+                 **(potential.summary() if potential else {})},
     )
 
 
