@@ -17,7 +17,7 @@ STORE ?= abshape-runs
 JOBS ?= 2
 SEEDS ?= 0-9
 
-.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity results-ch3 results-ch5 results-new-tasks upsa-readings clean
+.PHONY: help install test test-slow demo benchmarks benchmarks-smoke reproduce results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity results-ch3 results-ch5 results-new-tasks results-automatic upsa-readings clean
 
 help:  ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-20s %s\n", $$1, $$2}'
@@ -87,8 +87,10 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/sweep_batching.py --quick
 	$(BIN)/python benchmarks/store_cost.py --quick
 	$(BIN)/python benchmarks/cli_speed.py --quick
+	$(BIN)/python benchmarks/automatic_results.py --quick
+	$(BIN)/python benchmarks/potential_diagnostics.py --env CartPole-v1 --automatic --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (about 5 h on 2 cores; SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 5 h on 2 cores; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -132,6 +134,9 @@ results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, 
 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
+
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds
+	$(BIN)/python benchmarks/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS)
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

@@ -8,6 +8,7 @@ neighbour has a lower potential: a learner following Φ is held there).
 
     python benchmarks/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
         [--set shaping.scale=auto ...]
+    python benchmarks/potential_diagnostics.py --env CartPole-v1 --automatic --quick   # one tiny seed (CI)
 """
 
 from __future__ import annotations
@@ -18,16 +19,13 @@ import time
 
 import numpy as np
 
-from abshape_cli.abstraction.amdp import build_amdp, terminal_states
-from abshape_cli.abstraction.bounds import resolve_bounds
-from abshape_cli.abstraction.exploration import explore
-from abshape_cli.abstraction.goal import goal_mask
-from abshape_cli.abstraction.partition import UniformPartition
-from abshape_cli.abstraction.value_iteration import value_iteration
+from abshape_cli.abstraction.amdp import terminal_states
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
-from abshape_cli.envs.make import make_env
+from abshape_cli.pipeline.records import Upstream
+from abshape_cli.pipeline.training import upsa_potential
+from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
 from abshape_cli.presets import automatic_preset, preset
-from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
+from quick import add_quick, tiny_control
 
 
 def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[int, int]:
@@ -53,40 +51,35 @@ def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> 
 
 
 def diagnose(chosen, seed: int) -> dict:
-    cfg = chosen.explore
+    """One seed's exploration, AMDP, solve and potential, computed as a training's chain computes them
+    (:mod:`abshape_cli.pipeline.upstream`, :func:`abshape_cli.pipeline.training.upsa_potential`), and what
+    they show."""
     t0 = time.perf_counter()
-    (low, high), record = resolve_bounds(cfg, seed, make_env(cfg.env))
-    partition = UniformPartition(low, high, cfg.abstract_bins, cfg.names)
-    explore_partition = UniformPartition(low, high, cfg.exploration_bins, cfg.names)
-    result = explore(make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
-                     action_repeat=cfg.action_repeat, seed=seed)
+    explored, upstream = compute_explore(chosen, seed, Upstream(), None, "diagnostics")
+    _, upstream = compute_amdp(chosen, seed, upstream, None, "diagnostics")
+    solved_out, upstream = compute_solve(chosen, seed, upstream, None, "diagnostics")
+    result, partition = upstream.explored.exploration, upstream.explored.partition
+    amdp = upstream.abstraction.amdp
+    potential = upsa_potential(chosen, upstream)
+    phi = np.asarray(potential.values)
     n = partition.n_states
     ends = terminal_states(n, result.episode_end, result.episode_terminated)
-    goal = ends if chosen.amdp.goal_free else goal_mask(chosen.amdp.goal, partition.names, partition.centres())
-    amdp = build_amdp(n, result.src, result.dst, result.reward, result.starts, goal, chosen.amdp.reward_mode)
-    solved = value_iteration(amdp, chosen.solve.gamma, tol=chosen.solve.tol, unseen=chosen.solve.unseen,
-                             grid=partition.bins)
-    scale = potential_scale(amdp, chosen.shaping.scale)
-    offset = potential_offset(solved.values, result.episode_end, result.episode_terminated, chosen.shaping.offset)
-    phi = scale * (solved.values + offset)
-    clip = potential_clip(result.episode_return, chosen.shaping.clip)
-    if clip is not None:
-        phi = np.clip(phi, *clip)
-    omega = chosen.shaping.omega
+    goal = amdp.goal
     terminated = result.episode_terminated
     end_phi = phi[result.episode_end[terminated]]
     strict, plateau = local_maxima(phi, partition.bins, goal | ends)
     seen_strict, _ = local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, goal | ends | ~amdp.seen)
     return {
-        "seed": seed, "bins": list(partition.bins), "bounds": record["source"],
-        "low": [round(x, 3) for x in low], "high": [round(x, 3) for x in high],
+        "seed": seed, "bins": list(partition.bins), "bounds": explored.summary.get("bounds", {}).get("source"),
+        "low": [round(x, 3) for x in partition.low], "high": [round(x, 3) for x in partition.high],
         "states_seen": int(amdp.seen.sum()), "states": n, "terminal_states": int(ends.sum()),
-        "goal_states_reached": int((goal & amdp.seen).sum()), "reach_goal": int(solved.reaches_goal.sum()),
+        "goal_states_reached": int((goal & amdp.seen).sum()),
+        "reach_goal": solved_out.summary["seen_states_reaching_goal"],
         "episodes_terminated": int(terminated.sum()), "episodes": len(terminated),
         "explore_return_mean": float(result.episode_return.mean()),
-        "scale": scale, "offset": offset, "phi_min": float(phi.min()), "phi_max": float(phi.max()),
+        "scale": potential.scale, "offset": potential.offset, "phi_min": float(phi.min()), "phi_max": float(phi.max()),
         "phi_seen_min": float(phi[amdp.seen].min()), "phi_seen_max": float(phi[amdp.seen].max()),
-        "termination_shaping_mean": float(-omega * end_phi.mean()) if len(end_phi) else None,
+        "termination_shaping_mean": float(-chosen.shaping.omega * end_phi.mean()) if len(end_phi) else None,
         "local_maxima_strict": strict, "local_maxima_plateau": plateau, "local_maxima_seen_strict": seen_strict,
         "seconds": round(time.perf_counter() - t0, 1),
     }
@@ -98,9 +91,12 @@ def main() -> None:
     parser.add_argument("--seeds", default="100-104")
     parser.add_argument("--automatic", action="store_true", help="the automatic rules (automatic_preset)")
     parser.add_argument("--set", action="append", default=[], dest="settings")
+    add_quick(parser)
     args = parser.parse_args()
     chosen = automatic_preset(args.env) if args.automatic else preset(args.env)
     chosen = apply_settings(chosen, parse_settings(args.settings))
+    if args.quick:
+        chosen, args.seeds = tiny_control(chosen), "100"
     for seed in parse_seeds(None, args.seeds):
         print(json.dumps(diagnose(chosen, seed)), flush=True)
 
