@@ -50,91 +50,92 @@ demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then t
 
 benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQN comparison)
 	$(BIN)/pip install --quiet -e ".[test,benchmark]"
-	$(BIN)/python benchmarks/value_iteration_speed.py
-	$(BIN)/python benchmarks/exploration_speed.py
-	$(BIN)/python benchmarks/env_speed.py
-	$(BIN)/python benchmarks/dqn_speed.py
-	$(BIN)/python benchmarks/batched_dqn_speed.py
-	$(BIN)/python benchmarks/qlambda_speed.py --long
-	$(BIN)/python benchmarks/car_racing_speed.py
-	$(BIN)/python benchmarks/lpsa_speed.py
-	$(BIN)/python benchmarks/world_models_speed.py
-	$(BIN)/python benchmarks/cli_speed.py
+	$(BIN)/python benchmarks/speed/value_iteration_speed.py
+	$(BIN)/python benchmarks/speed/exploration_speed.py
+	$(BIN)/python benchmarks/speed/env_speed.py
+	$(BIN)/python benchmarks/speed/dqn_speed.py
+	$(BIN)/python benchmarks/speed/batched_dqn_speed.py
+	$(BIN)/python benchmarks/speed/qlambda_speed.py --long
+	$(BIN)/python benchmarks/speed/car_racing_speed.py
+	$(BIN)/python benchmarks/speed/lpsa_speed.py
+	$(BIN)/python benchmarks/speed/world_models_speed.py
+	$(BIN)/python benchmarks/speed/cli_speed.py
 
 benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick mode (temporary stores; CI runs it)
-	$(BIN)/python benchmarks/value_iteration_speed.py --quick
-	$(BIN)/python benchmarks/exploration_speed.py --quick
-	$(BIN)/python benchmarks/env_speed.py --quick
-	$(BIN)/python benchmarks/dqn_speed.py --quick
-	$(BIN)/python benchmarks/batched_dqn_speed.py --quick
-	$(BIN)/python benchmarks/qlambda_speed.py --quick
-	$(BIN)/python benchmarks/car_racing_speed.py --quick
-	$(BIN)/python benchmarks/lpsa_speed.py --quick
-	$(BIN)/python benchmarks/world_models_speed.py --quick
-	$(BIN)/python benchmarks/checkpoint_cost.py --quick
-	$(BIN)/python benchmarks/chapter3_results.py --quick
-	$(BIN)/python benchmarks/figure_3_4.py --quick
-	$(BIN)/python benchmarks/chapter4_results.py --quick
-	$(BIN)/python benchmarks/upsa_readings.py --quick
-	$(BIN)/python benchmarks/upsa_auto_results.py --quick
-	$(BIN)/python benchmarks/dqn_search.py --quick
-	$(BIN)/python benchmarks/coverage_stop.py --quick
-	$(BIN)/python benchmarks/catcher_shaping_scale.py --quick
-	$(BIN)/python benchmarks/greedy_policies.py --quick
-	$(BIN)/python benchmarks/chapter5_results.py --quick
-	$(BIN)/python benchmarks/new_tasks_results.py --quick
-	$(BIN)/python benchmarks/interval_coverage.py --quick
-	$(BIN)/python benchmarks/sweep_batching.py --quick
-	$(BIN)/python benchmarks/store_cost.py --quick
-	$(BIN)/python benchmarks/cli_speed.py --quick
+	$(BIN)/python benchmarks/speed/value_iteration_speed.py --quick
+	$(BIN)/python benchmarks/speed/exploration_speed.py --quick
+	$(BIN)/python benchmarks/speed/env_speed.py --quick
+	$(BIN)/python benchmarks/speed/dqn_speed.py --quick
+	$(BIN)/python benchmarks/speed/batched_dqn_speed.py --quick
+	$(BIN)/python benchmarks/speed/qlambda_speed.py --quick
+	$(BIN)/python benchmarks/speed/car_racing_speed.py --quick
+	$(BIN)/python benchmarks/speed/lpsa_speed.py --quick
+	$(BIN)/python benchmarks/speed/world_models_speed.py --quick
+	$(BIN)/python benchmarks/speed/checkpoint_cost.py --quick
+	$(BIN)/python benchmarks/speed/sweep_batching.py --quick
+	$(BIN)/python benchmarks/speed/store_cost.py --quick
+	$(BIN)/python benchmarks/speed/cli_speed.py --quick
+	$(BIN)/python benchmarks/results/chapter3_results.py --quick
+	$(BIN)/python benchmarks/results/figure_3_4.py --quick
+	$(BIN)/python benchmarks/results/chapter4_results.py --quick
+	$(BIN)/python benchmarks/results/upsa_readings.py --quick
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --quick
+	$(BIN)/python benchmarks/results/dqn_search.py --quick
+	$(BIN)/python benchmarks/results/coverage_stop.py --quick
+	$(BIN)/python benchmarks/results/catcher_shaping_scale.py --quick
+	$(BIN)/python benchmarks/results/greedy_policies.py --quick
+	$(BIN)/python benchmarks/results/chapter5_results.py --quick
+	$(BIN)/python benchmarks/results/new_tasks_results.py --quick
+	$(BIN)/python benchmarks/results/interval_coverage.py --quick
+	$(BIN)/python benchmarks/results/potential_diagnostics.py --quick
 
 reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks  ## every result figure and table in docs/ (about 5 h on 2 cores; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs MountainCar-v0 --figure docs/figures/mountaincar --json docs/results/mountaincar.json
 
 results-ch4: $(STAMP) $(RAY_STAMP)  ## Figure 4.4: the three domains, Table 4.1 budgets, our first DQN defaults (2x64, replay 50 000) everywhere (35 min for 10 seeds on 2 cores; SEEDS=0-2 for a look)
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--extra abshape/Catcher-v0:omega-0.1 --set dqn.hidden=64,64 --set dqn.buffer_size=50000
 
-results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## issue 11's fidelity checks: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (1 h 36 min alone on 2 cores, about 1 h 20 min after results-upsa-auto)
-	$(BIN)/python benchmarks/dqn_search.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
-	$(BIN)/python benchmarks/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+results-ch4-fidelity: $(STAMP) $(RAY_STAMP)  ## the fidelity checks of docs/results-ch4.md: Puddle World's DQN search (design seeds 100-104), the methods at its choice (the preset), Catcher's 2 500-state reading and omega = 1 with unseen = nearest (1 h 36 min alone on 2 cores, about 1 h 20 min after results-upsa-auto)
+	$(BIN)/python benchmarks/results/dqn_search.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --env abshape/PuddleWorld-v0 --seeds 100-104
+	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--envs abshape/PuddleWorld-v0 --extra abshape/PuddleWorld-v0:auto-nearest \
 		--figure docs/figures/figure-4-4-puddleworld-searched --json docs/results/chapter4-puddleworld-searched.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants preset \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-preset-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants halved \
 		--envs abshape/Catcher-v0 --json docs/results/catcher-2500.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants unseen-nearest \
 		--envs abshape/Catcher-v0 --json docs/results/catcher-omega1-nearest.json
 
 results-upsa-auto: $(STAMP) $(RAY_STAMP)  ## UPSA without a hand-found ω (scale auto + unseen nearest) against DQN, 10 seeds (42 min on 2 cores); its design diagnostics on seeds 100-104
-	$(BIN)/python benchmarks/coverage_stop.py --seeds 100-104
-	$(BIN)/python benchmarks/catcher_shaping_scale.py --seeds 100-104
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/results/coverage_stop.py --seeds 100-104
+	$(BIN)/python benchmarks/results/catcher_shaping_scale.py --seeds 100-104
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs MountainCar-v0 --json docs/results/upsa-auto-mountaincar.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/PuddleWorld-v0 --json docs/results/upsa-auto-puddleworld.json
-	$(BIN)/python benchmarks/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
+	$(BIN)/python benchmarks/results/upsa_auto_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) --variants auto-nearest \
 		--envs abshape/Catcher-v0 --json docs/results/upsa-auto-catcher.json
 
 results-ch3: $(STAMP) $(RAY_STAMP)  ## Chapter 3: Q(lambda) with tilings and rooms on five maps (10 seeds) and Big (3), Figs 3.1-3.4 (1.5 h on 2 cores)
-	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+	$(BIN)/python benchmarks/results/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--maps Standard,Open,Strips,HighConnectivity,LowConnectivity
-	$(BIN)/python benchmarks/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
+	$(BIN)/python benchmarks/results/chapter3_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-2 --maps Big --omegas 1 \
 		--json docs/results/chapter3-big.json --figures docs/figures/big
-	$(BIN)/python benchmarks/figure_3_4.py --store $(STORE)
+	$(BIN)/python benchmarks/results/figure_3_4.py --store $(STORE)
 
 results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, abstract agent, DQN, LPSA, World Models on CarRacing, 3 seeds (47 min on 2 cores)
-	$(BIN)/python benchmarks/chapter5_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --profile small --seeds 0-2
+	$(BIN)/python benchmarks/results/chapter5_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --profile small --seeds 0-2
 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
-	$(BIN)/python benchmarks/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
+	$(BIN)/python benchmarks/results/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
-	$(BIN)/python benchmarks/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
+	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
 clean:  ## remove the virtual environment (the run store is kept)
 	rm -rf $(VENV)

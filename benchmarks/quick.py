@@ -1,8 +1,12 @@
-"""The results scripts' shared options. ``--quick``: the same code path end to end at tiny budgets, into a
-temporary run store whose directory also takes every figure and json, so a smoke run (``make
-benchmarks-smoke``) never touches docs/ or a real store. Its numbers mean nothing. ``--tables-from``: a
-results script's tables printed again from the per-seed numbers of its stored json, with no store and no
-training. ``--executor``/``--ray-address``: where the runs go (:func:`train_all`)."""
+"""The options every benchmark script shares (``speed/`` and ``results/`` import this module).
+
+``--quick`` (:func:`add_quick`, every script): the same code path end to end at tiny sizes, in seconds, so
+that ``make benchmarks-smoke`` (and CI) runs every script. A results script's quick run goes into a
+temporary run store whose directory also takes every figure and json (:func:`scratch`, :func:`outputs`),
+so it never touches docs/ or a real store; a speed script's quick run times toy sizes. Its numbers mean
+nothing. :func:`pick` gives an option its quick or full default. ``--tables-from``: a results script's
+tables printed again from the per-seed numbers of its stored json, with no store and no training.
+``--executor``/``--ray-address``: where the runs go (:func:`train_all`)."""
 
 from __future__ import annotations
 
@@ -11,17 +15,22 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from abshape_cli.config import AnyPreset, ControlPreset, override
-from abshape_cli.pipeline.sweep import sweep, sweep_points
-from registry import RunStore
+
+if TYPE_CHECKING:
+    from registry import RunStore
 
 QUICK_HELP = ("Smoke run (seconds): tiny budgets, into a temporary store; figures and json go to that "
               "temporary directory (never docs/, never --store), and are deleted at the end.")
 
 
-def add_quick(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--quick", action="store_true", help=QUICK_HELP)
+def add_quick(parser: argparse.ArgumentParser, what: str | None = None) -> None:
+    """``--quick`` into ``args.quick``. Its help is :data:`QUICK_HELP` for a script that trains into a store;
+    any other says ``what`` its quick run does."""
+    parser.add_argument("--quick", action="store_true", help=QUICK_HELP if what is None else
+                        f"Smoke run (seconds): {what}; its numbers mean nothing.")
 
 
 def add_settings(parser: argparse.ArgumentParser) -> None:
@@ -45,6 +54,8 @@ def train_all(store: RunStore, requests: list[tuple[str, AnyPreset]], seeds: lis
     """Train (or reuse) every ``(method, configuration)`` of ``requests`` for ``seeds`` in one executor
     session, as ``abshape sweep`` does: on a cluster every seed of every request runs at once, not one
     request after another. A script then reads each request's runs with ``train_stage``: all reused."""
+    from abshape_cli.pipeline.sweep import sweep, sweep_points  # the training stack, only where a script trains
+
     sweep(store, sweep_points(requests, {}), seeds, jobs=args.jobs, executor=args.executor,
           ray_address=args.ray_address, allow_flat_potential=allow_flat_potential)
 

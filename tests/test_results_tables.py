@@ -22,7 +22,7 @@ INTERVAL = re.compile(r"-?\d+\.\d+ \[-?\d+\.\d+, -?\d+\.\d+\]")
     ("new_tasks_results", "new-tasks", "results-new-tasks"),
 ])
 def test_every_bootstrap_cell_a_script_prints_is_on_its_page(script, stored, page, monkeypatch, capsys):
-    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
     monkeypatch.setattr(sys, "argv", [script, "--tables-from", str(ROOT / "docs" / "results" / f"{stored}.json")])
     importlib.import_module(script).main()
     cells = INTERVAL.findall(capsys.readouterr().out)

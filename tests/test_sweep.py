@@ -82,13 +82,13 @@ def test_bad_sweeps_are_one_line_exit_2_and_write_nothing(cli, tmp_path, args, m
 
 
 def test_the_readings_script_runs_on_sweep(tmp_path):
-    """benchmarks/upsa_readings.py trains its variants in one sweep: its quick mode still gives every row."""
+    """benchmarks/results/upsa_readings.py trains its variants in one sweep: its quick mode gives every row."""
     import subprocess
     import sys
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, str(root / "benchmarks" / "upsa_readings.py"), "--quick",
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "results" / "upsa_readings.py"), "--quick",
                           "--variants", "preset,no-revise,repeat-quarter"], capture_output=True, text=True,
                          cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr

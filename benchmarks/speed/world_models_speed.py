@@ -16,7 +16,7 @@ of the controller.
   Models' z 32 + h 256, 3 outputs), 1 155 (z 128, 3 outputs), 7 700 (z 128, 20 logits), full and
   diagonal (sep-CMA) covariance; the full 7 700 (a 0.47 GB covariance) only without ``--quick``.
 
-Run: ``python benchmarks/world_models_speed.py`` (a few minutes); ``--quick`` (well under a minute):
+Run: ``python benchmarks/speed/world_models_speed.py`` (a few minutes); ``--quick`` (well under a minute):
 small batches, 20-step episodes, a population of 4.
 """
 
@@ -30,6 +30,7 @@ import time
 import numpy as np
 import torch
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 import abshape_cli  # noqa: F401  (registers abshape/CarRacingDiscrete-v0)
 from abshape_cli.abstraction.mdn_rnn import MDNRNN, train_mdn_rnn
 from abshape_cli.abstraction.vae import ConvVAE
@@ -43,6 +44,7 @@ from abshape_cli.agents.world_models import (
 from abshape_cli.config import ControllerConfig, MDNRNNConfig
 from abshape_cli.executors import InlineExecutor, PoolExecutor, TaskMap
 from machine import describe
+from quick import add_quick, pick
 
 
 def mdn_rate(latent: int, cfg: MDNRNNConfig) -> float:
@@ -93,11 +95,10 @@ def cma_seconds(n: int, diagonal: bool, generations: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="agent steps per episode: 100 (--quick: 20)")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run (well under a minute): small batches, short episodes; numbers mean little.")
+    add_quick(parser, "small batches, short episodes (well under a minute)")
     args = parser.parse_args()
     quick = args.quick
-    steps = args.steps if args.steps is not None else (20 if quick else 100)
+    steps = pick(args.steps, quick, 20, 100)
     torch.set_num_threads(1)
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"machine: {describe()}, torch {torch.__version__}, one torch thread per process; load average {load}")

@@ -6,7 +6,7 @@ All learners train on MountainCar-v0 at the same settings (2x64 MLP, batch 64, l
 stable-baselines3's DQN as ``dqn_speed.py`` configures it (same network and hyper-parameters, no gradient
 clip), also one seed after another. The rate counts every environment step of every seed, updates
 included. Each learner is warmed up first, so one-time imports stay out of the timing.
-Run: ``python benchmarks/batched_dqn_speed.py``; ``--quick`` (a few seconds): 400 steps per seed,
+Run: ``python benchmarks/speed/batched_dqn_speed.py``; ``--quick`` (a few seconds): 400 steps per seed,
 updates from step 200, 3 single seeds, SB3 skipped when it is not installed.
 """
 
@@ -19,10 +19,12 @@ import time
 import gymnasium as gym
 import torch
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.dqn import train_dqn
 from abshape_cli.config import DQNConfig
 from machine import describe
+from quick import add_quick, pick
 
 STEPS_PER_EPISODE = 200  # MountainCar-v0 truncates at 200 steps; an unsolved episode lasts exactly that
 
@@ -61,14 +63,12 @@ def main() -> None:
     parser.add_argument("--single-seeds", type=int, default=None, help="single-seed runs: 10 (--quick: 3)")
     parser.add_argument("--batched-seeds", type=int, nargs="+", default=[10, 30], help="batch sizes: 10 30")
     parser.add_argument("--sb3-seeds", type=int, default=None, help="SB3 runs: 2 (--quick: 1)")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run (seconds): 400 steps per seed, updates from step 200, SB3 skipped if "
-                             "not installed.")
+    add_quick(parser, "400 steps per seed, updates from step 200, 3 single seeds, SB3 skipped if not installed")
     args = parser.parse_args()
     quick = args.quick
-    steps = args.steps if args.steps is not None else (400 if quick else 20_000)
-    n_single = args.single_seeds if args.single_seeds is not None else (3 if quick else 10)
-    n_sb3 = args.sb3_seeds if args.sb3_seeds is not None else (1 if quick else 2)
+    steps = pick(args.steps, quick, 400, 20_000)
+    n_single = pick(args.single_seeds, quick, 3, 10)
+    n_sb3 = pick(args.sb3_seeds, quick, 1, 2)
     torch.set_num_threads(1)
     base = DQNConfig(learning_starts=200) if quick else DQNConfig()
     cfg = DQNConfig(**{**base.__dict__, "episodes": max(steps // STEPS_PER_EPISODE, 1)})

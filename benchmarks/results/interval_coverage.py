@@ -8,8 +8,8 @@ as Mountain Car's DQN seeds do). For P(X > Y), X is the same population with the
 (two modes) or shifted by +0.5 (normal). The true values come from 2 000 000 draws.
 Writes the markdown table of docs/statistics.md.
 
-    python benchmarks/interval_coverage.py             # 1 000 trials per cell, about 2 minutes
-    python benchmarks/interval_coverage.py --quick     # 20 trials, seconds; numbers mean nothing
+    python benchmarks/results/interval_coverage.py             # 1 000 trials per cell, about 2 minutes
+    python benchmarks/results/interval_coverage.py --quick     # 20 trials, seconds; numbers mean nothing
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy import stats
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.report.statistics import interquartile_mean, iqm, probability_of_improvement
 from quick import add_quick
 

@@ -12,7 +12,7 @@ runs have no episode-based early return, and the time cut compares runs made on 
 machines; the best mean and the steps to the threshold compare exactly. Seeds, smoothing (none beyond the
 trailing 100-episode mean) and CI are printed with the tables.
 
-Run: `python benchmarks/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
+Run: `python benchmarks/results/upsa_auto_results.py --seeds 100-102 --store runs-design` (the design seeds), or
 `--seeds 0-9` (the evaluation; `--dqn-from docs/results/chapter4.json` on the CPU that made it); `--quick`
 for CI. Every run trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 """
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import parse_seeds
 from abshape_cli.machine import cpu_model
 from abshape_cli.pipeline.stages import train_stage

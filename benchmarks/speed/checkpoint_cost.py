@@ -6,7 +6,7 @@ the checkpoint a trainer writes at an episode's end (networks, Adam's moments, r
 environment state), encoded (:func:`abshape_cli.agents.checkpoint.encode`), written into a run store
 (``put_checkpoint``: atomic, fsync'd, hashed) and read back (``checkpoint`` + ``decode``). The replays are
 filled with random data: the cost depends on their sizes, not their contents.
-Run: `python benchmarks/checkpoint_cost.py`; `--quick` (CI): small replays, numbers meaningless.
+Run: `python benchmarks/speed/checkpoint_cost.py`; `--quick` (CI): small replays, numbers meaningless.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli import CODE_VERSION
 from abshape_cli.agents.checkpoint import decode, encode
 from abshape_cli.agents.dqn import learner_state, q_learner, training_state

@@ -1,8 +1,8 @@
 """The command line's start-up cost: CPU seconds of `abshape --help`, a bad-input error and `abshape runs
 list`, against `python -c "import typer, rich"` (the floor any Typer + rich CLI pays).
 
-    python benchmarks/cli_speed.py            # 7 repeats each, median
-    python benchmarks/cli_speed.py --quick    # 1 repeat (CI)
+    python benchmarks/speed/cli_speed.py            # 7 repeats each, median
+    python benchmarks/speed/cli_speed.py --quick    # 1 repeat (CI)
 """
 
 from __future__ import annotations
@@ -14,6 +14,10 @@ import statistics
 import subprocess
 import sys
 import tempfile
+
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
+from machine import describe
+from quick import add_quick
 
 
 def cpu_seconds(args: list[str], cwd: str) -> float:
@@ -27,9 +31,10 @@ def cpu_seconds(args: list[str], cwd: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--quick", action="store_true", help="one repeat each")
+    add_quick(parser, "one repeat each")
     args = parser.parse_args()
     repeats = 1 if args.quick else args.repeats
+    print(f"machine: {describe()}")
     abshape = [os.path.join(os.path.dirname(sys.executable), "abshape")]  # the installed entry point
     with tempfile.TemporaryDirectory() as scratch:
         subprocess.run([*abshape, "explore", "--episodes", "1", "--partitions", "5,5", "--explore-partitions", "2,2"],

@@ -3,7 +3,7 @@ encoder's time per frame, and the frame replay's memory per 100 000 transitions.
 
 Each rate is the best of 3 timings of a few dozen calls on random data, one torch thread per process
 unless ``--threads``; the memory is exact (arrays allocated, not estimated).
-Run on a quiet machine: `python benchmarks/lpsa_speed.py` (add `--device cuda` on a GPU; `--quick`, for
+Run on a quiet machine: `python benchmarks/speed/lpsa_speed.py` (add `--device cuda` on a GPU; `--quick`, for
 CI: one timing of one or a few calls on batches of 16, and a replay of 1 000 transitions).
 """
 
@@ -15,12 +15,14 @@ import time
 import numpy as np
 import torch
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.vae import ConvVAE, to_tensor, vae_loss
 from abshape_cli.agents.dqn import DQNConfig, q_learner, update
 from abshape_cli.agents.frame_replay import FrameReplay
 from abshape_cli.agents.replay import Batch
 from abshape_cli.shaping.latent import LatentEncoder
 from machine import describe
+from quick import add_quick
 
 
 def best_rate(step, calls: int, repeats: int = 3) -> float:
@@ -37,8 +39,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu", help="for the VAE and the ground (CNN) DQN")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run (seconds): one timing of a few calls, batches of 16; numbers mean little.")
+    add_quick(parser, "one timing of a few calls, batches of 16")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(describe(), f"torch threads {args.threads}, VAE and ground DQN on {args.device}")

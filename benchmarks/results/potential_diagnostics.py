@@ -6,7 +6,7 @@ which exploration episodes terminated (the step that ends an episode pays −ω�
 maxima of Φ over the partition's grid that are neither goal nor terminal (states whose every grid
 neighbour has a lower potential: a learner following Φ is held there).
 
-    python benchmarks/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
+    python benchmarks/results/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
         [--set shaping.scale=auto ...]
 """
 
@@ -28,6 +28,7 @@ from abshape_cli.config import apply_settings, parse_seeds, parse_settings
 from abshape_cli.envs.make import make_env
 from abshape_cli.presets import automatic_preset, preset
 from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
+from quick import add_quick, pick, tiny_control
 
 
 def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[int, int]:
@@ -94,13 +95,18 @@ def diagnose(chosen, seed: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--env", required=True)
-    parser.add_argument("--seeds", default="100-104")
+    parser.add_argument("--env", default=None, help="required (--quick: MountainCar-v0)")
+    parser.add_argument("--seeds", default=None, help="[100-104] (--quick: 100)")
     parser.add_argument("--automatic", action="store_true", help="the automatic rules (automatic_preset)")
     parser.add_argument("--set", action="append", default=[], dest="settings")
+    add_quick(parser, "one seed, 10 exploration episodes, partitions of at most 10 bins")
     args = parser.parse_args()
+    args.env = pick(args.env, args.quick, "MountainCar-v0", None)
+    if args.env is None:
+        parser.error("--env is required")
+    args.seeds = pick(args.seeds, args.quick, "100", "100-104")
     chosen = automatic_preset(args.env) if args.automatic else preset(args.env)
-    chosen = apply_settings(chosen, parse_settings(args.settings))
+    chosen = apply_settings(tiny_control(chosen) if args.quick else chosen, parse_settings(args.settings))
     for seed in parse_seeds(None, args.seeds):
         print(json.dumps(diagnose(chosen, seed)), flush=True)
 

@@ -5,7 +5,7 @@
   and the shaping wrapper when shaped), best of 3 runs of 300 episodes;
 - value iteration: the domain-knowledge AMDP of every tiling 3…10 and of the rooms, median of 20 solves;
 - one 10 000-episode run, unshaped and shaped by 5×5 tiles at ω = 1 and 20.
-Run on a quiet machine: `python benchmarks/qlambda_speed.py` (`--long` adds the 10 000-episode runs;
+Run on a quiet machine: `python benchmarks/speed/qlambda_speed.py` (`--long` adds the 10 000-episode runs;
 `--quick`, for CI: every part, the long runs included, at a few episodes and solves).
 """
 
@@ -15,6 +15,7 @@ import argparse
 import statistics
 import time
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.knowledge_amdp import knowledge_amdp, room_partition, tile_partition
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.agents.qlambda import QLambdaConfig, train_qlambda
@@ -23,6 +24,7 @@ from abshape_cli.envs.layout import load_layout
 from abshape_cli.envs.make import make_env
 from abshape_cli.shaping import AMDPPotential, PotentialShaping
 from machine import describe
+from quick import add_quick
 
 ENV = env_id("Standard")
 
@@ -45,8 +47,7 @@ def run(env, episodes: int) -> tuple[float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--long", action="store_true", help="also time 10 000-episode runs")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run (seconds): 1 × 10 episodes, 3 solves, and the long runs at 10 episodes.")
+    add_quick(parser, "1 × 10 episodes, 3 solves, and the long runs at 10 episodes")
     args = parser.parse_args()
     # (runs, episodes) of the steps/s table, value-iteration solves, episodes of the long runs
     repeats, episodes, solves, long_episodes = (1, 10, 3, 10) if args.quick else (3, 300, 20, 10_000)

@@ -5,7 +5,7 @@
 - Mountain Car at 400×400 (160 000 abstract states) from a 2 000-episode exploration;
 - synthetic 4-neighbour grids of 320×320 (102 400) and 1000×1000 (10^6) states, step penalty, goal in one
   corner: the longest shortest paths (640 and 2 000 transitions), the hardest case for sweep counts.
-Each is the median of several solves. Run: `python benchmarks/value_iteration_speed.py` (`--quick`: the same
+Each is the median of several solves. Run: `python benchmarks/speed/value_iteration_speed.py` (`--quick`: the same
 cases at toy sizes, a few seconds, for CI).
 """
 
@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import AMDP, build_amdp
 from abshape_cli.abstraction.exploration import explore
 from abshape_cli.abstraction.goal import goal_mask
@@ -24,6 +25,7 @@ from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.envs.make import make_env
 from machine import describe
+from quick import add_quick
 
 GAMMA = 0.995
 
@@ -78,8 +80,7 @@ def timed(amdp: AMDP, repeats: int) -> tuple[float, int, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-million", action="store_true", help="Leave out the 10^6-state grid.")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run: the same cases at toy sizes (seconds, not minutes); numbers mean nothing.")
+    add_quick(parser, "the same cases at toy sizes")
     args = parser.parse_args()
     print(f"machine: {describe()}, numpy {np.__version__}, gamma {GAMMA}")
     if args.quick:

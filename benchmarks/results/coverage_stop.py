@@ -4,7 +4,7 @@ domains: the exploration alone, no training.
 Per domain and rule, mean ± 95 % CI (Student t) over the seeds: episodes explored, abstract states seen,
 goal abstract states reached, entries into goal states, the exploration's seconds, and the AMDP's reward
 unit (the factor ``shaping.scale = auto`` puts on V). The coverage rule's
-cap is Table 4.1's budget, so it can only explore less. Run: `python benchmarks/coverage_stop.py --seeds
+cap is Table 4.1's budget, so it can only explore less. Run: `python benchmarks/results/coverage_stop.py --seeds
 100-104` (`--quick`: 2 seeds, a tenth of the budgets).
 """
 
@@ -14,6 +14,7 @@ import argparse
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import coverage
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.pipeline.records import Upstream
@@ -21,6 +22,7 @@ from abshape_cli.pipeline.upstream import compute_amdp, compute_explore
 from abshape_cli.presets import preset
 from chapter4_results import THRESHOLDS, ci
 from machine import describe
+from quick import add_quick, pick
 
 COLUMNS = {"episodes": "episodes", "states_seen": "abstract states seen", "goal_states_reached": "goal states reached",
            "goal_entries": "entries into goal states", "seconds": "seconds",
@@ -43,9 +45,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default=None, help="[100-104] (--quick: 100-101)")
     parser.add_argument("--envs", default=",".join(THRESHOLDS))
-    parser.add_argument("--quick", action="store_true", help="Smoke run: 2 seeds, a tenth of the budgets.")
+    add_quick(parser, "2 seeds, a tenth of the budgets")
     args = parser.parse_args()
-    seeds = parse_seeds(None, args.seeds or ("100-101" if args.quick else "100-104"))
+    seeds = parse_seeds(None, pick(args.seeds, args.quick, "100-101", "100-104"))
     print(f"{describe()}; seeds {seeds[0]}–{seeds[-1]}; mean ± 95 % CI (Student t)\n")
     print("| domain | stop | " + " | ".join(COLUMNS.values()) + " |")
     print("|---|---|" + "---|" * len(COLUMNS))

@@ -8,20 +8,20 @@ prints the markdown table of docs/results-new-tasks.md: per task and method the 
 means (stratified bootstrap 95 % intervals) of the per-seed numbers, and UPSA against DQN as a Welch
 interval and as the probability of improvement (docs/statistics.md).
 
-    python benchmarks/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2   # one session: --executor ray
-    python benchmarks/new_tasks_results.py --quick          # a few episodes, a temporary store
-    python benchmarks/new_tasks_results.py --tables-from docs/results/new-tasks.json  # no store, no training
+    python benchmarks/results/new_tasks_results.py --store abshape-runs --seeds 0-4 --jobs 2  # or --executor ray
+    python benchmarks/results/new_tasks_results.py --quick          # a few episodes, a temporary store
+    python benchmarks/results/new_tasks_results.py --tables-from docs/results/new-tasks.json  # no store, no training
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli import CODE_VERSION
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.pipeline.stages import train_stage
@@ -29,12 +29,12 @@ from abshape_cli.presets import preset
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import metrics_frame, plot_stage
 from abshape_cli.store import open_store
-from quick import add_executor, add_tables_from, train_all
+from quick import add_executor, add_quick, add_tables_from, outputs, pick, train_all
 
 TASKS = {
     # Acrobot's height −cos θ1 − cos(θ1 + θ2) > 1 is its own termination condition, written on the
-    # observation (cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2); the partition is 6 bins a dimension (the
-    # example of the issue that asked for this page), exploration 2.
+    # observation (cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2); the partition is 6 bins a dimension,
+    # exploration 2.
     "Acrobot-v1": dict(partitions=(6,) * 6, explore_partitions=(2,) * 6, goal="-x0 - (x0*x2 - x1*x3) > 1"),
     # CartPole has no goal to reach, only a fall to avoid: the goal is "upright and slow" (the pole's
     # angle x2 and angular velocity x3 near 0), the states a balancing policy keeps returning to. The
@@ -67,23 +67,24 @@ def summarise(store, runs: list[dict]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--store", default="abshape-runs")
-    parser.add_argument("--seeds", default="0-4")
-    parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--episodes", type=int, default=None, help="training episodes [task preset: 300]")
-    parser.add_argument("--explore-episodes", type=int, default=None, help="[task preset: 200]")
+    parser.add_argument("--seeds", default=None, help="[0-4] (--quick: 0-1)")
+    parser.add_argument("--jobs", type=int, default=None, help="[2] (--quick: 1)")
+    parser.add_argument("--episodes", type=int, default=None, help="training episodes [task preset: 300] (--quick: 3)")
+    parser.add_argument("--explore-episodes", type=int, default=None, help="[task preset: 200] (--quick: 3)")
     parser.add_argument("--figure", default="docs/figures/new-tasks")
     parser.add_argument("--json", default="docs/results/new-tasks.json")
-    parser.add_argument("--quick", action="store_true", help="3 episodes, 2 seeds, a temporary store (CI)")
+    add_quick(parser)
     add_executor(parser)
     add_tables_from(parser)
     args = parser.parse_args()
     if args.tables_from:
         print_table(json.loads(Path(args.tables_from).read_text()))
         return
-    with tempfile.TemporaryDirectory() as scratch:
-        if args.quick:
-            args.store, args.seeds, args.episodes, args.explore_episodes, args.jobs = f"{scratch}/store", "0-1", 3, 3, 1
-            args.figure, args.json = f"{scratch}/new-tasks", f"{scratch}/new-tasks.json"
+    args.seeds = pick(args.seeds, args.quick, "0-1", "0-4")
+    args.jobs = pick(args.jobs, args.quick, 1, 2)
+    args.episodes = pick(args.episodes, args.quick, 3, None)
+    args.explore_episodes = pick(args.explore_episodes, args.quick, 3, None)
+    with outputs(args, store="store", figure="new-tasks", json="new-tasks.json"):
         run(args)
 
 

@@ -12,7 +12,7 @@ interval (docs/statistics.md). Thresholds are ours: Mountain Car's −110 is the
 Puddle World's −40 and Catcher's +5 are near the best 100-episode means we have seen.
 
 Run: `make reproduce` (Table 4.1 budgets, 10 seeds), or e.g.
-`python benchmarks/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`
+`python benchmarks/results/chapter4_results.py --envs abshape/PuddleWorld-v0 --seeds 0-2 --episodes 300`
 (`--quick`, for CI: every domain, method and an extra UPSA variant at a few episodes, into a temporary store).
 Every run trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 `--tables-from docs/results/chapter4.json` prints the tables again from the stored per-seed numbers,
@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import ControlPreset, apply_settings, override, parse_seeds, parse_settings
 from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset

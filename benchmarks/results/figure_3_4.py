@@ -2,7 +2,7 @@
 
 One run (seed 0) per abstraction — unshaped, the rooms, tiles 3…10 — at each ω, as the thesis's figure
 shows one run's total time: building and solving the AMDP, then every episode. Run on a quiet machine:
-`python benchmarks/figure_3_4.py` (about 12 minutes on 2 cores, most of it the ω = 20 runs; `--quick`, for
+`python benchmarks/results/figure_3_4.py` (about 12 minutes on 2 cores, most of it the ω = 20 runs; `--quick`, for
 CI: 5 episodes per run, into a temporary store).
 """
 
@@ -12,6 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import override
 from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.report.gridworld import plot_timing

@@ -1,7 +1,7 @@
 """Environment step rates: our Puddle World and Catcher beside Gymnasium's MountainCar-v0.
 
 Each environment as `gym.make` builds it (with its TimeLimit and checker wrappers), random actions,
-reset at episode ends; best of 3 runs of 100 000 steps. Run: `python benchmarks/env_speed.py` (`--quick`:
+reset at episode ends; best of 3 runs of 100 000 steps. Run: `python benchmarks/speed/env_speed.py` (`--quick`:
 one run of 2 000 steps per environment, for CI).
 """
 
@@ -13,8 +13,10 @@ import time
 import gymnasium as gym
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 import abshape_cli  # noqa: F401  (registers abshape/…)
 from machine import describe
+from quick import add_quick
 
 
 def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:
@@ -32,8 +34,7 @@ def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run: one run of 2 000 steps per environment (seconds); numbers mean little.")
+    add_quick(parser, "one run of 2 000 steps per environment")
     args = parser.parse_args()
     steps, repeats = (2_000, 1) if args.quick else (100_000, 3)
     print(f"machine: {describe()}")

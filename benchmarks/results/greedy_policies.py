@@ -8,7 +8,7 @@ Mountain Car: reached the goal) and the first of them. A Puddle World run stuck 
 episode at a wall and never ended an episode early has settled on "stay away from the puddles" without
 ever finding the goal.
 
-Run: `python benchmarks/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0` (`--quick`, for
+Run: `python benchmarks/results/greedy_policies.py --store abshape-runs --env abshape/PuddleWorld-v0` (`--quick`, for
 CI: first trains DQN, MRL and UPSA for 2 seeds × 2 episodes into a temporary store, then reads that).
 """
 
@@ -19,6 +19,7 @@ import argparse
 import gymnasium as gym
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.agents.dqn import greedy_action
 from abshape_cli.envs.make import make_env
 from abshape_cli.pipeline.artifacts import torch_artifact

@@ -4,7 +4,7 @@ Both learn MountainCar-v0 for the same number of environment steps with the same
 learning rate, batch, replay size, warm-up, one gradient step per environment step, soft target
 updates with the same τ after every step, Huber loss, no gradient clipping (SB3's clip set to infinity)
 and one torch thread. Each is warmed up first, so one-time imports stay out of the timing.
-Run: `make benchmarks` (installs SB3) or `python benchmarks/dqn_speed.py`.
+Run: `make benchmarks` (installs SB3) or `python benchmarks/speed/dqn_speed.py`.
 `--quick` (CI): 600 steps once, updates from step 200, and SB3 skipped when it is not installed.
 """
 
@@ -18,8 +18,10 @@ import time
 import gymnasium as gym
 import torch
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.agents.dqn import DQNConfig, train_dqn
 from machine import describe
+from quick import add_quick, pick
 
 
 def ours(steps: int, cfg: DQNConfig, seed: int) -> float:
@@ -50,11 +52,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=None, help="20 000 (--quick: 600)")
     parser.add_argument("--repeats", type=int, default=None, help="2 (--quick: 1)")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run: a few hundred steps, updates from step 200, SB3 skipped if not installed.")
+    add_quick(parser, "600 steps once, updates from step 200, SB3 skipped if not installed")
     args = parser.parse_args()
-    steps = args.steps if args.steps is not None else (600 if args.quick else 20_000)
-    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 2)
+    steps = pick(args.steps, args.quick, 600, 20_000)
+    repeats = pick(args.repeats, args.quick, 1, 2)
     torch.set_num_threads(1)
     # quick: start updating after 200 steps instead of 1 000, so the few steps still exercise the updates
     cfg = DQNConfig(learning_starts=200) if args.quick else DQNConfig()

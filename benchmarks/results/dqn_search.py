@@ -17,7 +17,7 @@ before the time limit), each mean ± 95 % CI (Student t) over the seeds, no smoo
 The "added after" note above is part of the record: the sixth candidate's place was chosen by seeing the
 first five.
 
-Run: `python benchmarks/dqn_search.py --env abshape/PuddleWorld-v0 --store runs-design`; `--quick` for CI.
+Run: `python benchmarks/results/dqn_search.py --env abshape/PuddleWorld-v0 --store runs-design`; `--quick` for CI.
 Every candidate trains in one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 """
 
@@ -30,6 +30,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 import abshape_cli  # noqa: F401  (registers abshape's environments)
 from abshape_cli.config import apply_settings, parse_seeds
 from abshape_cli.pipeline.stages import train_stage

@@ -6,7 +6,7 @@ For each seed: exploration, AMDP and solve at the preset (Table 4.1), then episo
 policy (what an ε-greedy DQN with an untrained network does, roughly) through the shaping wrapper,
 recording F at every step and whether the step entered an abstract state exploration never saw. The
 figure draws the first seed's first episode. Seeds are design seeds (100…), not the reported 0–9. Run:
-`python benchmarks/catcher_shaping_scale.py` (`--quick`: one seed, one episode, a tenth of the exploration).
+`python benchmarks/results/catcher_shaping_scale.py` (`--quick`: one seed, one episode, a tenth of the exploration).
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.envs.make import make_env
 from abshape_cli.pipeline.records import Upstream

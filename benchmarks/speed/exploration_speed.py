@@ -3,7 +3,7 @@
 Raw rate: `gym.make("MountainCar-v0")` (with RecordEpisodeStatistics, as abshape builds it) stepped with
 random actions and reset at episode ends, nothing else. Exploration rate: `explore()` with the preset
 (50×50 abstract states, 5×5 exploration states, action repeat 64, ε = 0.1): every ground step is
-partitioned and every abstract change recorded. Run: `python benchmarks/exploration_speed.py` (`--quick`:
+partitioned and every abstract change recorded. Run: `python benchmarks/speed/exploration_speed.py` (`--quick`:
 a few episodes, once, for CI).
 """
 
@@ -12,12 +12,14 @@ from __future__ import annotations
 import argparse
 import time
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.exploration import explore
 from abshape_cli.envs.make import make_env
 from abshape_cli.pipeline.upstream import partitions
 from abshape_cli.presets import preset
 from env_speed import rate
 from machine import describe
+from quick import add_quick, pick
 
 
 def exploration_rate(episodes: int, action_repeat: int) -> float:
@@ -33,11 +35,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=None, help="500 (--quick: 5)")
     parser.add_argument("--repeats", type=int, default=None, help="3 (--quick: 1)")
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run: a few episodes, once (seconds); numbers mean little.")
+    add_quick(parser, "5 episodes, once")
     args = parser.parse_args()
-    episodes = args.episodes if args.episodes is not None else (5 if args.quick else 500)
-    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
+    episodes = pick(args.episodes, args.quick, 5, 500)
+    repeats = pick(args.repeats, args.quick, 1, 3)
     print(f"machine: {describe()}; best of {repeats}")
     if args.quick:
         print(f"quick mode: {episodes} episodes, timings are not comparable to the full run")

@@ -12,7 +12,7 @@ per second; for World Models also its summary (generations, the first and last g
 CMA mean) and the MDN-RNN's, and a figure of its scores per generation. Fig 5.10 smooths World Models
 over 20 episodes, the others over ``--window`` (the thesis's caption: 200). ``--methods`` runs some of
 the agents (each with the rollouts and VAE). Run: `make results-ch5` (small), or
-`python benchmarks/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
+`python benchmarks/results/chapter5_results.py --profile paper --seeds 0-24 --device cuda` (`--quick`, for CI: the
 small profile shrunk to 2 rollouts, 3 VAE batches of 8, 2 episodes per agent and 2 generations of 3
 controllers, 1 seed, into a temporary store). The agents train one after another (lpsa reads abstract's);
 `--executor ray` spreads each one's seeds, and World Models' episodes, over a cluster.
@@ -27,6 +27,7 @@ import json
 import time
 from pathlib import Path
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import LPSAPreset, override, parse_seeds
 from abshape_cli.envs import CAR_RACING
 from abshape_cli.methods import method as method_entry

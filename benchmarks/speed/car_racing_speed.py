@@ -2,7 +2,7 @@
 
 Same seeded tracks and the same random continuous actions for both, frames included (each step draws
 the 96×96 observation); best of 3 runs of 300 steps per track. Run on a quiet machine:
-`python benchmarks/car_racing_speed.py` (`--quick`, for CI: track 0 only, one run of 20 steps).
+`python benchmarks/speed/car_racing_speed.py` (`--quick`, for CI: track 0 only, one run of 20 steps).
 """
 
 from __future__ import annotations
@@ -13,8 +13,10 @@ import time
 import numpy as np
 from gymnasium.envs.box2d.car_racing import CarRacing
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.envs.car_racing import FastCarRacing
 from machine import describe
+from quick import add_quick
 
 
 def rate(make, seed: int, steps: int = 300, repeats: int = 3) -> float:
@@ -34,8 +36,7 @@ def rate(make, seed: int, steps: int = 300, repeats: int = 3) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true",
-                        help="Smoke run (seconds): track 0 only, one run of 20 steps; numbers mean little.")
+    add_quick(parser, "track 0 only, one run of 20 steps")
     args = parser.parse_args()
     seeds, steps, repeats = ((0,), 20, 1) if args.quick else ((0, 1, 2), 300, 3)
     print(describe())

@@ -4,7 +4,7 @@ Variants: the preset (unseen = worst, AMDP revised with the learner's transition
 Table 4.1's exploration action repeat); no revision; unseen = zero (the thesis's rule), with and without
 revision; shaping only on abstract change (the thesis's wording); exploration action repeat a quarter
 of Table 4.1's; and ω = 0.1 (a diagnostic of the shaping's scale, not a reading). Prints one markdown
-row per variant. Run: `python benchmarks/upsa_readings.py --env abshape/Catcher-v0 --seeds 0-2
+row per variant. Run: `python benchmarks/results/upsa_readings.py --env abshape/Catcher-v0 --seeds 0-2
 --variants preset,abstract-change,repeat-quarter,omega-0.1` (`--quick`, for CI: every variant, 2 seeds × 2
 episodes, into a temporary store). The variants train in one sweep (`abshape_cli.pipeline.sweep.sweep`): a stage they
 share (the exploration of all but repeat-quarter) is computed once, and `--executor ray` runs it on Ray.
@@ -16,6 +16,7 @@ import argparse
 import json
 from pathlib import Path
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
 from abshape_cli.pipeline.sweep import sweep, sweep_points
 from abshape_cli.presets import preset

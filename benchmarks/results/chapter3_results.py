@@ -10,7 +10,7 @@ run with the probability that a seed beats a seed of unshaped Q(λ) on it, each 
 bootstrap 95 % interval (docs/statistics.md). The optimal return is computed by breadth-first search
 over (cell, flags) states. ω = 20 is the thesis's (§3.4); ω = 1 is ours, measured beside it.
 
-Run: `make results-ch3`, or e.g. `python benchmarks/chapter3_results.py --maps Standard --seeds 0-2`
+Run: `make results-ch3`, or e.g. `python benchmarks/results/chapter3_results.py --maps Standard --seeds 0-2`
 (`--quick`, for CI: Standard and Open, 2 seeds × 5 episodes, into a temporary store). Every run trains in
 one executor session (`--jobs` processes, or `--executor ray` over a cluster).
 `--tables-from docs/results/chapter3.json` prints the tables again from the stored per-seed numbers,
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.knowledge_amdp import tile_partition
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.envs import MAPS, env_id

@@ -3,7 +3,7 @@
 seeds dealt into ``--jobs`` batches together, ``stages.sweep``'s way since the results scripts train
 through it). The runs are the same bit for bit; this measures the wall time of each way, fresh stores.
 
-Run: `python benchmarks/sweep_batching.py [--env MountainCar-v0 --seeds 0-9 --episodes 50 --jobs 2]`;
+Run: `python benchmarks/speed/sweep_batching.py [--env MountainCar-v0 --seeds 0-9 --episodes 50 --jobs 2]`;
 `--quick` for CI (2 seeds, 2 episodes; timings mean nothing).
 """
 
@@ -13,6 +13,7 @@ import argparse
 import tempfile
 import time
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.config import override, parse_seeds
 from abshape_cli.pipeline.sweep import sweep, sweep_points
 from abshape_cli.presets import preset

@@ -10,7 +10,7 @@ time than this, and its longest task is longer than the longest share shown here
 and ``--until`` (UTC, as ``date -u +%FT%T`` prints it) keep the stages that started in that window, e.g.
 one make target's.
 
-Run: `python benchmarks/store_cost.py --store abshape-runs [--since 2026-12-14T04:05:23 --until …] [--json F]`;
+Run: `python benchmarks/speed/store_cost.py --store abshape-runs [--since 2026-12-14T04:05:23 --until …] [--json F]`;
 `--quick` tallies a tiny training in a temporary store (CI).
 """
 
@@ -22,6 +22,7 @@ import datetime
 import json
 from pathlib import Path
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import preset
 from abshape_cli.store import existing_store, open_store
