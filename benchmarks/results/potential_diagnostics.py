@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import build_amdp, terminal_states
 from abshape_cli.abstraction.bounds import resolve_bounds
 from abshape_cli.abstraction.exploration import explore
