@@ -24,10 +24,10 @@ Welch's interval, and P(shaped > unshaped) with its bootstrap interval (docs/sta
 docs/results/automatic.json and a figure per task, docs/figures/automatic-<task>.{png,pdf}, and prints
 the markdown tables of docs/results-automatic.md.
 
-    python benchmarks/automatic_results.py --seeds 0-9 --jobs 2                 # every task, both learners
-    python benchmarks/automatic_results.py --seeds 100-104 --learners dqn --store design --json design.json
-    python benchmarks/automatic_results.py --quick                               # a smoke run (CI)
-    python benchmarks/automatic_results.py --tables-from docs/results/automatic.json
+    python benchmarks/results/automatic_results.py --seeds 0-9 --jobs 2                 # every task, both learners
+    python benchmarks/results/automatic_results.py --seeds 100-104 --learners dqn --store design --json design.json
+    python benchmarks/results/automatic_results.py --quick                               # a smoke run (CI)
+    python benchmarks/results/automatic_results.py --tables-from docs/results/automatic.json
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli import CODE_VERSION
 from abshape_cli.config import AnyPreset, ControlPreset, override, parse_seeds
 from abshape_cli.pipeline.stages import train_stage

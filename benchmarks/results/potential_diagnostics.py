@@ -6,9 +6,9 @@ which exploration episodes terminated (the step that ends an episode pays −ω�
 maxima of Φ over the partition's grid that are neither goal nor terminal (states whose every grid
 neighbour has a lower potential: a learner following Φ is held there).
 
-    python benchmarks/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
+    python benchmarks/results/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
         [--set shaping.scale=auto ...]
-    python benchmarks/potential_diagnostics.py --env CartPole-v1 --automatic --quick   # one tiny seed (CI)
+    python benchmarks/results/potential_diagnostics.py --env CartPole-v1 --automatic --quick   # one tiny seed (CI)
 """
 
 from __future__ import annotations
@@ -19,13 +19,14 @@ import time
 
 import numpy as np
 
+import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import terminal_states
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
 from abshape_cli.pipeline.records import Upstream
 from abshape_cli.pipeline.training import upsa_potential
 from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
 from abshape_cli.presets import automatic_preset, preset
-from quick import add_quick, tiny_control
+from quick import add_quick, pick, tiny_control
 
 
 def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[int, int]:
@@ -87,16 +88,18 @@ def diagnose(chosen, seed: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--env", required=True)
-    parser.add_argument("--seeds", default="100-104")
+    parser.add_argument("--env", default=None, help="required (--quick: MountainCar-v0)")
+    parser.add_argument("--seeds", default=None, help="[100-104] (--quick: 100)")
     parser.add_argument("--automatic", action="store_true", help="the automatic rules (automatic_preset)")
     parser.add_argument("--set", action="append", default=[], dest="settings")
-    add_quick(parser)
+    add_quick(parser, "one seed, 10 exploration episodes, partitions of at most 10 bins")
     args = parser.parse_args()
+    args.env = pick(args.env, args.quick, "MountainCar-v0", None)
+    if args.env is None:
+        parser.error("--env is required")
+    args.seeds = pick(args.seeds, args.quick, "100", "100-104")
     chosen = automatic_preset(args.env) if args.automatic else preset(args.env)
-    chosen = apply_settings(chosen, parse_settings(args.settings))
-    if args.quick:
-        chosen, args.seeds = tiny_control(chosen), "100"
+    chosen = apply_settings(tiny_control(chosen) if args.quick else chosen, parse_settings(args.settings))
     for seed in parse_seeds(None, args.seeds):
         print(json.dumps(diagnose(chosen, seed)), flush=True)
 
