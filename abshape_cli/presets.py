@@ -60,7 +60,7 @@ def _thesis_presets() -> dict[str, ControlPreset]:
             solve=SolveConfig(gamma=0.99),
             shaping=ShapingConfig(omega=1.0),
             # hidden, buffer_size: ours, chosen as §4.6.4 chose its shared values ("to optimise the
-            # performance of the baseline DQN agent"): benchmarks/dqn_search.py on design seeds 100-104.
+            # performance of the baseline DQN agent"): benchmarks/results/dqn_search.py on design seeds 100-104.
             # Our first defaults (2×64, replay 50 000) left every design seed at a wall (docs/results-ch4.md).
             dqn=DQNConfig(episodes=1000, learning_rate=5e-4, gamma=0.99, tau=1e-2, epsilon_start=0.2,
                           epsilon_end=0.05, hidden=(256, 256), buffer_size=250_000),

@@ -248,7 +248,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
     "abshape/PuddleWorld-v0": {"explore": {"env": "abshape/PuddleWorld-v0", "partitions": [50, 50], "explore_partitions": [5, 5], "episodes": 1000, "action_repeat": 64, "names": ["x", "y"], "low": [0.0, 0.0], "high": [1.0, 1.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "x > 0.9 and y > 0.9"}, "solve": {"gamma": 0.99, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
     "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
 }
-TODAYS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0},
+THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0},
                     "shaping": {"offset": "none", "clip": "none"}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 
@@ -260,8 +260,8 @@ def test_thesis_presets_keep_their_configuration(env):
         now = json.loads(json.dumps(dataclasses.asdict(getattr(chosen, section))))
         added = {k: v for k, v in now.items() if k not in old}
         assert {k: now[k] for k in old} == old
-        # what is added either is at today's behaviour or tunes a rule the preset does not use
-        for key, value in TODAYS_BEHAVIOUR.get(section, {}).items():
+        # what is added either keeps the thesis's behaviour or tunes a rule the preset does not use
+        for key, value in THESIS_BEHAVIOUR.get(section, {}).items():
             assert added.pop(key) == value
         assert set(added) <= {"bounds_quantile", "bounds_margin", "bounds_ratio"}
     assert chosen.explore.abstract_bins == chosen.explore.partitions

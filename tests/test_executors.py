@@ -163,9 +163,9 @@ def test_a_worker_killed_mid_task_is_retried_and_no_partial_stage_is_stored(tmp_
 
 @pytest.mark.slow
 def test_ctrl_c_on_ray_keeps_finished_stages_and_marks_the_running_ones_interrupted(tmp_path):
-    """As on the local executor (test_redesign): exit 130 within 2 s, training marked interrupted."""
+    """As on the local executor (test_crash): exit 130 within 2 s, training marked interrupted."""
     pytest.importorskip("ray")
-    from test_redesign import _interrupt_during_training
+    from test_crash import _interrupt_during_training
 
     code, seconds, err, statuses = _interrupt_during_training(tmp_path, ["--seeds", "0-1", "--executor", "ray"])
     assert code == 130 and seconds < 2.0, (code, seconds, err)

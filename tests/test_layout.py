@@ -20,7 +20,7 @@ UNREACHABLE = "#####\n#S#G#\n#####\n\n#####\n#A#B#\n#####\n"
 
 
 def test_a_map_whose_goal_cannot_be_reached_is_refused_not_trained_forever(cli, tmp_path):
-    (tmp_path / "m.txt").write_text(UNREACHABLE)  # the reproduction: it used to hang
+    (tmp_path / "m.txt").write_text(UNREACHABLE)  # a goal walled off from the start: refused, not trained for ever
     assert_user_error(cli, tmp_path / STORE, ["train", "--method", "qlambda", "--env", "abshape/FlagCollection-v0",
                                               "--map", "m.txt", "--episodes", "2"],
                       "the goal G at column 3, row 1 cannot be reached")

@@ -6,7 +6,7 @@ matmul per layer (``torch.baddbmm``/``torch.bmm``), pays that overhead once for 
 is written out (per layer: two matmuls, a bias sum, a ReLU mask) into preallocated stacks, so no autograd
 graph is built. One update, one torch thread, batch 64: 0.45-0.6 ms for ``train_dqn``'s, 0.8-1.0 ms here
 for 10 seeds and 2.0-2.4 ms for 30. Training Mountain Car (20 000 steps per seed, updates from step
-1 000; ``benchmarks/batched_dqn_speed.py``, a shared 2-core Xeon): 1 410 env steps/s for 10 single-seed
+1 000; ``benchmarks/speed/batched_dqn_speed.py``, a shared 2-core Xeon): 1 410 env steps/s for 10 single-seed
 runs one after another, 6 100 for 10 seeds batched (4.3x), 7 600 for 30 (5.4x); SB3's DQN 610.
 
 The algorithm is ``train_dqn``'s, seed by seed: its own environment (wrapped by the caller: each may shape

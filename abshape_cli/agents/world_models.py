@@ -16,7 +16,7 @@ Z = 128, H = 256; 867 at World Models' Z = 32, exactly its controller) instead o
 (7 700). Full CMA-ES keeps an n × n covariance (1.3 M numbers at 1 155; 59 M, 0.47 GB, at 7 700),
 pays O(λn²) per generation for its update plus an O(n³) eigendecomposition every O(n/λ) generations,
 and learns that covariance at a rate of ~2/n², so 6.7× the parameters adapt ~44× slower
-(``benchmarks/world_models_speed.py``, population 64, 2-core CPU: 0.14 s per generation at 1 155,
+(``benchmarks/speed/world_models_speed.py``, population 64, 2-core CPU: 0.14 s per generation at 1 155,
 3.1 s at 7 700 before any eigendecomposition; sep-CMA 0.006 and 0.05 s). 20 logits
 would need sep-CMA (the diagonal, O(λn), ``diagonal=True``), giving up the correlations World Models'
 CMA-ES learns. With three outputs the search is World Models' own, in a space of the same size.
