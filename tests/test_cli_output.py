@@ -69,8 +69,8 @@ def test_the_help_shows_every_default(cli, monkeypatch, command):
 
 PANELS = {  # train's help panels in order, each with the options it holds; the rest apply to every method
     "UPSA and MRL (control tasks)": ["--partitions", "--names", "--action-repeat", "--shape-on"],
-    "UPSA": ["--explore-episodes", "--explore-partitions", "--explore-action-repeat", "--goal", "--reward", "--unseen",
-             "--scale", "--revise", "--allow-flat-potential"],
+    "UPSA": ["--preset", "--bounds", "--explore-episodes", "--explore-partitions", "--explore-action-repeat", "--goal",
+             "--reward", "--unseen", "--scale", "--revise", "--allow-flat-potential"],
     "Q(λ) on Flag Collection": ["--tiling", "--abstraction", "--map"],
     "CarRacing: abstract, dqn, lpsa": ["--profile", "--vae", "--abstract-episodes", "--device"],
     "Stages you built: upsa, qlambda": ["--explore", "--amdp", "--solve"],
