@@ -78,3 +78,27 @@ def test_a_flat_potential_is_reported_and_refused(cli, tmp_path):
     assert_user_error(cli, tmp_path / STORE, ["train", "--solve", solved["id"], "--episodes", "1"], "same value")
     [run] = run_json(cli, "train", "--solve", solved["id"], "--episodes", "1", "--allow-flat-potential")
     assert run["status"] == "done"
+
+
+def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
+    """No goal, no partition, no bounds, no ω: every part of UPSA from a rule, each recorded with its stage."""
+    [run] = run_json(cli, "train", "--method", "upsa", "--env", "LunarLander-v3", "--episodes", "1",
+                     "--explore-episodes", "3")
+    assert run["status"] == "done" and run["config"]["shaping"]["offset"] == "terminal"
+    solve = run_json(cli, "runs", "show", run["parents"][0])
+    amdp = run_json(cli, "runs", "show", solve["parents"][0])
+    explored = run_json(cli, "runs", "show", amdp["parents"][0])
+    assert amdp["config"] == {"reward_mode": "mean-return", "goal": ""}
+    assert explored["config"]["bounds"] == "auto" and explored["config"]["abstract_states"] == 2500
+    assert len(explored["summary"]["bounds"]["source"]) == 8  # which bound each dimension took
+
+
+def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
+    [auto] = run_json(cli, "train", "--method", "upsa", "--preset", "auto", "--episodes", "1", "--explore-episodes",
+                      "3", "--allow-flat-potential")
+    [thesis] = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "3",
+                        "--allow-flat-potential")
+    assert auto["config"]["shaping"]["scale"] == "auto" and thesis["config"]["shaping"]["scale"] == "value"
+    assert auto["config"]["dqn"] == thesis["config"]["dqn"]  # Table 4.1's learner either way
+    amdp = run_json(cli, "runs", "show", run_json(cli, "runs", "show", auto["parents"][0])["parents"][0])
+    assert amdp["config"]["goal"] == ""
