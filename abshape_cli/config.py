@@ -7,15 +7,18 @@ field from the command line (``--set dqn.learning_rate=3e-4``) or a TOML file, t
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
+import keyword
 import math
+import numbers
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, get_args, get_origin, get_type_hints
 
-from abshape_cli.errors import AbshapeError, check
+from abshape_cli.errors import AbshapeError, ConfigError, check
 
 REWARD_MODES = ("step-penalty", "mean-return")
 """An abstract transition's reward: −1 (Puddle World, Catcher) or the mean ground reward seen over it
@@ -96,6 +99,223 @@ def check_partition(option: str, bins: tuple[int, ...]) -> None:
                            f"({_size(partition_bytes((MAX_ABSTRACT_STATES,) + (1,) * (len(bins) - 1)))})")
 
 
+# -- declared types and ranges: every field of every configuration, checked in one place -------------
+#
+# Each configuration class is decorated with :func:`configuration`, which names its section (``dqn``) and
+# gives every field a :class:`Rule`. A configuration built in any way (``--set``, ``--config``, an option, a
+# sweep grid, the Python API) is checked against its field types and this table before its own
+# cross-field checks run: a wrong type or a value out of range is a :class:`ConfigError`, "Expect
+# dqn.hidden widths between 1 and …, actually: (0,)". A field without a rule is a programming error,
+# caught the moment the module is imported.
+
+MAX_MEMORY = 8 * 2 ** 30
+"""The memory one stage may plan to allocate for its networks, buffers and batches (ours: 8 GiB, what a
+laptop or a shared node gives one process; the thesis's largest configurations need a few hundred MiB).
+A configuration whose estimate (:func:`dqn_bytes`, :func:`vae_bytes`) is larger is refused before
+anything is allocated."""
+MAX_COUNT = 2 ** 63 - 1
+"""A size whose limit is the memory it takes (:func:`check_memory`), not a count of its own: the store's
+64-bit integers."""
+MAX_STEPS = 10 ** 9
+"""Environment steps, buffer rows and similar counts at most (ours: a billion, beyond any run here)."""
+
+_SECTION: contextvars.ContextVar[str | None] = contextvars.ContextVar("abshape_section", default=None)
+"""The key prefix a setting is being applied under (``ground`` for LPSA's ``ground.hidden``), so that a
+refusal names the key the user typed; a configuration built directly names its class's section."""
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One field's range: ``ok(value)`` and the words "Expect {key} …" say for a value outside it."""
+
+    ok: Callable[[Any], bool]
+    expect: str
+    """With ``{key}``: ``"{key} >= 1"``."""
+    say: Callable[[str, Any], str] | None = None
+    """The refusal, where not "Expect <expect>, actually: <value>" (a count's limits: ``(key, value) -> text``)."""
+
+    def refusal(self, key: str, value) -> str:
+        return self.say(key, value) if self.say else f"Expect {self.expect.format(key=key)}, actually: {value!r}"
+
+
+def count(low: int = 1, high: int = MAX_EPISODES) -> Rule:
+    """An integer ``low … high``."""
+    return Rule(lambda v: low <= v <= high, f"{{key}} between {low:,} and {high:,}",
+                lambda key, v: f"{key} must be between {low:,} and {high:,}, got {v:,}")
+
+
+def real(low: float | None = None, high: float | None = None, *, low_open: bool = False,
+         high_open: bool = False) -> Rule:
+    """A finite number in the interval the bounds say (``low_open``: ``low`` itself excluded)."""
+    def ok(v) -> bool:
+        return (math.isfinite(v) and (low is None or (v > low if low_open else v >= low))
+                and (high is None or (v < high if high_open else v <= high)))
+
+    if low is None and high is None:
+        words = "{key} a finite number"
+    elif high is None:
+        words = f"{{key}} {'>' if low_open else '>='} {low:g} (a finite number)"
+    elif low is None:
+        words = f"{{key}} {'<' if high_open else '<='} {high:g}"
+    else:
+        words = f"{low:g} {'<' if low_open else '<='} {{key}} {'<' if high_open else '<='} {high:g}"
+    return Rule(ok, words)
+
+
+def choice(options: tuple[str, ...]) -> Rule:
+    return Rule(lambda v: v in options, f"{{key}} one of {', '.join(options)}")
+
+
+def optional(rule: Rule) -> Rule:
+    """``None`` or a value ``rule`` accepts."""
+    return Rule(lambda v: v is None or rule.ok(v), rule.expect + " (or none)")
+
+
+def each(rule: Rule, *, nonempty: bool = False) -> Rule:
+    """A tuple whose every item ``rule`` accepts."""
+    return Rule(lambda v: (bool(v) or not nonempty) and all(rule.ok(item) for item in v),
+                ("a non-empty list of " if nonempty else "") + rule.expect.replace("{key}", "{key} items"))
+
+
+TEXT = Rule(lambda v: bool(v.strip()) and "\x00" not in v, "{key} a non-empty text")
+ANY_TEXT = Rule(lambda v: "\x00" not in v, "{key} a text without NUL characters")
+FLAG = Rule(lambda v: True, "{key} true or false")
+SECTION = Rule(lambda v: True, "{key} a configuration section")
+WIDTHS = each(count(1, MAX_COUNT))
+PROBABILITY = real(0.0, 1.0)
+DISCOUNT = real(0.0, 1.0, low_open=True)
+STEP_SIZE = real(0.0, 1.0, low_open=True)
+POSITIVE = real(0.0, low_open=True)
+OMEGA = Rule(lambda v: math.isfinite(v) and v >= 0, "{key} >= 0", lambda key, v: _omega_refusal(v))
+DEVICES = Rule(lambda v: v in ("auto", "cpu", "cuda") or (v.startswith("cuda:") and v[5:].isdigit()),
+               "{key} one of auto, cpu, cuda (or cuda:N)")
+
+
+def identifiers(v: tuple[str, ...]) -> bool:
+    """Names a goal expression can use: Python identifiers, no keyword (``and``, ``not``), each once."""
+    return all(n.isidentifier() and not keyword.iskeyword(n) for n in v) and len(set(v)) == len(v)
+
+
+NAMES = Rule(identifiers, "{key} distinct identifiers that are no Python keyword (and, or, not, …), e.g. x,velocity")
+
+
+def configuration(section: str, **rules: Rule):
+    """Declare a configuration class's section and every field's rule; its ``__post_init__`` then checks
+    the types and the rules first."""
+    def decorate(cls):
+        names = {f.name for f in dataclasses.fields(cls)}
+        if names != set(rules):
+            raise TypeError(f"{cls.__name__}: every field needs a rule; missing {sorted(names - set(rules))}, "
+                            f"unknown {sorted(set(rules) - names)}")
+        cls.SECTION, cls.RULES = section, rules
+        own = cls.__dict__.get("__post_init__")
+
+        def __post_init__(self) -> None:
+            validate(self)
+            if own is not None:
+                own(self)
+
+        cls.__post_init__ = __post_init__
+        return cls
+
+    return decorate
+
+
+def field_key(config, name: str) -> str:
+    """The key a field's refusal names: ``dqn.hidden`` (``ground.hidden`` when set under ``ground``)."""
+    prefix = _SECTION.get()
+    prefix = type(config).SECTION if prefix is None else prefix
+    return f"{prefix}.{name}" if prefix else name
+
+
+def validate(config) -> None:
+    """Every field of ``config`` of its declared type (lists become tuples, numpy scalars plain numbers) and
+    in its declared range."""
+    hints = get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        key = field_key(config, f.name)
+        value = _typed(getattr(config, f.name), hints[f.name], key)
+        object.__setattr__(config, f.name, value)
+        rule = type(config).RULES[f.name]
+        if not rule.ok(value):
+            raise ConfigError(rule.refusal(key, value))
+
+
+def _typed(value, hint, key: str):
+    """``value`` as ``hint`` (a configuration's field type) says, or a :class:`ConfigError` naming ``key``."""
+    origin, args = get_origin(hint), get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _typed(value, arg, key)
+            except ConfigError:
+                continue
+    elif origin is tuple:
+        if isinstance(value, (list, tuple)):
+            return tuple(_typed(item, args[0], key) for item in value)
+        raise ConfigError(f"Expect {key} a list of {_type_name(args[0])}s, e.g. {key}=(1, 2) in Python or "
+                          f"{key.rpartition('.')[2]} = [1, 2] in TOML, actually: {value!r}")
+    elif dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            return value
+    elif hint is bool:
+        if isinstance(value, bool) or type(value).__name__ == "bool_":  # numpy's bool as well
+            return bool(value)
+    elif hint is int:
+        if isinstance(value, numbers.Integral) and not isinstance(value, bool) and type(value).__name__ != "bool_":
+            return int(value)
+    elif hint is float:
+        if isinstance(value, numbers.Real) and not isinstance(value, (bool, numbers.Integral)):
+            return float(value)
+        if isinstance(value, numbers.Integral) and not isinstance(value, bool) and type(value).__name__ != "bool_":
+            return value if isinstance(value, int) else int(value)  # 20 stays 20: stored ids do not change
+    elif hint is str:
+        if isinstance(value, str):
+            return value
+    shown = "none or " + " or ".join(_type_name(a) for a in args if a is not type(None)) if origin else _type_name(hint)
+    raise ConfigError(f"Expect {key} of type {shown}, actually: {value!r} ({type(value).__name__})")
+
+
+def _network_bytes(widths: tuple[int, ...], inputs: int = 1, outputs: int = 1) -> int:
+    """An MLP's parameters, four times over (weights, gradients, Adam's two moments) and its target copy,
+    in float32."""
+    sizes = (inputs, *widths, outputs)
+    return 5 * 4 * sum((a + 1) * b for a, b in zip(sizes, sizes[1:]))
+
+
+def dqn_bytes(widths: tuple[int, ...], buffer_size: int, batch_size: int, dimensions: int = 1) -> int:
+    """About the memory a DQN of ``widths`` on ``dimensions`` observations takes: its networks (with a target
+    copy and Adam's state), its replay buffer (two observations, an action, a reward and a flag per row)
+    and a batch's activations forward and backward."""
+    return (_network_bytes(widths, dimensions) + buffer_size * (8 * dimensions + 24)
+            + 3 * 4 * batch_size * (dimensions + sum(widths)))
+
+
+VAE_FRAME_FLOATS = 250_000
+"""Activations one 64×64×3 frame makes in the VAE, forward, rounded up (ours: 116 000 outputs of its
+layers, about doubled by the ReLUs), each kept for the backward pass."""
+
+
+def vae_bytes(latent: int, batch_size: int) -> int:
+    """About the memory the VAE takes: its convolutions (4.3 M parameters), its three latent layers (3 072
+    per latent dimension), Adam's state and gradients (×4), and a batch's activations forward and back."""
+    return 16 * (4_300_000 + 3 * 1025 * latent) + 2 * 4 * batch_size * (VAE_FRAME_FLOATS + 4 * latent)
+
+
+def check_memory(what: str, needed: int) -> None:
+    """Refuse an estimate beyond :data:`MAX_MEMORY` with the figure."""
+    if needed > MAX_MEMORY:
+        raise AbshapeError(f"{what} needs about {_size(needed)} of memory; at most {_size(MAX_MEMORY)} (ours, what "
+                           "one process may plan on): choose smaller values")
+
+
+@configuration("dqn", episodes=count(), learning_rate=POSITIVE, gamma=DISCOUNT, tau=STEP_SIZE,
+               epsilon_start=PROBABILITY, epsilon_end=PROBABILITY, hidden=WIDTHS, batch_size=count(1, MAX_STEPS),
+               buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS),
+               train_frequency=count(1, MAX_STEPS), max_grad_norm=optional(POSITIVE), eval_every=count(0),
+               eval_episodes=count(1))
 @dataclass(frozen=True)
 class DQNConfig:
     episodes: int = 500
@@ -149,8 +369,17 @@ class DQNConfig:
         check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
         check(self.eval_every >= 0, "eval_every >= 0 (0: no evaluation)", self.eval_every)
         check(self.eval_episodes >= 1, "eval_episodes >= 1", self.eval_episodes)
+        key = field_key(self, "hidden").rpartition(".")[0] or "dqn"
+        check_memory(f"{key}.hidden={','.join(map(str, self.hidden))} with {key}.buffer_size={self.buffer_size:,}",
+                     dqn_bytes(self.hidden, self.buffer_size, self.batch_size))
 
 
+@configuration("sb3", n_timesteps=count(1, MAX_STEPS), learning_rate=POSITIVE, batch_size=count(1, MAX_STEPS),
+               buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS), gamma=DISCOUNT,
+               target_update_interval=count(1, MAX_STEPS), train_freq=count(1, MAX_STEPS),
+               gradient_steps=Rule(lambda v: v == -1 or 1 <= v <= MAX_STEPS, "{key} -1 (as many as steps) or >= 1"),
+               exploration_fraction=real(0.0, 1.0, low_open=True), exploration_final_eps=PROBABILITY,
+               net_arch=WIDTHS, eval_every=count(0), eval_episodes=count(1))
 @dataclass(frozen=True)
 class SB3Config:
     """stable-baselines3's DQN as the learner (``--method sb3dqn``, ``sb3upsa``): a strong baseline of another
@@ -195,8 +424,12 @@ class SB3Config:
         check(all(width >= 1 for width in self.net_arch), "sb3.net_arch widths >= 1", self.net_arch)
         check(self.eval_every >= 0, "sb3.eval_every >= 0 (0: no evaluation)", self.eval_every)
         check(self.eval_episodes >= 1, "sb3.eval_episodes >= 1", self.eval_episodes)
+        check_memory(f"sb3.net_arch={','.join(map(str, self.net_arch))} with sb3.buffer_size={self.buffer_size:,}",
+                     dqn_bytes(self.net_arch, self.buffer_size, self.batch_size))
 
 
+@configuration("qlambda", episodes=count(), alpha=STEP_SIZE, lam=PROBABILITY, gamma=DISCOUNT,
+               epsilon_start=PROBABILITY, epsilon_end=PROBABILITY)
 @dataclass(frozen=True)
 class QLambdaConfig:
     episodes: int = 1000
@@ -224,6 +457,7 @@ class QLambdaConfig:
               (self.epsilon_start, self.epsilon_end))
 
 
+@configuration("rollouts", env=TEXT, episodes=count(), steps=count(), refresh=count())
 @dataclass(frozen=True)
 class RolloutConfig:
     env: str
@@ -242,6 +476,8 @@ class RolloutConfig:
         check(self.refresh >= 1, "refresh >= 1", self.refresh)
 
 
+@configuration("vae", latent=count(1, MAX_COUNT), batch_size=count(1, MAX_COUNT), batches=count(),
+               learning_rate=POSITIVE, snapshots=each(count()))
 @dataclass(frozen=True)
 class VAEConfig:
     latent: int = 128
@@ -264,8 +500,12 @@ class VAEConfig:
         check(self.learning_rate > 0, "VAE learning rate > 0", self.learning_rate)
         check_finite(self.learning_rate, "VAE learning rate")
         check(all(1 <= b for b in self.snapshots), "snapshot batch counts >= 1", self.snapshots)
+        check_memory(f"the VAE with --latent {self.latent:,} and --batch-size {self.batch_size:,}",
+                     vae_bytes(self.latent, self.batch_size))
 
 
+@configuration("mdn", hidden=count(1, MAX_COUNT), mixtures=count(1, 1000), sequence_length=count(1, MAX_STEPS),
+               batch_size=count(1, MAX_STEPS), learning_rate=POSITIVE, grad_clip=POSITIVE, steps=count())
 @dataclass(frozen=True)
 class MDNRNNConfig:
     """World Models' M, the MDN-RNN (:mod:`abshape_cli.abstraction.mdn_rnn`): architecture and training."""
@@ -299,6 +539,9 @@ class MDNRNNConfig:
         check(self.steps >= 1, "MDN-RNN steps >= 1", self.steps)
 
 
+@configuration("controller", generations=count(), population=count(2, MAX_STEPS),
+               episodes_per_member=count(), sigma0=POSITIVE, mean_episodes=count(0), diagonal=FLAG,
+               max_steps=optional(count(1, MAX_STEPS)), episode_timeout_s=optional(POSITIVE))
 @dataclass(frozen=True)
 class ControllerConfig:
     """World Models' C, the linear controller, and its CMA-ES run (:mod:`abshape_cli.agents.world_models`)."""
@@ -339,6 +582,13 @@ class ControllerConfig:
               self.episode_timeout_s)
 
 
+@configuration("explore", env=TEXT, partitions=each(count(1, MAX_ABSTRACT_STATES)),
+               explore_partitions=each(count(1, MAX_ABSTRACT_STATES)), episodes=count(),
+               action_repeat=count(1, 10 ** 6), names=NAMES, low=each(optional(real())), high=each(optional(real())),
+               epsilon=PROBABILITY, range_episodes=count(), bounds=choice(BOUND_RULES),
+               bounds_quantile=real(0.0, 0.5, high_open=True), bounds_margin=real(0.0), bounds_ratio=real(1.0),
+               abstract_states=count(0, MAX_ABSTRACT_STATES), explore_states=count(0, MAX_ABSTRACT_STATES),
+               stop=choice(EXPLORE_STOPS), goal_visits=count(), patience=count(), min_growth=PROBABILITY)
 @dataclass(frozen=True)
 class ExploreConfig:
     env: str
@@ -409,8 +659,16 @@ class ExploreConfig:
     def __post_init__(self) -> None:
         for name in ("partitions", "explore_partitions", "names", "low", "high"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
-        d = len(self.names)
-        check(len(self.low) == d and len(self.high) == d, f"{d} bounds (one per dimension)", (self.low, self.high))
+        d = len(self.low)
+        if len(self.names) != d:
+            raise AbshapeError(f"--names (explore.names) gives {len(self.names)} names but {self.env} has {d} "
+                               f"dimensions; give one name per dimension, e.g. --names "
+                               + ",".join(f"x{i}" for i in range(d)))
+        check(len(self.high) == d, f"explore.high with {d} bounds (one per dimension, as explore.low)", self.high)
+        for name, lo, hi in zip(self.names, self.low, self.high):
+            if lo is not None and hi is not None and not lo < hi:
+                raise AbshapeError(f"explore.low must be below explore.high on every dimension; on {name} they are "
+                                   f"{lo:g} and {hi:g}")
         for option, bins in (("--partitions", self.partitions), ("--explore-partitions", self.explore_partitions)):
             if bins and len(bins) != d:
                 raise AbshapeError(
@@ -480,6 +738,7 @@ class ExploreConfig:
         return None not in self.low and None not in self.high
 
 
+@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT)
 @dataclass(frozen=True)
 class AMDPConfig:
     reward_mode: str
@@ -506,6 +765,7 @@ class AMDPConfig:
                                "condition on the state's dimensions (e.g. --goal \"x0 > 0.5\")")
 
 
+@configuration("solve", gamma=DISCOUNT, tol=POSITIVE, unseen=choice(UNSEEN_RULES))
 @dataclass(frozen=True)
 class SolveConfig:
     gamma: float
@@ -527,11 +787,18 @@ class SolveConfig:
 def check_omega(omega: float) -> None:
     """ω scales F = ω(γΦ(s') − Φ(s)): finite, and not negative (a negative ω would pay the learner for moving
     away from the goal; ω = 0 is the unshaped learner)."""
-    check_finite(omega, "ω (--omega)")
-    if omega < 0:
-        raise AbshapeError(f"ω (--omega) must be at least 0, got {omega}; ω = 0 turns the shaping off")
+    if not (math.isfinite(omega) and omega >= 0):
+        raise AbshapeError(_omega_refusal(omega))
 
 
+def _omega_refusal(omega: float) -> str:
+    if not math.isfinite(omega):
+        return f"ω (--omega) must be a finite number, got {omega}"
+    return f"ω (--omega) must be at least 0, got {omega}; ω = 0 turns the shaping off"
+
+
+@configuration("shaping", omega=OMEGA, scale=choice(POTENTIAL_SCALES), offset=choice(POTENTIAL_OFFSETS),
+               clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6))
 @dataclass(frozen=True)
 class ShapingConfig:
     omega: float = 1.0
@@ -572,6 +839,7 @@ class ShapingConfig:
         check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
 
 
+@configuration("mrl", alpha=STEP_SIZE)
 @dataclass(frozen=True)
 class MRLConfig:
     alpha: float = 0.1
@@ -583,6 +851,8 @@ class MRLConfig:
         check(0.0 < self.alpha <= 1.0, "0 < MRL alpha <= 1", self.alpha)
 
 
+@configuration("amdp", env=TEXT, layout=TEXT, abstraction=choice(ABSTRACTIONS),
+               tile=optional(count(1, 10 ** 6)))
 @dataclass(frozen=True)
 class KnowledgeAMDPConfig:
     """Chapter 3's AMDP from domain knowledge (§3.2) over a Flag Collection map."""
@@ -606,6 +876,8 @@ class KnowledgeAMDPConfig:
 
 # -- what one run of each environment family needs -------------------------------------------------
 
+@configuration("", explore=SECTION, amdp=SECTION, solve=SECTION, shaping=SECTION, dqn=SECTION, mrl=SECTION,
+               sb3=SECTION)
 @dataclass(frozen=True)
 class ControlPreset:
     """A run on a control task (Chapter 4's domains, or any Gymnasium task with a Box observation):
@@ -620,11 +892,17 @@ class ControlPreset:
     sb3: SB3Config = SB3Config()
     """stable-baselines3's DQN, the strong baseline (``sb3dqn``, ``sb3upsa``)."""
 
+    def __post_init__(self) -> None:
+        dqn, dimensions = self.dqn, len(self.explore.names)
+        check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
+                     f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))
+
     @property
     def env(self) -> str:
         return self.explore.env
 
 
+@configuration("", amdp=SECTION, solve=SECTION, qlambda=SECTION, omega=OMEGA)
 @dataclass(frozen=True)
 class FlagPreset:
     """A Chapter 3 run: the map and its abstraction, value iteration, shaping and Q(λ)."""
@@ -643,6 +921,8 @@ class FlagPreset:
         return self.amdp.env
 
 
+@configuration("", rollouts=SECTION, vae=SECTION, abstract=SECTION, ground=SECTION, omega=OMEGA,
+               mdn=SECTION, controller=SECTION, device=DEVICES)
 @dataclass(frozen=True)
 class LPSAPreset:
     """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω, and World
@@ -701,10 +981,13 @@ def setting_keys(config) -> list[str]:
 
 def apply_settings(config, settings: Mapping[str, Any]):
     """``config`` with each ``"section.field": value`` changed; values may be text (``"128,128"``,
-    ``"3e-4"``, ``"none"``) or already typed (from TOML). A bad key or value is a one-line error."""
+    ``"3e-4"``, ``"none"``) or already typed (from TOML). A bad key or value is a one-line error. The
+    settings are applied together: a section is checked once, with all of its changes (``explore.low`` and
+    ``explore.high`` moved at once)."""
+    changes: dict[str, Any] = {}
     for key, value in settings.items():
-        config = _set(config, key.split("."), value, key, config)
-    return config
+        _collect(config, key.split("."), value, key, config, changes)
+    return _replace(config, changes, "")
 
 
 def parse_settings(pairs: list[str], option: str = "--set") -> dict[str, str]:
@@ -729,16 +1012,29 @@ def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def _set(config, path: list[str], value, key: str, root):
+def _collect(config, path: list[str], value, key: str, root, changes: dict[str, Any]) -> None:
+    """Check ``key`` and coerce ``value`` into ``changes``, nested by section."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     name = path[0]
     if name not in fields or name in FIXED or (len(path) > 1) != dataclasses.is_dataclass(getattr(config, name, None)):
         raise AbshapeError(f"unknown setting '{key}'; valid keys: {', '.join(setting_keys(root))}")
-    current = getattr(config, name)
     if len(path) > 1:
-        return dataclasses.replace(config, **{name: _set(current, path[1:], value, key, root)})
-    hint = get_type_hints(type(config))[name]
-    return dataclasses.replace(config, **{name: _coerce(value, hint, key)})
+        _collect(getattr(config, name), path[1:], value, key, root, changes.setdefault(name, {}))
+    else:
+        changes[name] = _coerce(value, get_type_hints(type(config))[name], key)
+
+
+def _replace(config, changes: dict[str, Any], prefix: str):
+    """``config`` with ``changes`` (nested by section), each section built (and so checked) once."""
+    values = {name: _replace(getattr(config, name), change, f"{prefix}{name}.") if isinstance(change, dict)
+              else change for name, change in changes.items()}
+    if not values:
+        return config
+    token = _SECTION.set(prefix.rstrip("."))  # a refusal names the key as typed: ground.hidden
+    try:
+        return dataclasses.replace(config, **values)
+    finally:
+        _SECTION.reset(token)
 
 
 def _coerce(value, hint, key: str):
@@ -758,8 +1054,11 @@ def _coerce(value, hint, key: str):
         raise bad
     if origin is tuple:
         items = value.split(",") if isinstance(value, str) else value
+        if isinstance(items, (int, float)) and not isinstance(items, bool):
+            items = [items]  # TOML's hidden = 128: one item, as --set dqn.hidden=128
         if not isinstance(items, (list, tuple)) or (isinstance(value, str) and not value.strip()):
-            raise bad
+            raise AbshapeError(f"setting '{key}' expects {_type_name(hint)}, got '{value}'; in TOML a list, e.g. "
+                               f"{key.rpartition('.')[2]} = [128, 128]")
         try:
             return tuple(_coerce(item.strip() if isinstance(item, str) else item, args[0], key) for item in items)
         except AbshapeError:

@@ -26,7 +26,7 @@ def test_an_out_path_that_cannot_be_written_is_one_line(cli, tmp_path, explored)
     (["explore", *SMALL, "--seed", "-1"], "--seed must be between 0 and"),
     (["train", "--method", "dqn", "--seed", "18446744073709551616"], "--seed must be between 0 and"),
     (["train", "--method", "dqn", "--episodes", "100000000000000000000"], "episodes must be between 1 and"),
-    (["explore", *SMALL, "--episodes", "100000000000000000000"], "exploration episodes must be between"),
+    (["explore", *SMALL, "--episodes", "100000000000000000000"], "explore.episodes must be between"),
     (["train", "--method", "dqn", "--seeds", "0-1000000000000"], "between 0 and 4,294,967,295"),
     (["train", "--method", "dqn", "--seeds", "0-1000000"], "are 1,000,001 seeds; one command trains at most 1,000"),
     (["train", "--method", "dqn", "--seeds", "4294967295-4294967296"], "between 0 and 4,294,967,295"),
