@@ -4,6 +4,7 @@ import hashlib
 import importlib.abc
 import importlib.machinery
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -19,6 +20,10 @@ def _code_version() -> str:
         digest.update(path.relative_to(root).as_posix().encode() + path.read_bytes())
     return f"{__version__}+{digest.hexdigest()[:10]}"
 
+
+CODE_VERSION_SHAPE = re.compile(r"\d+\.\d+\.\d+\+[0-9a-f]+")
+"""What a code version looks like: the package version and a hex digest. ``ABSHAPE_CODE_VERSION`` must have
+this shape (:func:`abshape_cli.store.check_code_version` refuses another before a store is opened)."""
 
 CODE_VERSION = os.environ.get("ABSHAPE_CODE_VERSION") or _code_version()
 """Recorded with every stage and part of its id. ``ABSHAPE_CODE_VERSION`` pins it to an earlier version

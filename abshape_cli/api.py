@@ -28,7 +28,18 @@ import gymnasium as gym
 import numpy as np
 
 from abshape_cli.abstraction.partition import StateAbstraction, UniformPartition
-from abshape_cli.config import SHAPE_ON, ControlPreset, apply_settings, check_omega, override
+from abshape_cli.config import (
+    MAX_ABSTRACT_STATES,
+    SHAPE_ON,
+    ControlPreset,
+    ExploreConfig,
+    MRLConfig,
+    apply_settings,
+    check_count,
+    check_omega,
+    check_partition,
+    override,
+)
 from abshape_cli.envs import EnvSpec, env_family, env_spec
 from abshape_cli.errors import AbshapeError, check
 from abshape_cli.pipeline.records import Upstream
@@ -47,8 +58,19 @@ class FunctionAbstraction:
     abstract_state: Callable[[np.ndarray], int]
     n_states: int
 
+    def __post_init__(self) -> None:
+        if not callable(self.abstract_state):
+            raise TypeError(f"abstract_state must be a function of an observation, got {self.abstract_state!r}")
+        if isinstance(self.n_states, bool) or not isinstance(self.n_states, (int, np.integer)) or self.n_states < 1:
+            raise ValueError(f"Expect n_states an integer >= 1, actually: {self.n_states!r}")
+        check_count(int(self.n_states), "n_states", high=MAX_ABSTRACT_STATES)
+
     def index(self, obs) -> int:
-        return int(self.abstract_state(obs))
+        z = self.abstract_state(obs)
+        if isinstance(z, bool) or not isinstance(z, (int, np.integer)) or not 0 <= z < self.n_states:
+            raise AbshapeError(f"abstract_state(obs) must return an integer in 0 … {self.n_states - 1} "
+                               f"(n_states={self.n_states}), returned {z!r} for the observation {obs!r}")
+        return int(z)
 
     def to_dict(self) -> dict:
         """What a stage would store of it: a function cannot be stored, only its size."""
@@ -74,6 +96,11 @@ def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool] | No
     """
     if not isinstance(env, (str, gym.Env)):
         raise TypeError(f"upsa_potential() needs an environment id or a Gymnasium environment, got {env!r}")
+    if goal is not None and not isinstance(goal, str) and not callable(goal):
+        raise TypeError(f"goal must be a goal expression (text) or, with abstract_state=, a predicate on abstract "
+                        f"states, got {goal!r}")
+    if settings is not None and not isinstance(settings, dict):
+        raise TypeError(f"settings must be a dict of --set-style keys, e.g. {{'solve.tol': 1e-8}}, got {settings!r}")
     cfg = _preset(env, names, automatic)
     goal_text = goal if isinstance(goal, str) else None
     cfg = override(cfg, explore=override(cfg.explore, partitions=partitions, explore_partitions=explore_partitions,
@@ -81,6 +108,8 @@ def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool] | No
                    amdp=override(cfg.amdp, goal=goal_text, reward_mode=reward_mode),
                    solve=override(cfg.solve, gamma=gamma), shaping=override(cfg.shaping, revise=revise))
     cfg = apply_settings(cfg, settings or {})
+    if abstract_state is None:  # the API's keywords, not the CLI's options
+        cfg.explore.require_partitions(options=("partitions=", "explore_partitions="))
     if isinstance(env, str) and store is not None and abstract_state is None and not callable(goal):
         return _stored(env, cfg, seed, store)
     return _in_memory(env, cfg, seed, goal, abstract_state, n_states)
@@ -93,6 +122,10 @@ def load_potential(solve_id: str, *, store: str | Path | None = STORE_DEFAULT, r
     from abshape_cli.pipeline.training import abstraction_potential
     from abshape_cli.store import existing_store
 
+    if not isinstance(solve_id, str) or not solve_id.strip():
+        raise TypeError(f"load_potential() needs a solve stage's id (text, e.g. 'a1b2c3d4'), got {solve_id!r}")
+    if not isinstance(revise, bool):
+        raise TypeError(f"revise must be True or False, got {revise!r}")
     a = load_abstraction(existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True), solve_id)
     return abstraction_potential(a, revise=revise)
 
@@ -101,12 +134,23 @@ def mrl_potential(env: str | gym.Env, *, partitions: tuple[int, ...], gamma: flo
                   low: tuple[float, ...] | None = None, high: tuple[float, ...] | None = None) -> MRLPotential:
     """MultiGrid RL's potential (thesis §2.6.4, §4.4): V over uniform tiles, learned online by TD as the
     shaped learner moves. Bounds default to the observation space's."""
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(f"mrl_potential() needs an environment id or a Gymnasium environment, got {env!r}")
+    for name, value in (("partitions", partitions), ("low", low), ("high", high)):
+        if value is not None and not isinstance(value, (list, tuple)):
+            raise TypeError(f"{name} must be a tuple with one value per dimension, e.g. {name}=(10, 10), got {value!r}")
     space = _spec_of(env)
-    low = low or space.low
-    high = high or space.high
+    low = tuple(low) if low is not None else space.low
+    high = tuple(high) if high is not None else space.high
     if None in low or None in high:
         raise AbshapeError("MRL's tiles need bounds on every dimension; give low= and high=")
-    return MRLPotential(UniformPartition(low, high, partitions, space.names), gamma=gamma, alpha=alpha)
+    if all(isinstance(b, int) for b in partitions):
+        check_partition("partitions=", tuple(partitions))
+    # the tiles as an exploration's partition: its types, ranges and memory checked as the CLI's are
+    tiles = ExploreConfig(space.env_id, tuple(partitions), (), 1, 1, space.names, low, high)
+    check(0.0 < _number(gamma, "gamma") <= 1.0, "0 < gamma <= 1", gamma)
+    alpha = MRLConfig(alpha=alpha).alpha
+    return MRLPotential(UniformPartition(low, high, tiles.partitions, space.names), gamma=float(gamma), alpha=alpha)
 
 
 def shaped(env: gym.Env, potential: Potential, *, omega: float = 1.0, gamma: float | None = None,
@@ -134,6 +178,10 @@ def shaped(env: gym.Env, potential: Potential, *, omega: float = 1.0, gamma: flo
         check_discount(discount, own, allow=allow_discount)
     check(shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", shape_on)
     _check_observations(env, potential)
+    if getattr(potential, "partition", None) is not None and not isinstance(env.observation_space, gym.spaces.Box):
+        raise AbshapeError(f"this potential cuts a Box observation into abstract states, but the environment's "
+                           f"observations are {env.observation_space}: give the environment the potential was made "
+                           "for (or flatten its observations, gymnasium.wrappers.FlattenObservation)")
     inner = with_episode_statistics(env) if episode_statistics else env
     return PotentialShaping(inner, potential, gamma=discount, omega=float(omega), shape_on=shape_on)
 

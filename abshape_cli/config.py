@@ -16,7 +16,7 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, get_args, get_origin, get_type_hints
+from typing import Any, cast, get_args, get_origin, get_type_hints
 
 from abshape_cli.errors import AbshapeError, ConfigError, check
 
@@ -139,7 +139,10 @@ class Rule:
 
 
 def count(low: int = 1, high: int = MAX_EPISODES) -> Rule:
-    """An integer ``low … high``."""
+    """An integer ``low … high`` (``high`` :data:`MAX_COUNT`: limited by memory only, as "at least")."""
+    if high == MAX_COUNT:
+        return Rule(lambda v: low <= v <= high, f"{{key}} >= {low}",
+                    lambda key, v: f"{key} must be at least {low}, got {v:,}")
     return Rule(lambda v: low <= v <= high, f"{{key}} between {low:,} and {high:,}",
                 lambda key, v: f"{key} must be between {low:,} and {high:,}, got {v:,}")
 
@@ -258,7 +261,7 @@ def _typed(value, hint, key: str):
         raise ConfigError(f"Expect {key} a list of {_type_name(args[0])}s, e.g. {key}=(1, 2) in Python or "
                           f"{key.rpartition('.')[2]} = [1, 2] in TOML, actually: {value!r}")
     elif dataclasses.is_dataclass(hint):
-        if isinstance(value, hint):
+        if isinstance(value, cast(type, hint)):
             return value
     elif hint is bool:
         if isinstance(value, bool) or type(value).__name__ == "bool_":  # numpy's bool as well
@@ -721,17 +724,19 @@ class ExploreConfig:
             return ()
         return tuple(min(e, a) for e, a in zip(auto_bins(len(self.names), self.explore_states), self.abstract_bins))
 
-    def require_partitions(self, *, exploration: bool = True) -> None:
+    def require_partitions(self, *, exploration: bool = True,
+                           options: tuple[str, str] = ("--partitions", "--explore-partitions")) -> None:
         """UPSA needs both partitions, MRL the abstract one (``exploration=False``); a task without a
         preset has none until the user gives them or a budget (``abstract_states``, ``explore_states``)
-        chooses them."""
-        needed = (("--partitions", self.abstract_bins),) + ((("--explore-partitions", self.exploration_bins),)
-                                                            if exploration else ())
+        chooses them. ``options`` name them as the caller takes them (the API: ``partitions=``)."""
+        needed = ((options[0], self.abstract_bins),) + (((options[1], self.exploration_bins),)
+                                                        if exploration else ())
         for option, bins in needed:
             if not bins:
+                example = (f"{option}({', '.join(['6'] * len(self.names))})" if option.endswith("=") else
+                           f"{option} " + ",".join(["6"] * len(self.names)))
                 raise AbshapeError(f"{self.env} has no preset partition: give {option} with one bin count per "
-                                   f"dimension ({', '.join(self.names)}), e.g. {option} "
-                                   + ",".join(["6"] * len(self.names)))
+                                   f"dimension ({', '.join(self.names)}), e.g. {example}")
 
     @property
     def bounded(self) -> bool:

@@ -214,7 +214,7 @@ STAGES: dict[str, Stage] = {
     "amdp": Stage("amdp", "amdp", _unseeded("amdp"), "upstream.compute_amdp", "upstream.check_amdp", "explore"),
     "knowledge-amdp": Stage("amdp", "amdp", _unseeded("amdp"), "upstream.compute_knowledge_amdp",
                             "upstream.check_knowledge_amdp"),
-    "solve": Stage("solve", "solve", _unseeded("solve"), "upstream.compute_solve", parent="amdp"),
+    "solve": Stage("solve", "solve", _unseeded("solve"), "upstream.compute_solve", "upstream.check_solve", "amdp"),
     "vae": Stage("vae", "vae", _vae_config, "upstream.compute_vae", "upstream.check_vae", "explore"),
     "mdn-rnn": Stage("mdn-rnn", "mdn", _seeded("mdn"), "upstream.compute_mdn_rnn", "upstream.check_mdn_rnn"),
     "abstract-agent": Stage("train", "abstract", lambda preset, seed: train_config("abstract", preset, seed),

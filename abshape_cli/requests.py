@@ -9,6 +9,7 @@ without Typer. The CLI (:mod:`abshape_cli.cli`) parses options into these calls 
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import typing
 from collections.abc import Mapping
@@ -67,6 +68,7 @@ def base_preset(env: str, *, rules: str | None = None, names_text: str | None = 
                 abstraction: str | None = None, tile: int | None = None, profile: str | None = None) -> AnyPreset:
     """The preset a command starts from: ``env``'s (:func:`abshape_cli.presets.preset`), or with ``rules``
     ``auto`` the automatic rules on a control task (:func:`abshape_cli.presets.automatic_preset`)."""
+    check_env(env)
     if rules is not None and rules not in PRESET_RULES:
         raise AbshapeError(f"--preset {rules} is unknown; choose one of: {', '.join(PRESET_RULES)}")
     if rules == "auto":
@@ -76,6 +78,12 @@ def base_preset(env: str, *, rules: str | None = None, names_text: str | None = 
         return automatic_preset(env, names(names_text))
     return preset(env, names=names(names_text), map_file=map_file, abstraction=abstraction, tile=tile,
                   profile=profile or "small")
+
+
+def check_env(env: str | None) -> None:
+    """An empty ``--env`` is refused, not read as the default task."""
+    if env is not None and not env.strip():
+        raise AbshapeError("--env is empty; give an environment id, e.g. --env MountainCar-v0")
 
 
 def option(name: str) -> str:
@@ -151,6 +159,10 @@ def configure(base: AnyPreset, env: str, options: dict[str, Any], keys: Mapping[
     option the caller uses itself), then the TOML file, then ``--set``; and, for each setting changed,
     where it came from. An option that has no meaning on ``env`` is refused, not ignored."""
     given = {name: value for name, value in options.items() if value is not None}
+    if isinstance(given.get("goal"), str) and not given["goal"].strip():
+        raise AbshapeError("--goal is empty; give a condition on the state's dimensions (e.g. --goal \"position > "
+                           "0.5\"), or leave it out for the preset's goal (an AMDP without a goal, whose terminal "
+                           "states are where episodes ended: --set amdp.goal= with amdp.reward_mode=mean-return)")
     for name in given:
         if name not in keys:
             raise AbshapeError(f"{option(name)} does not apply to {env} ({FAMILIES[env_family(env)]}); there "
@@ -211,6 +223,44 @@ def check_method_options(method_name: str, recipe: Recipe, config: AnyPreset, op
                            f"{', '.join(taken)}")
 
 
+def check_settings_read(method_name: str, recipe: Recipe, config: AnyPreset, sources: Mapping[str, str]) -> None:
+    """Refuse a ``--set`` or ``--config`` setting the method never reads (``--set shaping.omega=5`` for
+    ``dqn``; a TOML ``[explore]`` table for it): it would change nothing of the run, silently."""
+    sections = read_sections(recipe, config)
+    ignored = [(key, source) for key, source in sources.items()
+               if source.startswith(("--set", "--config")) and not reads(key, sections)]
+    if ignored:
+        key, source = ignored[0]
+        where = source if source.startswith("--set") else f"{key} in {source}"
+        raise AbshapeError(f"{where} is not read by --method {method_name} on {config.env}: it would change nothing; "
+                           f"drop it (the method reads the sections: {', '.join(dict.fromkeys(sections))})")
+
+
+def check_stage_settings(sources: Mapping[str, str], sections: tuple[str, ...], stage: str, fixed_by: str) -> None:
+    """A single stage's command reads only its own sections: a setting of another (``--set explore.episodes``
+    on ``build-amdp --explore ID``, whose exploration is stored) would change nothing, so it is refused."""
+    for key, source in sources.items():
+        if key.split(".")[0] not in sections:
+            where = source if source.startswith("--set") else f"{key} in {source}"
+            raise AbshapeError(f"{where} does not apply to {stage}: {fixed_by}; it reads only "
+                               f"{', '.join(f'{s}.*' for s in sections)}")
+
+
+def check_run_options(method_name: str, env: str | None, *, checkpoint_every: float, default_checkpoint_every: float,
+                      batch_seeds: bool) -> None:
+    """``--checkpoint-every`` and ``--no-batch-seeds`` for a method whose training neither checkpoints nor
+    batches seeds (Q(λ)) would change nothing: refused."""
+    if not math.isfinite(checkpoint_every) or checkpoint_every < 0:
+        raise AbshapeError(f"--checkpoint-every must be a finite number of seconds, 0 or more, got {checkpoint_every}")
+    recipe = method(method_name).recipe(env or "MountainCar-v0")
+    if checkpoint_every != default_checkpoint_every and not recipe.resumable:
+        raise AbshapeError(f"--checkpoint-every does not apply to --method {method_name}: its training saves no "
+                           "checkpoints (a rerun computes it again); drop it")
+    if not batch_seeds and not recipe.batched:
+        raise AbshapeError(f"--no-batch-seeds does not apply to --method {method_name}: it trains each seed on its "
+                           "own anyway; drop it")
+
+
 @dataclass(frozen=True)
 class TrainRequest:
     """``train``'s request, checked: the method, its whole configuration and seeds, the stored stages it
@@ -230,11 +280,12 @@ class TrainRequest:
 
 def train_request(method_name: str, env: str | None, chosen: list[int], options: dict[str, Any], *,
                   built: dict[str, str | None], config_file: Path | None = None, settings: list[str] | None = None,
-                  store: Path | None = None) -> TrainRequest:
+                  store: str | Path | None = None) -> TrainRequest:
     """``train``'s options → a checked :class:`TrainRequest`. ``options`` are its setting options by name
     (``episodes``, ``omega``, … as :data:`TRAIN_OPTIONS` maps them; ``partitions`` already parsed); ``built``
     the stored stages given (``{"explore": id, "amdp": None, "solve": None, "vae": None}``), read in the
     existing ``store``."""
+    check_env(env)
     given = [(kind, sid) for kind, sid in built.items() if kind in BUILT and sid]
     vae = built.get("vae")
     if len(given) > 1:
@@ -255,6 +306,7 @@ def train_request(method_name: str, env: str | None, chosen: list[int], options:
     check_settings_exist(method_name, base, options, keys)
     config, sources = configure(base, env, options, keys, config_file, settings)
     check_method_options(method_name, recipe, config, options, keys)
+    check_settings_read(method_name, recipe, config, sources)
     if vae is not None and "vae" not in recipe.inputs:  # a method that trains its own VAE unless given one
         if given:
             raise AbshapeError(f"give --vae or --{given[0][0]}, not both (the VAE brings the rollouts it learnt)")
@@ -273,12 +325,23 @@ def train_request(method_name: str, env: str | None, chosen: list[int], options:
 
 # -- sweep grids --------------------------------------------------------------------------------------
 
-def grid(pairs: list[str], configs: list[AnyPreset]) -> dict[str, list[str]]:
+def grid(pairs: list[str], configs: list[AnyPreset], settings: list[str] | None = None,
+         config_file: Path | None = None) -> dict[str, list[str]]:
     """``--grid KEY=V1,V2`` → ``{KEY: [V1, V2]}``; a tuple-valued key's values are separated by ``|`` or ``;``.
-    The values stay text: the sweep applies them as ``--set`` would (and refuses an unknown key)."""
+    The values stay text: the sweep applies them as ``--set`` would (and refuses an unknown key). A key that
+    ``--set`` or ``--config`` also sets is refused: the grid's values would replace it at every point."""
     values_of: dict[str, list[str]] = {}
+    fixed = {key: f"--set {key}" for key in parse_settings(settings or [])}
+    if config_file is not None:
+        try:
+            fixed |= dict.fromkeys(flatten(tomllib.loads(config_file.read_text())), f"--config {config_file}")
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            pass  # configure has refused an unreadable file already
     for pair in pairs:
         [(key, text)] = parse_settings([pair], option="--grid").items()
+        if key in fixed:
+            raise AbshapeError(f"--grid {key} and {fixed[key]} both set {key}: the grid's values would replace it at "
+                               "every point; give it once")
         if key in values_of:
             raise AbshapeError(f"--grid {key} is given twice; give its values once: --grid {key}=V1,V2")
         values = [value.strip() for value in re.split(r"[|;]" if _tuple_setting(configs, key) else ",", text)]
@@ -336,3 +399,33 @@ def check_figure_options(figure: str, given: dict[str, Any]) -> None:
             figure, "draws stored training runs")
         raise AbshapeError(f"--figure {figure} {what}; {', '.join(shown)} {'does' if len(shown) == 1 else 'do'} not "
                            f"apply to it (it takes: {', '.join(map(option, taken)) or 'only --out'})")
+
+
+def configuration_keys() -> set[str]:
+    """Every key a stored training's configuration may have: ``method``, ``env``, ``seed`` and each field of
+    each family's preset, dotted (``shaping.omega``, ``explore.partitions``, ``omega``)."""
+    from abshape_cli.presets import flag_preset, lpsa_preset
+
+    def walk(config, prefix: str = "") -> set[str]:
+        keys: set[str] = set()
+        for f in dataclasses.fields(config):
+            value = getattr(config, f.name)
+            keys |= walk(value, f"{prefix}{f.name}.") if dataclasses.is_dataclass(value) else {prefix + f.name}
+        return keys
+
+    presets = (preset("MountainCar-v0"), flag_preset("abshape/FlagCollection-Standard-v0"), lpsa_preset("small"))
+    return {"method", "env", "seed"}.union(*(walk(p) for p in presets))
+
+
+def check_plot_filters(methods: list[str] | None, where: Mapping[str, str], labels: list[str] | None) -> None:
+    """``plot --method``, ``--where`` and ``--label``: a method that does not exist or a key no configuration
+    has is named, rather than answered with "no finished training runs"."""
+    for name in [*(methods or []), *([where["method"]] if "method" in where else [])]:
+        method(name)
+    valid = configuration_keys()
+    for option_name, keys in (("--where", list(where)), ("--label", labels or [])):
+        for key in keys:
+            if key not in valid:
+                near = sorted(k for k in valid if k.rpartition(".")[2] == key.rpartition(".")[2])
+                hint = f"; did you mean {', '.join(near)}?" if near else " (see abshape runs show ID for a run's keys)"
+                raise AbshapeError(f"{option_name} {key}: no training configuration has that key{hint}")

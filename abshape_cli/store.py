@@ -9,7 +9,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from abshape_cli import CODE_VERSION
+from abshape_cli import CODE_VERSION, CODE_VERSION_SHAPE
 from abshape_cli.config import AnyPreset
 from abshape_cli.errors import AbshapeError
 from abshape_cli.presets import preset
@@ -22,7 +22,23 @@ DEFAULT_STORE = "abshape-runs"
 
 
 def store_path(path: str | Path | None) -> Path:
-    return Path(path or os.environ.get(STORE_ENV) or DEFAULT_STORE)
+    """The store's folder: ``path``, else ``$ABSHAPE_STORE``, else ``./abshape-runs``; ``~`` expanded. An empty
+    path is refused, not read as the current folder; so is a code version of the wrong shape, which every
+    stage would record."""
+    check_code_version()
+    if path is not None and not str(path).strip():
+        raise AbshapeError("--store is empty; give the run store's folder, e.g. --store abshape-runs")
+    from_env = os.environ.get(STORE_ENV)
+    if path is None and from_env is not None and not from_env.strip():
+        raise AbshapeError(f"{STORE_ENV} is set but empty; unset it or give the run store's folder")
+    return Path(os.path.expanduser(str(path if path is not None else from_env or DEFAULT_STORE)))
+
+
+def check_code_version() -> None:
+    """``ABSHAPE_CODE_VERSION`` must look like the versions abshape records (``0.1.0+3f2a9c1d0e``)."""
+    if not CODE_VERSION_SHAPE.fullmatch(CODE_VERSION):
+        raise AbshapeError(f"ABSHAPE_CODE_VERSION={CODE_VERSION!r} is not a code version: give one as `abshape runs "
+                           "show` lists it, X.Y.Z+HEX (e.g. 0.1.0+3f2a9c1d0e), or unset it")
 
 
 def open_store(path: str | Path | None = None) -> RunStore:

@@ -70,13 +70,13 @@ GAMMA_HELP = (f"Discount γ, the learner's (default: {control(lambda p: p.solve.
               f"{text(FLAG_SOLVE.gamma)}).")
 DEVICE_HELP = "auto (a GPU when there is one), cpu or cuda (default: auto)."
 
-Store = Annotated[Path | None, typer.Option("--store", help=STORE_HELP)]
+Store = Annotated[str | None, typer.Option("--store", help=STORE_HELP)]  # text: an empty one is refused, not "."
 Json = Annotated[bool, typer.Option("--json", help="Print a machine-readable JSON answer.")]
 Force = Annotated[bool, typer.Option("--force", help="Rerun the stage even if a finished one exists.")]
 Env = Annotated[str, typer.Option("--env", help="Environment id: a thesis domain, a Flag Collection map, CarRacing, "
                                                 "or any Gymnasium task with a Box observation and discrete actions.")]
 Seed = Annotated[int | None, typer.Option("--seed", help="Seed (default: 0).")]
-CheckpointEvery = Annotated[float, typer.Option("--checkpoint-every", min=0.0, metavar="SECONDS", help="DQN trainings (World Models: at generation ends): save a checkpoint at the first episode end after this many seconds (and never sooner than 20× a checkpoint's own cost); a rerun after Ctrl-C or a crash continues from the last one, to the same result. 0: every episode.")]
+CheckpointEvery = Annotated[float, typer.Option("--checkpoint-every", metavar="SECONDS", help="DQN trainings (World Models: at generation ends): save a checkpoint at the first episode end after this many seconds (and never sooner than 20× a checkpoint's own cost); a rerun after Ctrl-C or a crash continues from the last one, to the same result. 0: every episode.")]
 Partitions = Annotated[str | None, typer.Option("--partitions", help=PARTITIONS_HELP)]
 ExplorePartitions = Annotated[str | None, typer.Option("--explore-partitions", help=EXPLORE_PARTITIONS_HELP)]
 NAMES_HELP = "Names of the state's dimensions for goal expressions, e.g. x,v (default: the thesis domain's, or x0,x1,…)."

@@ -72,6 +72,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                 cfg, out or results().default_figure(env, f"partition-{cfg.tile or cfg.abstraction}")))
         else:
             filters = parse_settings(where or [], option="--where")
+            requests.check_plot_filters(method, filters, label)
             run_store = existing_store(store, read_only=True)
             groups = results().plotted_groups(run_store, run_ids, env, figure, method=method, where=filters,
                                             label_keys=label, merge_versions=merge_versions)

@@ -66,7 +66,9 @@ def explore(env: Env = "MountainCar-v0", partitions: Partitions = None, explore_
                    "episodes": episodes, "epsilon": epsilon, "action_repeat": action_repeat, "names": names,
                    "bounds": bounds, "preset": preset_rules}
         base = requests.base_preset(env, rules=preset_rules, names_text=names, profile=profile)
-        cfg, _ = requests.configure(base, env, options, keys, config_file, settings)
+        cfg, sources = requests.configure(base, env, options, keys, config_file, settings)
+        requests.check_stage_settings(sources, (stage, "amdp") if stage == "explore" and cfg.explore.stop == "coverage"
+                                      else (stage,), "explore", "it explores only (build-amdp and solve come next)")
         pipeline().check_upstream_stage(stage, cfg)  # before the store is opened (and so created)
         with progress_bars(as_json) as report:
             result = pipeline().run_stage(open_store(store), stage, cfg, chosen, force=force, report=report)
@@ -90,14 +92,16 @@ def build_amdp(explore_id: Annotated[str | None, typer.Option("--explore", help=
             if getattr(base, "amdp", None) is None:  # CarRacing's rollouts: frames for the VAE, no abstract states
                 raise AbshapeError(f"run {run_store.get(explore_id)['id']} is a CarRacing exploration (random rollouts, the "
                                    f"VAE's frames): it feeds train-vae, not build-amdp: abshape train-vae --explore {explore_id}")
-            cfg, _ = requests.configure(base, base.env, {"reward": reward, "goal": goal},
-                                        {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
+            cfg, sources = requests.configure(base, base.env, {"reward": reward, "goal": goal},
+                                              {"reward": "amdp.reward_mode", "goal": "amdp.goal"}, config_file, settings)
+            requests.check_stage_settings(sources, ("amdp",), "build-amdp --explore", "the exploration is stored")
             result = pipeline().run_stage(run_store, "amdp", cfg, parent=explore_id, force=force)
         elif env is not None and env_family(env) == "flag":
             if reward or goal:
                 raise AbshapeError("--reward and --goal are for UPSA AMDPs; a Flag Collection AMDP's are fixed (§3.2)")
-            cfg, _ = requests.configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env, {}, {},
-                                        config_file, settings)
+            cfg, sources = requests.configure(preset(env, map_file=map_file, abstraction=abstraction, tile=tiling), env,
+                                              {}, {}, config_file, settings)
+            requests.check_stage_settings(sources, ("amdp",), "build-amdp", "it builds the map's AMDP only")
             pipeline().check_upstream_stage("knowledge-amdp", cfg)  # before the store is opened (and so created)
             result = pipeline().run_stage(open_store(store), "knowledge-amdp", cfg, force=force)
         else:
@@ -116,9 +120,10 @@ def solve(amdp_id: Annotated[str, typer.Option("--amdp", help="Id of a finished 
     with user_errors(as_json):
         run_store = existing_store(store)
         base = stored_preset(run_store, amdp_id, "amdp")
-        cfg, _ = requests.configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
-                                    {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"},
-                                    config_file, settings)
+        cfg, sources = requests.configure(base, base.env, {"gamma": gamma, "tol": tol, "unseen": unseen},
+                                          {"gamma": "solve.gamma", "tol": "solve.tol", "unseen": "solve.unseen"},
+                                          config_file, settings)
+        requests.check_stage_settings(sources, ("solve",), "solve", "the AMDP is stored")
         result = pipeline().run_stage(run_store, "solve", cfg, parent=amdp_id, force=force)
     show(result, as_json)
 
@@ -139,8 +144,9 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
         options = {"batches": batches, "batch_size": batch_size, "latent": latent,
                    "snapshots": requests.snapshots(snapshots), "device": device}
         keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
-        cfg, _ = requests.configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys, config_file,
-                                    settings)
+        cfg, sources = requests.configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys,
+                                          config_file, settings)
+        requests.check_stage_settings(sources, ("vae", "device"), "train-vae", "the rollouts are stored")
         with progress_bars(as_json) as report:
             result = pipeline().run_stage(run_store, "vae", cfg, chosen, parent=explore_id, force=force, report=report)
     show(result, as_json)

@@ -115,6 +115,8 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
         request = requests.train_request(method, env, chosen, options, config_file=config_file, settings=settings,
                                          built={"explore": explore_id, "amdp": amdp_id, "solve": solve_id, "vae": vae},
                                          store=store)
+        requests.check_run_options(request.method, request.preset.env, checkpoint_every=checkpoint_every,
+                                   default_checkpoint_every=60.0, batch_seeds=batch_seeds)
         if request.reads_store:  # an input's id prefix is resolved in an existing store
             run_store = existing_store(store)
         else:
@@ -158,7 +160,10 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
         asked = requests.sweep_requests(requests.listed(method), requests.listed(env), episodes=episodes,
                                         profile=profile, config_file=config_file, settings=settings,
                                         rules=preset_rules)
-        points = pipeline_sweep().sweep_points(asked, requests.grid(grid or [], [config for _, config in asked]))
+        requests.check_run_options("dqn", None, checkpoint_every=checkpoint_every, default_checkpoint_every=60.0,
+                                   batch_seeds=True)  # finite seconds; the sweep's methods differ in the rest
+        points = pipeline_sweep().sweep_points(asked, requests.grid(grid or [], [config for _, config in asked],
+                                                                    settings, config_file))
         run_store = _sweep_store(store, dry_run, vae is not None)  # the grid's values checked: now a store
         with progress_bars(as_json or dry_run, prune=True) as report:
             records = pipeline_sweep().sweep(run_store, points, chosen, inputs={"vae": vae}, executor=executor,

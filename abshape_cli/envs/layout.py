@@ -155,4 +155,9 @@ def load_layout(name_or_path: str) -> Layout:
     path = Path(name_or_path)
     if not path.is_file():
         raise AbshapeError(f"no map '{name_or_path}': give one of {', '.join(MAPS)} or the path of a map file")
-    return parse_layout(path.read_text(), str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise AbshapeError(f"the map file {path} is not a readable text file ({type(error).__name__}: {error}); a map "
+                           "is lines of text, one character per cell") from None
+    return parse_layout(text, str(path))

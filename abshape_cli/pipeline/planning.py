@@ -21,7 +21,17 @@ INPUTS = {"vae": "a finished `abshape train-vae`"}
 def resolve_device(preset: AnyPreset) -> AnyPreset:
     """``device=auto`` → the device this machine has, before it becomes part of a stage's identity."""
     if hasattr(preset, "device"):
-        return override(preset, device=pick_device(preset.device))
+        device = pick_device(preset.device)
+        if device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise AbshapeError(f"--device {preset.device}: this machine has no CUDA GPU that torch can use; give "
+                                   "--device cpu (or auto: a GPU where there is one)")
+            if device != "cuda" and int(device[5:]) >= torch.cuda.device_count():
+                raise AbshapeError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA GPUs "
+                                   f"(cuda:0 … cuda:{torch.cuda.device_count() - 1})")
+        return override(preset, device=device)
     return preset
 
 
@@ -58,6 +68,27 @@ def check_stage(run: SeedRun, key: StageKey, upstream: Upstream) -> None:
     method(run.method).recipe(run.preset.env).check(run.preset)
     if flat_potential(upstream) and not run.allow_flat_potential:
         solved = upstream.need("abstraction").stage_id
+        raise AbshapeError(f"the solved AMDP {solved} has the same value in every abstract state, so shaping with "
+                           "it changes nothing; explore longer or check the goal (or pass --allow-flat-potential)")
+
+
+def check_reused_potential(store: RunStore, run: SeedRun) -> None:
+    """A finished training shaped by a flat solve is refused as a new one is (unless --allow-flat-potential):
+    its solve's summary says whether it is flat; a store from before it said so has its values loaded."""
+    flat: bool | None
+    if run.upstream.abstraction is not None:  # train --solve ID: the given solve, loaded already
+        solved, flat = run.upstream.abstraction.stage_id, flat_potential(run.upstream)
+    else:
+        keys = [key for key in run.keys if key.kind == "solve"]
+        if not keys:
+            return
+        found = store.find_done(keys[0].kind, keys[0].config, keys[0].parents)
+        if found is None:
+            return
+        solved, flat = found, (store.get(found).get("summary") or {}).get("flat")
+        if flat is None:
+            flat = flat_potential(load(store, found, "solve")[1])
+    if flat:
         raise AbshapeError(f"the solved AMDP {solved} has the same value in every abstract state, so shaping with "
                            "it changes nothing; explore longer or check the goal (or pass --allow-flat-potential)")
 
@@ -127,6 +158,10 @@ def plan_training(store: RunStore, method_name: str, preset: AnyPreset, seeds: l
                             tuple(chain(method_name, preset, seed, tuple(input_ids), after[0] if after else None)),
                             upstream, allow_flat_potential, tag) for seed in seeds}
     plans = {seed: remaining(store, run, force) for seed, run in chains.items()}
+    if not allow_flat_potential:  # a finished training is reused only where a new one would be allowed
+        for seed, run in plans.items():
+            if not run.keys:
+                check_reused_potential(store, chains[seed])
     for run in plans.values():  # what can be checked before anything runs (again as each stage starts)
         for key in run.keys:
             check_stage(run, key, run.upstream)

@@ -174,7 +174,8 @@ def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstr
     )
     abstraction = Abstraction(stage_id, built.partition, built.amdp, result.values, cfg, built.reward_mode)
     upstream = dataclasses.replace(upstream, abstraction=abstraction)
-    if flat_potential(upstream):
+    out.summary["flat"] = flat_potential(upstream)  # what a reused training's check reads (planning)
+    if out.summary["flat"]:
         out.summary["warnings"] = ["every abstract state has the same value: shaping with this potential changes "
                                    "nothing (train refuses it unless --allow-flat-potential)"]
     return out, upstream
@@ -282,6 +283,14 @@ def check_amdp(preset: ControlPreset, upstream: Upstream) -> None:
                                                                                 centres.max(0)))
         raise AbshapeError(f"the goal '{preset.amdp.goal}' selects no abstract state; the dimensions range {ranges} "
                            f"(the abstract states' centres, where the goal is judged: {middles})")
+
+
+def check_solve(preset: ControlPreset | FlagPreset, upstream: Upstream) -> None:
+    """``unseen = nearest`` needs a uniform partition's grid (refused before the solve is recorded)."""
+    built = upstream.amdp
+    if preset.solve.unseen == "nearest" and built is not None and getattr(built.partition, "bins", None) is None:
+        raise AbshapeError("--unseen nearest needs a uniform partition's grid; Chapter 3's regions have none "
+                           "(every region is known there): use worst or zero")
 
 
 def check_knowledge_amdp(preset: FlagPreset, upstream: Upstream) -> None:
