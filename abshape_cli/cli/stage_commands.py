@@ -140,13 +140,13 @@ def train_vae(explore_id: Annotated[str, typer.Option("--explore", help="Id of a
     artifacts (Figs 5.5-5.7: see them with abshape runs export <vae-id>)."""
     with user_errors(as_json):
         [chosen] = requests.seeds(seed, None)
-        run_store = existing_store(store)
         options = {"batches": batches, "batch_size": batch_size, "latent": latent,
                    "snapshots": requests.snapshots(snapshots), "device": device}
         keys = {name: f"vae.{name}" for name in options} | {"device": "device"}
         cfg, sources = requests.configure(lpsa_preset(profile), "abshape/CarRacingDiscrete-v0", options, keys,
                                           config_file, settings)
         requests.check_stage_settings(sources, ("vae", "device"), "train-vae", "the rollouts are stored")
+        run_store = existing_store(store)  # the settings checked first: a refusal needs no store
         with progress_bars(as_json) as report:
             result = pipeline().run_stage(run_store, "vae", cfg, chosen, parent=explore_id, force=force, report=report)
     show(result, as_json)
