@@ -134,9 +134,9 @@ def test_user_errors_about_stages_leave_the_store_unchanged(cli, tmp_path, pipel
     cases = [
         (["build-amdp", "--explore", explored["id"], "--goal", "__import__('os').system('x')"], "not allow"),
         (["build-amdp", "--explore", explored["id"], "--goal", "height > 3"], "unknown dimension"),
-        (["build-amdp", "--explore", explored["id"], "--reward", "bonus"], "reward mode"),
+        (["build-amdp", "--explore", explored["id"], "--reward", "bonus"], "amdp.reward_mode"),
         (["solve", "--amdp", explored["id"]], "not an amdp stage"),
-        (["solve", "--amdp", amdp["id"], "--unseen", "optimistic"], "unseen rule"),
+        (["solve", "--amdp", amdp["id"], "--unseen", "optimistic"], "solve.unseen"),
         (["solve", "--amdp", amdp["id"], "--gamma", "2"], "gamma"),
     ]
     for args, message in cases:
