@@ -24,5 +24,19 @@ def test_a_training_config_holds_exactly_the_sections_its_method_records():
     assert set(train_config("dqn", config, 3)) == {"method", "env", "seed", "dqn"}
     assert set(train_config("upsa", config, 3)) == {"method", "env", "seed", "dqn", "shaping"}
     mrl = train_config("mrl", config, 3)
-    assert mrl["explore"] == {"partitions": (50, 50), "names": ("position", "velocity"), "low": (-1.2, -0.07),
-                              "high": (0.6, 0.07)}
+    assert mrl["explore"] == {"partitions": (50, 50), "abstract_states": 0, "names": ("position", "velocity"),
+                              "low": (-1.2, -0.07), "high": (0.6, 0.07)}
+
+
+def test_every_capability_is_a_field_of_the_recipe_and_the_executors_know_no_method():
+    """Adding a method is one entry: what its training can do is read from its recipe alone."""
+    from pathlib import Path
+
+    import abshape_cli.executors as executors
+    from abshape_cli.methods import Recipe
+
+    assert {"resumable", "batched", "potential", "in_driver", "gpu"} <= set(Recipe.__dataclass_fields__)
+    source = Path(executors.__file__).read_text()
+    assert not any(name in source for name in METHODS)
+    assert METHODS["worldmodels"].recipe("abshape/CarRacingDiscrete-v0").in_driver
+    assert METHODS["upsa"].recipe("MountainCar-v0").batched
