@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextvars
 import dataclasses
+import functools
 import keyword
 import math
 import numbers
@@ -231,10 +232,16 @@ def field_key(config, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
+@functools.cache
+def _hints(cls) -> dict:
+    """A configuration class's field types, resolved once (every preset builds many instances)."""
+    return get_type_hints(cls)
+
+
 def validate(config) -> None:
     """Every field of ``config`` of its declared type (lists become tuples, numpy scalars plain numbers) and
     in its declared range."""
-    hints = get_type_hints(type(config))
+    hints = _hints(type(config))
     for f in dataclasses.fields(config):
         key = field_key(config, f.name)
         value = _typed(getattr(config, f.name), hints[f.name], key)
