@@ -66,4 +66,5 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'abshape_cli' has no attribute {name!r}")
 
 
-__all__ = ["upsa_potential", "load_potential", "mrl_potential", "shaped", "lpsa_shaped", "FunctionAbstraction"]
+__all__ = ["upsa_potential", "load_potential", "mrl_potential", "shaped", "lpsa_shaped", "load_agent",
+           "FunctionAbstraction"]

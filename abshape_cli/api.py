@@ -97,6 +97,20 @@ def load_potential(solve_id: str, *, store: str | Path | None = STORE_DEFAULT, r
     return abstraction_potential(a, revise=revise)
 
 
+def load_agent(train_id: str, *, store: str | Path | None = STORE_DEFAULT):
+    """A finished training stage (``abshape train``; an id or a unique prefix) as a greedy agent:
+    ``agent.policy(obs)`` its action, ``agent.make_env(render_mode=None)`` the environment it acts on, built as
+    it was trained (the control task with its action repeat, the Flag Collection map it learnt, CarRacing's
+    grey frame stacks, the abstract agent's VAE latents, World Models' raw frames), unshaped, and
+    ``agent.reset()`` at each episode's start (World Models' memory). Every method of the method table.
+    Reading never creates a store."""
+    from abshape_cli.pipeline.agents import agent_from_store
+    from abshape_cli.store import existing_store
+
+    return agent_from_store(existing_store(None if store in (None, STORE_DEFAULT) else store, read_only=True),
+                            train_id)
+
+
 def mrl_potential(env: str | gym.Env, *, partitions: tuple[int, ...], gamma: float = 0.99, alpha: float = 0.1,
                   low: tuple[float, ...] | None = None, high: tuple[float, ...] | None = None) -> MRLPotential:
     """MultiGrid RL's potential (thesis §2.6.4, §4.4): V over uniform tiles, learned online by TD as the

@@ -321,7 +321,7 @@ def sweep_requests(methods: list[str], envs: list[str], *, episodes: int | None,
 
 FIGURE_OPTIONS = {"maps": (), "partition": ("env", "tiling", "abstraction", "map_file"),
                   "curves": ("run_ids", "env", "method", "where", "label", "merge_versions", "stats", "baseline",
-                             "store", "axis", "evaluation")}
+                             "threshold", "store", "axis", "evaluation")}
 """The options each ``plot --figure`` reads (``timing`` as ``curves``); every other one is refused."""
 
 
@@ -336,3 +336,32 @@ def check_figure_options(figure: str, given: dict[str, Any]) -> None:
             figure, "draws stored training runs")
         raise AbshapeError(f"--figure {figure} {what}; {', '.join(shown)} {'does' if len(shown) == 1 else 'do'} not "
                            f"apply to it (it takes: {', '.join(map(option, taken)) or 'only --out'})")
+
+
+def check_evaluate(episodes: int, video: Path | None, video_episodes: int | None) -> None:
+    """``evaluate``'s options, before the store is opened: episodes, and a video file that can be written."""
+    if episodes < 1:
+        raise AbshapeError(f"--episodes must be at least 1, got {episodes}")
+    if video_episodes is not None:
+        if video is None:
+            raise AbshapeError("--video-episodes says how many episodes --video shows; add --video out.mp4")
+        if not 1 <= video_episodes <= episodes:
+            raise AbshapeError(f"--video-episodes must be between 1 and --episodes ({episodes}), got {video_episodes}")
+    if video is not None:
+        from abshape_cli.report.video import video_problem  # numpy only
+
+        problem = video_problem(video)
+        if problem:
+            raise AbshapeError(problem)
+
+
+def check_tensorboard(folder: Path | None) -> None:
+    """``--tensorboard DIR``: the tensorboard package (the optional extra) and a folder that can be made."""
+    if folder is None:
+        return
+    import importlib.util
+
+    if importlib.util.find_spec("tensorboard") is None:
+        raise AbshapeError(f"--tensorboard {folder} needs the tensorboard package: pip install 'abshape[tensorboard]'")
+    if folder.exists() and not folder.is_dir():
+        raise AbshapeError(f"--tensorboard {folder} is a file; give a folder")

@@ -23,7 +23,14 @@ from abshape_cli.errors import AbshapeError
 from abshape_cli.methods import METHODS
 from abshape_cli.report.curves import AXES, RunCurve, mean_ci, plot_comparison, plot_evaluation
 from abshape_cli.report.gridworld import EpisodeCurve, plot_episodes, plot_maps, plot_partition, plot_timing
-from abshape_cli.report.statistics import evaluation_scores, iqm, probability_of_improvement, trailing_means
+from abshape_cli.report.statistics import (
+    difference,
+    evaluation_scores,
+    iqm,
+    probability_of_improvement,
+    steps_to_threshold,
+    trailing_means,
+)
 from abshape_cli.report.world_models import GenerationCurve
 from abshape_cli.store import done_stage, env_name
 from registry import RunStore
@@ -321,13 +328,38 @@ EVAL_SCORES = {"final_eval": "final greedy evaluation", "best_eval": "best greed
 return and the best one's (:func:`~abshape_cli.report.statistics.evaluation_scores`)."""
 
 
-def run_scores(store: RunStore, run: dict) -> dict[str, float]:
-    """A training run's :data:`SCORES` from its unshaped returns, and its :data:`EVAL_SCORES` where it
-    has evaluations."""
+THRESHOLD_SCORE = {"steps_to_threshold": "env steps to the threshold"}
+"""With ``plot --stats --threshold R``: the environment steps until a run's trailing 100-episode mean first
+reaches R, exploration included (:func:`~abshape_cli.report.statistics.steps_to_threshold`; a run that never
+does counts all its steps and is flagged). Fewer is better: its P(improvement) is P(fewer steps)."""
+LOWER_IS_BETTER = frozenset(THRESHOLD_SCORE)
+
+
+def _offset_steps(store: RunStore, run: dict) -> float:
+    """The environment steps a run's chain spent before its training: its exploration's (or rollouts')."""
+    explore = next((s for s in upstream(store, run) if s["kind"] == "explore"), None)
+    if explore is None:
+        return 0.0
+    steps = (explore.get("summary") or {}).get("env_steps")
+    if steps is None:
+        frame = metrics_frame(store, explore["id"])
+        steps = float(_env_steps(frame)[-1]) if not frame.empty else 0.0
+    return float(steps)
+
+
+def run_scores(store: RunStore, run: dict, threshold: float | None = None) -> dict[str, float]:
+    """A training run's :data:`SCORES` from its unshaped returns, its :data:`EVAL_SCORES` where it
+    has evaluations, and with ``threshold`` its :data:`THRESHOLD_SCORE` and ``reached`` (1 or 0) where its
+    metrics count environment steps."""
     frame = metrics_frame(store, run["id"])
     returns = frame["return"].to_numpy(dtype=float)
     scores = {"best_mean_100": float(trailing_means(returns, 100).max()), "mean_return": float(returns.mean())}
     _, evaluated = evaluations(frame)
+    if threshold is not None and ("env_steps" in frame or "length" in frame):
+        finite = np.isfinite(returns)
+        steps, reached = steps_to_threshold(returns[finite], _env_steps(frame)[finite], threshold,
+                                            offset=_offset_steps(store, run))
+        scores |= {"steps_to_threshold": steps, "reached": float(reached)}
     return scores | (evaluation_scores(evaluated) if len(evaluated) else {})
 
 
@@ -354,14 +386,16 @@ def baseline_groups(groups: list[RunGroup], baseline: str | None = None) -> dict
     return chosen
 
 
-def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | None = None) -> list[dict]:
-    """Per group and :data:`SCORES` entry: mean ± the half-width of its 95 % t interval, the interquartile
-    mean with its bootstrap 95 % interval, and P(a run of the group scores higher than one of the
-    environment's baseline group, :func:`baseline_groups`) with its interval (None for the baseline itself,
-    and for an evaluation score the baseline lacks). The :data:`EVAL_SCORES` follow where a group's runs
-    have evaluations (its runs without any left out of them)."""
+def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | None = None,
+                     threshold: float | None = None) -> list[dict]:
+    """Per group and :data:`SCORES` entry: mean ± the half-width of its 95 % t interval, the difference of
+    means from the environment's baseline group (:func:`baseline_groups`) with its Welch 95 % interval, the
+    interquartile mean with its bootstrap 95 % interval, and P(a run of the group does better than one of
+    the baseline's) with its interval (None for the baseline itself, and for a score the baseline lacks).
+    The :data:`EVAL_SCORES` follow where a group's runs have evaluations (its runs without any left out of
+    them), and with ``threshold`` the :data:`THRESHOLD_SCORE` (``unreached``: the seeds that never got there)."""
     bases = baseline_groups(groups, baseline)
-    scores = {run["id"]: run_scores(store, run) for group in groups for run in group.runs}
+    scores = {run["id"]: run_scores(store, run, threshold) for group in groups for run in group.runs}
 
     def of(group: RunGroup, key: str) -> np.ndarray:
         return np.array([scores[run["id"]].get(key, np.nan) for run in group.runs])
@@ -371,14 +405,19 @@ def group_statistics(store: RunStore, groups: list[RunGroup], baseline: str | No
         base = bases[group.config["env"]]
         row: dict = {"label": group.label, "env": group.config["env"], "method": group.config["method"],
                      "seeds": group.seeds, "baseline": base.label, "scores": {}}
-        evaluated = [key for key in EVAL_SCORES if any(key in scores[run["id"]] for run in group.runs)]
-        for key in [*SCORES, *evaluated]:
+        keys = [*SCORES, *EVAL_SCORES, *(THRESHOLD_SCORE if threshold is not None else ())]
+        for key in [k for k in keys if k in SCORES or any(k in scores[run["id"]] for run in group.runs)]:
             mine, theirs = of(group, key), of(base, key)
             mean, half = (float(v[0]) for v in mean_ci(mine[:, None]))
             compared = group is not base and bool(np.isfinite(theirs).any())
-            improvement = probability_of_improvement((mine, theirs)).as_json() if compared else None
+            sign = -1.0 if key in LOWER_IS_BETTER else 1.0
+            improvement = probability_of_improvement((sign * mine, sign * theirs)).as_json() if compared else None
             row["scores"][key] = {"mean": mean, "half_width": half if np.isfinite(half) else None,
+                                  "difference": difference(mine, theirs).as_json() if compared else None,
                                   "iqm": iqm(mine).as_json(), "improvement": improvement}
+        if threshold is not None and "steps_to_threshold" in row["scores"]:
+            row["threshold"] = threshold
+            row["unreached"] = [run["seed"] for run in group.runs if not scores[run["id"]].get("reached", 1.0)]
         table.append(row)
     return table
 

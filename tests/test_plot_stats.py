@@ -1,4 +1,5 @@
-"""``abshape plot --stats``: per group, mean ± t, IQM and P(improvement over the baseline), each with its interval."""
+"""``abshape plot --stats``: one table of every group against the baseline: mean ± t, the difference of means
+with its Welch interval, IQM and P(improvement), each with its interval; with ``--threshold`` the steps to it."""
 
 import numpy as np
 import pytest
@@ -57,8 +58,9 @@ def test_baseline_by_method_or_label_and_the_table(cli, two_methods):
     assert dqn["baseline"] == "mrl" and dqn["scores"]["best_mean_100"]["improvement"]["value"] == 0.0
     code, out, err = cli("plot", "--stats", "--out", "f", "--window", "1")
     assert code == 0, err
-    assert "mrl on CartPole-v1: 4 seeds (0,1,2,3)" in out and "IQM [bootstrap]" in out
-    assert "1.00 [1.00, 1.00]" in out and "P(> dqn)" in out
+    assert "baseline dqn on CartPole-v1" in out and "IQM [bootstrap]" in out and "Δ vs baseline [Welch]" in out
+    assert "1.00 [1.00, 1.00]" in out and "P(better)" in out and "dqn (baseline)" in out
+    assert out.count("Δ vs baseline") == 1  # one table for every curve
 
 
 def test_baseline_mistakes_are_one_line_errors(cli, two_methods, tmp_path):
@@ -77,3 +79,37 @@ def test_unshaped_q_lambda_is_the_default_baseline_of_flag_collection_runs(cli, 
     rows = run_json(cli, "plot", "--stats", "--out", "f", "--window", "1")["statistics"]
     assert [(row["label"], row["baseline"]) for row in rows] == [("3×3 tiles", "Q(λ)"), ("Q(λ)", "Q(λ)")]
     assert rows[0]["scores"]["mean_return"]["improvement"]["value"] == 1.0
+
+
+def test_the_difference_from_the_baseline_is_welchs(cli, two_methods):
+    from abshape_cli.report.statistics import difference
+
+    rows = {row["label"]: row for row in run_json(cli, "plot", "--stats", "--out", "f", "--window", "1")["statistics"]}
+    best = {label: [np.mean(r) for r in runs] for label, runs in (("mrl", MRL), ("dqn", DQN))}
+    expected = difference(best["mrl"], best["dqn"])
+    got = rows["mrl"]["scores"]["best_mean_100"]["difference"]
+    assert got["value"] == pytest.approx(expected.difference)
+    assert got["half_width"] == pytest.approx(expected.half_width)
+    assert got["low"] == pytest.approx(expected.difference - expected.half_width) and got["verdict"] == "higher"
+    assert rows["dqn"]["scores"]["best_mean_100"]["difference"] is None
+
+
+FAST = [[10.0] * 150, [0.0] * 70 + [10.0] * 80, [10.0] * 150]
+SLOW = [[0.0] * 150, [0.0] * 100 + [10.0] * 50, [0.0] * 150]
+"""150 episodes of 10 steps each: the fast runs' trailing 100-episode mean reaches 4.45 (45 good episodes in
+100) at episode 100 (seeds 0 and 2) and 115 (seed 1); of the slow runs only seed 1's does, at episode 145."""
+
+
+def test_steps_to_a_threshold_count_a_run_that_never_reaches_it_at_its_total(cli, tmp_path):
+    _store(tmp_path / STORE, {"dqn": SLOW, "mrl": FAST})
+    rows = {row["label"]: row for row in run_json(cli, "plot", "--stats", "--threshold", "4.45", "--out", "f",
+                                                  "--window", "1")["statistics"]}
+    # env_steps is 10 × the episode index (0-based) in these runs
+    assert rows["mrl"]["scores"]["steps_to_threshold"]["mean"] == pytest.approx(np.mean([990, 1140, 990]))
+    assert rows["dqn"]["scores"]["steps_to_threshold"]["mean"] == pytest.approx(np.mean([1490, 1440, 1490]))
+    assert rows["dqn"]["unreached"] == [0, 2] and rows["mrl"]["unreached"] == [] and rows["mrl"]["threshold"] == 4.45
+    assert rows["mrl"]["scores"]["steps_to_threshold"]["improvement"]["value"] == 1.0  # fewer steps is better
+    assert rows["mrl"]["scores"]["steps_to_threshold"]["difference"]["verdict"] == "lower"
+    code, out, err = cli("plot", "--stats", "--threshold", "4.45", "--out", "f", "--window", "1")
+    assert code == 0 and "never reached by seeds 0,2" in out and "threshold" in out, err
+    assert_user_error(cli, tmp_path / STORE, ["plot", "--threshold", "5", "--out", "f"], "add --stats")

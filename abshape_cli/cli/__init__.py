@@ -11,13 +11,14 @@ about the options stay fast.
 * :mod:`~abshape_cli.cli.stage_commands`: ``explore``, ``build-amdp``, ``solve``, ``train-vae``
 * :mod:`~abshape_cli.cli.train_commands`: ``train``, ``sweep``
 * :mod:`~abshape_cli.cli.plot_commands`: ``plot``
+* :mod:`~abshape_cli.cli.evaluate_commands`: ``evaluate``
 * :mod:`~abshape_cli.cli.runs_commands`: ``runs list``, ``runs show``, ``runs export``, ``runs rebuild-index``
 * :mod:`~abshape_cli.cli.help`: the defaults the help shows and the shared option declarations
 """
 
 import typer
 
-from abshape_cli.cli import plot_commands, runs_commands, stage_commands, train_commands
+from abshape_cli.cli import evaluate_commands, plot_commands, runs_commands, stage_commands, train_commands
 from abshape_cli.cli.shell import OneLineErrors
 
 app = typer.Typer(cls=OneLineErrors, no_args_is_help=True, add_completion=False,
@@ -29,6 +30,7 @@ app.command("train-vae")(stage_commands.train_vae)
 app.command()(train_commands.train)
 app.command()(train_commands.sweep)
 app.command()(plot_commands.plot)
+app.command()(evaluate_commands.evaluate)
 
 runs = typer.Typer(cls=OneLineErrors, no_args_is_help=True, help="List, show and export stages in the run store.")
 runs.command("list")(runs_commands.runs_list)

@@ -40,6 +40,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
                                                   "maps (Fig 3.1) or partition (Fig 3.2).")] = "curves",
          stats: Annotated[bool, typer.Option("--stats", help="Also print each curve's statistics over its seeds: mean ± 95 % t interval, interquartile mean and probability of improvement over the baseline, with stratified bootstrap 95 % intervals (docs/statistics.md).")] = False,
          baseline: Annotated[str | None, typer.Option(help="With --stats: the group the others are compared with, by label or method (default: the unshaped learner, DQN or Q(λ), where present, else the first group).")] = None,
+         threshold: Annotated[float | None, typer.Option("--threshold", metavar="R", help="With --stats: also compare the environment steps until each run's trailing 100-episode mean return first reaches R (exploration steps counted; a run that never does counts all its steps, flagged).")] = None,
          axis: Annotated[str, typer.Option(help="The x axis of a control task's return panels: steps (every environment step each method spent, exploration included) or time (each run's own time: its steps × its method's measured cost per step).")] = "steps",
          evaluation: Annotated[bool, typer.Option("--evaluation", help="Draw the greedy evaluation returns (every dqn.eval_every training episodes) against environment steps and training episodes, instead of the training returns.")] = False,
          tiling: Tiling = None, abstraction: Abstraction = None, map_file: MapFile = None,
@@ -48,18 +49,22 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
 
     One curve per configuration (everything but the seed) and code version: runs that differ in any
     value are never averaged together; the legend names the values in which the curves differ. With
-    --stats, a table of each curve's best 100-episode mean and mean return over the run."""
+    --stats, one table of every curve against the baseline: mean ± t, the difference with its Welch interval,
+    IQM and P(better), each score of the runs (and with --threshold R the steps to reach R)."""
     with user_errors(as_json):
         if window < 1:
             raise AbshapeError(f"--window must be at least 1, got {window}")
         requests.check_figure_options(figure, {"run_ids": run_ids, "env": env, "method": method, "where": where,
                                                "label": label, "merge_versions": merge_versions or None,
-                                               "stats": stats or None, "baseline": baseline, "tiling": tiling,
+                                               "stats": stats or None, "baseline": baseline, "threshold": threshold,
+                                               "tiling": tiling,
                                                "abstraction": abstraction, "map_file": map_file, "store": store,
                                                "axis": None if axis == "steps" else axis,
                                                "evaluation": evaluation or None})
         if baseline is not None and not stats:
             raise AbshapeError("--baseline chooses the group --stats compares with; add --stats")
+        if threshold is not None and not stats:
+            raise AbshapeError("--threshold adds the steps to a return to the --stats table; add --stats")
         groups: list = []
         statistics: list[dict] | None = None
         if figure == "maps":
@@ -76,7 +81,7 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
             groups = results().plotted_groups(run_store, run_ids, env, figure, method=method, where=filters,
                                             label_keys=label, merge_versions=merge_versions)
             if stats:
-                statistics = results().group_statistics(run_store, groups, baseline)
+                statistics = results().group_statistics(run_store, groups, baseline, threshold)
             if evaluation:
                 paths = writing(out, lambda: results().draw_evaluation(run_store, groups, out))
             else:
@@ -92,8 +97,10 @@ def plot(run_ids: Annotated[list[str] | None, typer.Argument(help="Training runs
 
 
 def print_statistics(statistics: list[dict]) -> None:
-    """``plot --stats``: a rich table per group, a row per score."""
-    scores = results().SCORES | results().EVAL_SCORES
+    """``plot --stats``: one table, a row per curve and score: mean ± t, the difference from the baseline with
+    its Welch interval, the IQM and P(better than the baseline), each with its bootstrap interval."""
+    reading = results()
+    names = reading.SCORES | reading.EVAL_SCORES | reading.THRESHOLD_SCORE
 
     def interval(estimate: dict | None, digits: int) -> str:
         if estimate is None or estimate["value"] is None:
@@ -102,17 +109,42 @@ def print_statistics(statistics: list[dict]) -> None:
             return f"{estimate['value']:.{digits}f}"
         return f"{estimate['value']:.{digits}f} [{estimate['low']:.{digits}f}, {estimate['high']:.{digits}f}]"
 
-    for row in statistics:
-        seeds = ",".join(map(str, row["seeds"]))
-        table = Table(title=escape(f"{row['label']} on {row['env']}: {len(row['seeds'])} seeds ({seeds}); 95 % intervals"),
-                      title_justify="left")
-        for column in ("score", "mean ± t", "IQM [bootstrap]", f"P(> {row['baseline']}) [bootstrap]"):
-            table.add_column(escape(column))
-        for key, name in scores.items():
-            if key not in row["scores"]:
-                continue  # evaluation scores: only where the group's runs were evaluated
+    def shown(value: float, digits: int = 1) -> str:
+        return f"{value:.{digits}f}" if abs(value) < 1e5 else f"{value:.3g}"
+
+    def mean_text(score: dict) -> str:
+        spread = "" if score["half_width"] is None else f" ± {shown(score['half_width'])}"
+        return f"{shown(score['mean'])}{spread}"
+
+    def difference_text(d: dict | None) -> str:
+        if d is None or d["value"] is None:
+            return "—"
+        if d["half_width"] is None:
+            return shown(d["value"])
+        return f"{shown(d['value'])} [{shown(d['low'])}, {shown(d['high'])}] {d['verdict']}"
+
+    baselines = sorted({(row["env"], row["baseline"]) for row in statistics})
+    title = "95 % intervals; baseline " + "; ".join(f"{base} on {env}" for env, base in baselines)
+    threshold = next((row["threshold"] for row in statistics if "threshold" in row), None)
+    if threshold is not None:
+        title += f"; threshold: trailing 100-episode mean ≥ {threshold:g}, exploration steps counted"
+    several = len({row["env"] for row in statistics}) > 1
+    table = Table(title=escape(title), title_justify="left")
+    for column in (*(("env",) if several else ()), "curve", "seeds", "score", "mean ± t", "Δ vs baseline [Welch]",
+                   "IQM [bootstrap]", "P(better) [bootstrap]"):
+        table.add_column(escape(column))
+    for key, name in names.items():
+        rows = [row for row in statistics if key in row["scores"]]
+        for row in rows:
             score = row["scores"][key]
-            spread = "" if score["half_width"] is None else f" ± {score['half_width']:.1f}"
-            table.add_row(name, f"{score['mean']:.1f}{spread}", escape(interval(score["iqm"], 1)),
-                          escape(interval(score["improvement"], 2)))
-        Console().print(table)
+            label = row["label"] + (" (baseline)" if row["label"] == row["baseline"] else "")
+            what = name
+            if key == "steps_to_threshold" and row.get("unreached"):
+                what += f"; never reached by seeds {','.join(map(str, row['unreached']))} (their total steps)"
+            table.add_row(*((reading.env_name(row["env"]),) if several else ()), escape(label), str(len(row["seeds"])),
+                          escape(what), mean_text(score), escape(difference_text(score.get("difference"))),
+                          escape(interval(score["iqm"], 1)), escape(interval(score["improvement"], 2)))
+        if rows:
+            table.add_section()
+    out = Console()
+    (out if out.is_terminal else Console(width=240)).print(table)  # a log or a pipe: unwrapped rows

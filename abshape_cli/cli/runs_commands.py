@@ -19,7 +19,7 @@ from abshape_cli.cli.shell import cell, user_errors, writing
 from abshape_cli.errors import AbshapeError
 from abshape_cli.store import env_name, existing_store, rebuild_index
 
-KINDS = ("explore", "amdp", "solve", "vae", "mdn-rnn", "train")
+KINDS = ("explore", "amdp", "solve", "vae", "mdn-rnn", "train", "evaluate")
 """The stored stage kinds (CarRacing's rollouts are explore stages, its abstract agent a train stage)."""
 STATUSES = ("running", "done", "failed", "interrupted", "stale")
 """A stage's statuses (``stale``: running, with a heartbeat too old for its process to be alive)."""

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, cast
 
 import typer
 from rich.console import Console
@@ -50,12 +53,30 @@ from abshape_cli.cli.help import (
 )
 from abshape_cli.cli.runs_commands import short_envs
 from abshape_cli.cli.shell import pipeline, progress_bars, show, user_errors
+from abshape_cli.errors import AbshapeError
 from abshape_cli.store import existing_store, open_store, store_exists, store_path
 
 Seeds = Annotated[str | None, typer.Option(help="Several seeds, instead of --seed: 0-9 or 1,4,7.")]
 Jobs = Annotated[int | None, typer.Option(help=JOBS_HELP)]
 Executor = Annotated[str, typer.Option(help=EXECUTOR_HELP)]
 RayAddress = Annotated[str | None, typer.Option(help=RAY_ADDRESS_HELP)]
+TensorBoard = Annotated[Path | None, typer.Option("--tensorboard", metavar="DIR", help="Also write each training stage's episodic return, shaped return, length, SPS, TD loss and evaluation return as a TensorBoard run under DIR, against environment steps (needs pip install 'abshape\\[tensorboard]').")]
+
+
+@contextmanager
+def tensorboard_log(folder: Path | None, store) -> Iterator[list]:
+    """Within the block, each training stage written is logged to TensorBoard under ``folder``; the ids put
+    in the list it yields (the command's training stages) are logged at its end where they were reused."""
+    if folder is None:
+        yield []
+        return
+    from abshape_cli.pipeline.tensorboard import TensorBoardLog
+    from abshape_cli.pipeline.writing import observing
+
+    log, ids = TensorBoardLog(folder), cast(list[str], [])
+    with observing(log):
+        yield ids
+    log.stored(store, ids)
 
 
 def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Flag Collection); abstract or lpsa (CarRacing).")] = "upsa",
@@ -94,7 +115,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
           explore_id: Annotated[str | None, typer.Option("--explore", rich_help_panel=BUILT, help="upsa: train on this finished exploration (its AMDP and solve are built or reused).")] = None,
           amdp_id: Annotated[str | None, typer.Option("--amdp", rich_help_panel=BUILT, help="upsa, qlambda: train on this finished AMDP (solved or reused first).")] = None,
           solve_id: Annotated[str | None, typer.Option("--solve", rich_help_panel=BUILT, help="upsa, qlambda: shape with this finished solve.")] = None,
-          settings: Settings = None, config_file: ConfigFile = None,
+          settings: Settings = None, config_file: ConfigFile = None, tensorboard: TensorBoard = None,
           force: Force = False, store: Store = None, as_json: Json = False) -> None:
     """Train DQN (plain, UPSA, MRL) on a control task, Q(λ) on Flag Collection (plain, tiles, rooms), or on
     CarRacing the abstract agent, the CNN DQN, LPSA and World Models.
@@ -103,6 +124,7 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
     with user_errors(as_json):
         chosen = requests.seeds(seed, seeds)
         requests.check_executor(jobs, executor, ray_address)
+        requests.check_tensorboard(tensorboard)
         options = {"episodes": episodes, "explore_episodes": explore_episodes,
                    "partitions": requests.bins(partitions, "partitions"),
                    "explore_partitions": requests.bins(explore_partitions, "explore_partitions"), "names": names,
@@ -122,12 +144,13 @@ def train(method: Annotated[str, typer.Option(help="dqn, upsa, mrl; qlambda (Fla
                 pipeline().check_training(request.method, request.preset, chosen,
                                           allow_flat_potential=allow_flat_potential)
             run_store = open_store(store)
-        with progress_bars(as_json) as report:
+        with progress_bars(as_json) as report, tensorboard_log(tensorboard, run_store) as logged:
             result = pipeline().train_stage(run_store, request.method, request.preset, chosen, inputs=request.inputs,
                                             after=request.after, jobs=jobs, batch_seeds=batch_seeds, force=force,
                                             allow_flat_potential=allow_flat_potential, report=report,
                                             executor=executor, ray_address=ray_address,
                                             checkpoint_every=checkpoint_every)
+            logged += [r["id"] for r in (result if isinstance(result, list) else [result])]
     show(result, as_json)
 
 
@@ -144,7 +167,7 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
           preset_rules: Annotated[str | None, typer.Option("--preset", help=PRESET_HELP)] = None,
           profile: Annotated[str, typer.Option("--profile", rich_help_panel=CAR, help=PROFILE_HELP)] = "small",
           vae: Annotated[str | None, typer.Option("--vae", rich_help_panel=CAR, help="abstract / lpsa: id of a finished train-vae.")] = None,
-          settings: Settings = None, config_file: ConfigFile = None,
+          settings: Settings = None, config_file: ConfigFile = None, tensorboard: TensorBoard = None,
           store: Store = None, as_json: Json = False) -> None:
     """Train a grid in one call: methods × environments × --grid values × seeds, on either executor.
 
@@ -155,16 +178,20 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
     with user_errors(as_json):
         chosen = requests.seeds(seed, seeds)
         requests.check_executor(jobs, executor, ray_address)
+        requests.check_tensorboard(tensorboard)
+        if tensorboard is not None and dry_run:
+            raise AbshapeError("--tensorboard logs the stages a sweep trains; a --dry-run trains none")
         asked = requests.sweep_requests(requests.listed(method), requests.listed(env), episodes=episodes,
                                         profile=profile, config_file=config_file, settings=settings,
                                         rules=preset_rules)
         points = pipeline_sweep().sweep_points(asked, requests.grid(grid or [], [config for _, config in asked]))
         run_store = _sweep_store(store, dry_run, vae is not None)  # the grid's values checked: now a store
-        with progress_bars(as_json or dry_run, prune=True) as report:
+        with progress_bars(as_json or dry_run, prune=True) as report, tensorboard_log(tensorboard, run_store) as logged:
             records = pipeline_sweep().sweep(run_store, points, chosen, inputs={"vae": vae}, executor=executor,
                                              ray_address=ray_address, jobs=jobs, batch_seeds=batch_seeds,
                                              allow_flat_potential=allow_flat_potential, dry_run=dry_run,
                                              report=report, checkpoint_every=checkpoint_every)
+            logged += [r["id"] for r in records if r.get("status") == "done" or r.get("reused")]
     _show_sweep(records, as_json, dry_run)
 
 

@@ -4,6 +4,9 @@ Only the coordinating process (the driver) calls these."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
 from abshape_cli.agents.checkpoint import Checkpoint, decode
 from abshape_cli.pipeline.compute import Checkpoints
 from abshape_cli.pipeline.records import StageKey, StageResult
@@ -16,6 +19,25 @@ def write_result(store: RunStore, key: StageKey, result: StageResult) -> None:
         store.put_artifact(key.id, name, data)
     store.add_metrics(key.id, result.metrics)
     store.finish(key.id, summary=result.summary, duration_s=result.duration_s, computed_on=result.computed_on)
+    for observer in _OBSERVERS:
+        observer(key, result)
+
+
+_OBSERVERS: list[Callable[[StageKey, StageResult], None]] = []
+
+
+@contextmanager
+def observing(observer: Callable[[StageKey, StageResult], None] | None) -> Iterator[None]:
+    """Within the block, ``observer(key, result)`` after each stage :func:`write_result` stores (a
+    command's TensorBoard log); None: nothing."""
+    if observer is None:
+        yield
+        return
+    _OBSERVERS.append(observer)
+    try:
+        yield
+    finally:
+        _OBSERVERS.remove(observer)
 
 
 def start(store: RunStore, key: StageKey, force: bool = False) -> str:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -46,6 +46,25 @@ def reaching(returns: np.ndarray, seconds: np.ndarray, env_steps: np.ndarray, th
     return Reaching(True, i + 1, float(seconds[i]), int(env_steps[i]), best)
 
 
+def steps_to_threshold(returns: np.ndarray, env_steps: np.ndarray, threshold: float, window: int = 100,
+                       offset: float = 0.0) -> tuple[float, bool]:
+    """Environment steps until a run's trailing ``window``-episode mean return first reaches ``threshold``,
+    the ``offset`` steps spent before training (UPSA's exploration) counted, and whether it did; a run that
+    never does counts all its steps (offset and training: a lower bound of its true cost), flagged False.
+
+    Example:
+        >>> steps_to_threshold(np.array([0.0, 1.0, 2.0, 3.0]), np.array([10, 20, 30, 40]), 2.0, window=2, offset=5)
+        (35.0, True)
+        >>> steps_to_threshold(np.array([0.0, 1.0]), np.array([10, 20]), 5.0, window=2, offset=5)
+        (25.0, False)
+    """
+    steps = np.asarray(env_steps, dtype=float)
+    hit = reaching(np.asarray(returns, dtype=float), np.zeros(len(steps)), steps, threshold, window)
+    if hit.reached:
+        return float(offset + cast(int, hit.env_steps)), True
+    return float(offset + (steps[-1] if len(steps) else 0.0)), False
+
+
 def evaluation_scores(eval_returns: np.ndarray) -> dict[str, float]:
     """A run's scores from its greedy evaluations (each the mean return of its greedy episodes, in
     order): the final one, what the trained agent does, and the best one, the peak a paper reporting
@@ -59,6 +78,15 @@ class Difference(NamedTuple):
 
     difference: float
     half_width: float
+
+    def as_json(self) -> dict:
+        """The difference, its half-width and interval and :meth:`verdict`, nan as None (JSON has no nan)."""
+        def number(v: float) -> float | None:
+            return float(v) if np.isfinite(v) else None
+
+        return {"value": number(self.difference), "half_width": number(self.half_width),
+                "low": number(self.difference - self.half_width), "high": number(self.difference + self.half_width),
+                "verdict": self.verdict()}
 
     def verdict(self) -> str:
         """'higher' or 'lower' where the interval excludes 0, else 'no clear difference' ('—' without an
