@@ -73,5 +73,5 @@ def test_mrl_and_the_errors_a_user_can_make(tmp_path):
         abshape.upsa_potential(gym.make("Acrobot-v1"), goal=lambda z: True, abstract_state=lambda o: 0)
     with pytest.raises(AbshapeError, match="bounds"):
         abshape.mrl_potential("CartPole-v1", partitions=(3, 3, 3, 3))
-    assert sorted(abshape.__all__) == ["FunctionAbstraction", "load_potential", "lpsa_shaped", "mrl_potential",
-                                       "shaped", "upsa_potential"]
+    assert sorted(abshape.__all__) == ["FunctionAbstraction", "load_agent", "load_potential", "lpsa_shaped",
+                                       "mrl_potential", "shaped", "upsa_potential"]

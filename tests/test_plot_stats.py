@@ -113,3 +113,10 @@ def test_steps_to_a_threshold_count_a_run_that_never_reaches_it_at_its_total(cli
     code, out, err = cli("plot", "--stats", "--threshold", "4.45", "--out", "f", "--window", "1")
     assert code == 0 and "never reached by seeds 0,2" in out and "threshold" in out, err
     assert_user_error(cli, tmp_path / STORE, ["plot", "--threshold", "5", "--out", "f"], "add --stats")
+
+
+def test_a_sweep_prints_the_table_of_its_grid(cli):
+    code, out, err = cli("sweep", "--method", "dqn,mrl", "--env", "MountainCar-v0", "--episodes", "1", "--seeds", "0-1",
+                         "--set", "explore.partitions=10,10")
+    assert code == 0, err
+    assert "baseline dqn on MountainCar-v0" in out and "Δ vs baseline [Welch]" in out and "mrl" in out

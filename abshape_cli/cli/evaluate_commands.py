@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
 from abshape_cli import requests
@@ -35,6 +34,8 @@ def evaluate(train_id: Annotated[str, typer.Argument(help="A finished training s
     if as_json:
         typer.echo(json.dumps(record, default=str, indent=2))
         return
+    import numpy as np
+
     returns = np.asarray(record["returns"], dtype=float)
     config = record["config"]
     typer.echo(f"{config['method']} on {config['env']} (training {record['parents'][0][:8]}, seed {config['seed']}): "

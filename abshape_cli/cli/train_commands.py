@@ -193,6 +193,21 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
                                              report=report, checkpoint_every=checkpoint_every)
             logged += [r["id"] for r in records if r.get("status") == "done" or r.get("reused")]
     _show_sweep(records, as_json, dry_run)
+    if not (as_json or dry_run):
+        sweep_statistics(run_store, records)
+
+
+def sweep_statistics(run_store, records: list[dict]) -> None:
+    """The ``plot --stats`` table of the sweep's finished training runs: per environment, every point's
+    curve against the unshaped learner where the sweep has it (else the first curve)."""
+    ids = list(dict.fromkeys(r["id"] for r in records if r.get("reused") or r.get("status") == "done"))
+    if not ids:
+        return
+    from abshape_cli import results
+    from abshape_cli.cli.plot_commands import print_statistics
+
+    groups = results.group_runs(results.select_runs(run_store, ids, None))
+    print_statistics(results.group_statistics(run_store, groups))
 
 
 def pipeline_sweep():

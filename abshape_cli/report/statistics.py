@@ -54,7 +54,7 @@ def steps_to_threshold(returns: np.ndarray, env_steps: np.ndarray, threshold: fl
 
     Example:
         >>> steps_to_threshold(np.array([0.0, 1.0, 2.0, 3.0]), np.array([10, 20, 30, 40]), 2.0, window=2, offset=5)
-        (35.0, True)
+        (45.0, True)
         >>> steps_to_threshold(np.array([0.0, 1.0]), np.array([10, 20]), 5.0, window=2, offset=5)
         (25.0, False)
     """
