@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextvars
 import dataclasses
-import functools
 import keyword
 import math
 import numbers
@@ -232,10 +231,14 @@ def field_key(config, name: str) -> str:
     return f"{prefix}.{name}" if prefix else name
 
 
-@functools.cache
-def _hints(cls) -> dict:
+_HINTS: dict[type, dict] = {}
+
+
+def _hints(cls: type) -> dict:
     """A configuration class's field types, resolved once (every preset builds many instances)."""
-    return get_type_hints(cls)
+    if cls not in _HINTS:
+        _HINTS[cls] = get_type_hints(cls)
+    return _HINTS[cls]
 
 
 def validate(config) -> None:
