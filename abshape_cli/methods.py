@@ -186,6 +186,8 @@ class Stage:
     """``(preset, upstream) -> None``, raising :class:`AbshapeError`."""
     parent: str | None = None
     """The stored kind it reads, run on its own (``build-amdp --explore ID``, ``solve``, ``train-vae``)."""
+    also: tuple[str, ...] = ()
+    """Other preset fields its configuration records (the VAE: the device it learns on)."""
 
 
 def _seeded(section: str) -> Callable[[AnyPreset, int], dict]:
@@ -215,7 +217,8 @@ STAGES: dict[str, Stage] = {
     "knowledge-amdp": Stage("amdp", "amdp", _unseeded("amdp"), "upstream.compute_knowledge_amdp",
                             "upstream.check_knowledge_amdp"),
     "solve": Stage("solve", "solve", _unseeded("solve"), "upstream.compute_solve", "upstream.check_solve", "amdp"),
-    "vae": Stage("vae", "vae", _vae_config, "upstream.compute_vae", "upstream.check_vae", "explore"),
+    "vae": Stage("vae", "vae", _vae_config, "upstream.compute_vae", "upstream.check_vae", "explore",
+                 also=("device",)),
     "mdn-rnn": Stage("mdn-rnn", "mdn", _seeded("mdn"), "upstream.compute_mdn_rnn", "upstream.check_mdn_rnn"),
     "abstract-agent": Stage("train", "abstract", lambda preset, seed: train_config("abstract", preset, seed),
                             "training.compute_abstract_agent"),
@@ -230,7 +233,8 @@ def read_sections(recipe: Recipe, preset: AnyPreset) -> tuple[str, ...]:
     training records and those its upstream stages are configured by. A setting outside them changes
     nothing of the run."""
     sections = recipe.sections(preset) if callable(recipe.sections) else recipe.sections
-    return (*sections, *(STAGES[name].section for name in recipe.upstream(preset)))
+    upstream = [STAGES[name] for name in recipe.upstream(preset)]
+    return (*sections, *(stage.section for stage in upstream), *(field for stage in upstream for field in stage.also))
 
 
 def fixed_sections(method_name: str, preset: AnyPreset, kind: str) -> list[str]:
