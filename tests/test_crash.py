@@ -31,7 +31,7 @@ KILL_REQUEST = ["train", "--method", "upsa", "--env", "MountainCar-v0", *SMALL, 
 
 
 def start(cwd: Path) -> subprocess.Popen:
-    env = {**os.environ, "ABSHAPE_CODE_VERSION": "0.1.0+killtest"}  # one id per stage, whatever is edited meanwhile
+    env = {**os.environ, "ABSHAPE_CODE_VERSION": "0.1.0+0b1c2d3e4f"}  # one id per stage, whatever is edited meanwhile
     env.pop("ABSHAPE_STORE", None)
     proc = subprocess.Popen([sys.executable, "-c", HARNESS, *KILL_REQUEST], cwd=cwd, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)

@@ -48,7 +48,7 @@ def test_epsilon_is_linear_over_episodes():
 
 @pytest.mark.parametrize("field, value", [("episodes", -1), ("gamma", 1.5), ("tau", 0.0), ("batch_size", 0)])
 def test_bad_hyper_parameters_say_what_was_expected(field, value):
-    with pytest.raises(ConfigError, match="Expect .* actually"):
+    with pytest.raises(ConfigError, match=r"dqn\.\w+ must be between|Expect .*dqn\.\w+"):
         DQNConfig(**{field: value})
 
 

@@ -101,9 +101,9 @@ def test_a_resumed_run_keeps_and_continues_its_evaluations():
 
 
 def test_evaluation_settings_are_checked():
-    with pytest.raises(ConfigError, match="eval_every >= 0"):
+    with pytest.raises(ConfigError, match="eval_every must be between 0"):
         DQNConfig(eval_every=-1)
-    with pytest.raises(ConfigError, match="eval_episodes >= 1"):
+    with pytest.raises(ConfigError, match="eval_episodes must be between 1"):
         DQNConfig(eval_episodes=0)
     assert DQNConfig().eval_every > 0  # on by default
 

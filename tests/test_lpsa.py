@@ -156,7 +156,7 @@ def test_abstract_lpsa_and_dqn_train_from_the_cli(cli):
 
 @pytest.mark.parametrize("args, message", [
     (["train-vae", "--explore", "deadbeef"], "does not exist"),
-    (["train-vae", "--explore", "UPSA", "--batches", "0"], "VAE batches"),
+    (["train-vae", "--explore", "UPSA", "--batches", "0"], "vae.batches must be between 1"),
     (["train-vae", "--explore", "UPSA"], "has no frames"),
     (["train-vae", "--explore", "UPSA", "--device", "tpu"], "device"),
     (["explore", "--env", CAR, "--partitions", "5,5"], "--partitions does not apply"),

@@ -23,7 +23,7 @@ def test_upsa_and_dqn_train_on_acrobot_from_the_cli(cli, tmp_path):
 
 def test_unbounded_dimensions_take_the_explorations_observed_range(cli, tmp_path):
     explored = run_json(cli, "explore", "--env", "CartPole-v1", "--partitions", "4,4,4,4", "--explore-partitions",
-                        "2,2,2,2", "--episodes", "2", "--names", "x,v,angle,spin")
+                        "2,2,2,2", "--episodes", "2", "--names", "x,v,angle,spin", "--bounds", "declared")
     partition = json.loads((tmp_path / STORE / "artifacts" / explored["id"] / "partition.json").read_text())["abstract"]
     assert partition["names"] == ["x", "v", "angle", "spin"] and partition["low"][0] == pytest.approx(-4.8)
     assert -10 < partition["low"][1] < 0 < partition["high"][1] < 10  # observed, not ±inf

@@ -169,7 +169,7 @@ app(sys.argv[1:], prog_name="abshape")
 def test_two_identical_train_commands_at_once_store_one_stage(tmp_path):
     """The same `abshape train` twice at once: one computes the stage, the other says in one line that it
     is being computed (or, had the first already finished, reuses it); its metric rows are not doubled."""
-    env = {**os.environ, "ABSHAPE_CODE_VERSION": "0.1.0+racetest"}
+    env = {**os.environ, "ABSHAPE_CODE_VERSION": "0.1.0+0a1b2c3d4e"}
     env.pop("ABSHAPE_STORE", None)
     args = ["train", "--method", "dqn", "--env", "CartPole-v1", "--episodes", "10", "--seed", "0",
             "--store", str(tmp_path / "S"), "--json"]

@@ -384,12 +384,12 @@ def test_train_worldmodels_from_the_cli(cli, tmp_path):
     assert code == 0 and "steps-per-second" in out, err
     root = tmp_path / STORE
     for args, message in (
-            (["--population", "1"], "CMA-ES population >= 2"),
+            (["--population", "1"], "controller.population must be between 2"),
             (["--episodes", "5"], "--episodes does not apply to --method worldmodels"),
-            (["--generations", "0"], "CMA-ES generations >= 1"),
+            (["--generations", "0"], "controller.generations must be between 1"),
             (["--vae", stages["vae"]["id"]], "--set rollouts.episodes contradicts --vae"),
             (["--vae", stages["vae"]["id"], "--explore", stages["explore"]["id"]], "give --vae or --explore"),
-            (["--device", "cpu"], "its options there are: --vae, --profile, --generations")):
+            (["--abstract-episodes", "3"], "its options there are: --device, --vae, --profile, --generations")):
         assert_user_error(cli, root, ["train", "--method", "worldmodels", *TINY_WM, *TINY_VAE, *args], message)
     assert_user_error(cli, root, ["train", "--method", "lpsa", "--env", CAR, "--vae", stages["vae"]["id"],
                                   "--generations", "3"], "--generations does not apply to --method lpsa")
