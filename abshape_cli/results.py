@@ -215,13 +215,27 @@ def select_runs(store: RunStore, run_ids: list[str] | None, env: str | None, *, 
                 for stage in store.stages(kind="train", status="done")
                 if (env is None or stage["config"]["env"] == env)
                 and (not method or stage["config"]["method"] in method)]
+        before = runs
         runs = [run for run in runs if _matches(run["full_config"], where or {})]
+        if before and not runs:  # the env and methods match runs; a --where value matches none of them
+            raise AbshapeError(_unmatched(before, where or {}))
     if not runs:
         filters = {"env": env, "method": ",".join(method or []), **(where or {})}
         where_text = "".join(f" {k}={v}" for k, v in filters.items() if v)
         raise AbshapeError(f"no finished training runs{' with' + where_text if where_text else ''}; "
                            "run `abshape train` first or widen the filters")
     return runs
+
+
+def _unmatched(runs: list[dict], where: dict[str, str]) -> str:
+    """Which ``--where`` filter leaves no run, and the values the runs have for it."""
+    for key, value in where.items():
+        if not any(_matches(run["full_config"], {key: value}) for run in runs):
+            have = sorted({_shown(flatten(run["full_config"]).get(key)) for run in runs})
+            shown = ", ".join(have[:8]) + (", …" if len(have) > 8 else "")
+            return (f"--where {key}={value} matches none of the {len(runs)} finished training runs; their "
+                    f"{key} values: {shown}")
+    return "the --where filters together match no finished training run; drop one of them"
 
 
 # -- figures ----------------------------------------------------------------------------------------

@@ -195,3 +195,9 @@ def test_kind_messages_take_the_right_article(cli, tmp_path):
                       "is an explore stage, not an amdp stage")
     assert_user_error(cli, tmp_path / STORE, ["runs", "list", "--kind", "vaes"],
                       "explore, amdp, solve, vae, mdn-rnn, train")
+
+
+def test_a_where_value_that_matches_no_run_is_named_with_the_values_there_are(cli, tmp_path):
+    run_json(cli, "train", "--method", "dqn", "--episodes", "1")
+    err = one_line_error(cli, ["plot", "--where", "dqn.learning_rate=7"], "--where dqn.learning_rate=7 matches none")
+    assert "0.001" in err
