@@ -43,10 +43,10 @@ test: $(STAMP) $(RAY_STAMP)  ## lint (ruff), type-check (mypy), then run the fas
 test-slow: $(STAMP) $(RAY_STAMP)  ## run only the slow tests (RAY=1: with the Ray executor's)
 	$(BIN)/python -m pytest -q -m slow tests
 
-demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 3 seeds x 300 episodes, then the figure (2-3 min on 2 cores after the set-up)
-	$(BIN)/abshape train --store $(STORE) --method dqn --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
-	$(BIN)/abshape train --store $(STORE) --method upsa --env MountainCar-v0 --seeds 0-2 --episodes 300 --jobs $(JOBS)
-	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --method dqn --method upsa --out $(STORE)/figures/demo-mountaincar
+demo: $(STAMP)  ## UPSA vs DQN on MountainCar-v0, 10 seeds at the thesis's budget (Table 4.1), then the figure and the statistics table
+	$(BIN)/abshape sweep --store $(STORE) --method dqn,upsa --env MountainCar-v0 --seeds 0-9 --jobs $(JOBS)
+	$(BIN)/abshape plot --store $(STORE) --env MountainCar-v0 --method dqn --method upsa --stats --threshold -150 \
+		--out $(STORE)/figures/demo-mountaincar
 
 benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQN comparison)
 	$(BIN)/pip install --quiet -e ".[test,benchmark]"
