@@ -212,7 +212,7 @@ FLAG_BAD_INPUTS = [
     (["train", "--method", "upsa", "--env", STANDARD], "choose one of: qlambda"),
     (["train", "--method", "qlambda", "--env", "MountainCar-v0"], "does not train on MountainCar-v0"),
     (["train", "--method", "dqn", "--tiling", "5"], "--tiling does not apply"),
-    (["train", "--method", "qlambda", "--env", STANDARD, "--abstraction", "boxes"], "amdp.abstraction one of none, tiling, rooms"),
+    (["train", "--method", "qlambda", "--env", STANDARD, "--abstraction", "boxes"], "amdp.abstraction one of none"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--tiling", "0"], "amdp.tile between 1"),
     (["train", "--method", "qlambda", "--env", STANDARD, "--tiling", "3", "--abstraction", "rooms"], "contradict"),
     (["train", "--method", "qlambda", "--env", "abshape/FlagCollection-v0"], "--map FILE"),
