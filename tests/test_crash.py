@@ -154,8 +154,8 @@ pool = PoolExecutor(2)
 for i in range(2):
     pool.submit(apply_job, (time.sleep, i, 300), Resources())  # a long job on each worker
 time.sleep(3)  # the workers started and their jobs running
-print(json.dumps([*pool._pool._processes, pool._manager._process.pid]), flush=True)
-try:
+try:  # the test signals once it has read the pids: the print is inside the handled block
+    print(json.dumps([*pool._pool._processes, pool._manager._process.pid]), flush=True)
     while True:
         pool.poll(lambda message: None, lambda handle, error: None, 0.5)
 except KeyboardInterrupt:
