@@ -104,7 +104,8 @@ def upsa_potential(env: str | gym.Env, *, goal: str | Callable[[int], bool] | No
     cfg = _preset(env, names, automatic)
     goal_text = goal if isinstance(goal, str) else None
     cfg = override(cfg, explore=override(cfg.explore, partitions=partitions, explore_partitions=explore_partitions,
-                                         episodes=explore_episodes, action_repeat=action_repeat),
+                                         episodes=explore_episodes, action_repeat=action_repeat,
+                                         episode_share=None if explore_episodes is None else 0.0),
                    amdp=override(cfg.amdp, goal=goal_text, reward_mode=reward_mode),
                    solve=override(cfg.solve, gamma=gamma), shaping=override(cfg.shaping, revise=revise))
     cfg = apply_settings(cfg, settings or {})

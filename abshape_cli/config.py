@@ -601,7 +601,8 @@ class ControllerConfig:
                epsilon=PROBABILITY, range_episodes=count(), bounds=choice(BOUND_RULES),
                bounds_quantile=real(0.0, 0.5, high_open=True), bounds_margin=real(0.0), bounds_ratio=real(1.0),
                abstract_states=count(0, MAX_ABSTRACT_STATES), explore_states=count(0, MAX_ABSTRACT_STATES),
-               stop=choice(EXPLORE_STOPS), goal_visits=count(), patience=count(), min_growth=PROBABILITY)
+               stop=choice(EXPLORE_STOPS), goal_visits=count(), patience=count(), min_growth=PROBABILITY,
+               episode_share=PROBABILITY)
 @dataclass(frozen=True)
 class ExploreConfig:
     env: str
@@ -668,6 +669,14 @@ class ExploreConfig:
     min_growth: float = 0.01
     """Ours (``stop = coverage``): growth of the abstract states seen, over ``patience`` episodes, below
     which coverage counts as stopped (1 %)."""
+    episode_share: float = 0.0
+    """Ours: where above 0, the exploration is sized by the learner's budget: ``episodes`` becomes
+    ⌈share × the learner's training episodes⌉, at least ``range_episodes`` (:class:`ControlPreset` resolves
+    it, so a changed ``dqn.episodes`` resizes it and the stored configuration holds the number). 0: the
+    ``episodes`` given (Table 4.1). The automatic rules take 0.05 (docs/upsa.md): every exploration step is
+    a step of the comparison, spent at a random policy's returns, so a twentieth of the budget costs at most
+    about a twentieth of the area under the learning curve, and a goal-free AMDP goes on learning where the
+    task ends from the learner's own episodes (:class:`~abshape_cli.shaping.amdp_potential.AMDPPotential`)."""
 
     def __post_init__(self) -> None:
         for name in ("partitions", "explore_partitions", "names", "low", "high"):
@@ -713,6 +722,8 @@ class ExploreConfig:
         check_count(self.patience, "explore.patience")
         check_finite(self.min_growth, "explore.min_growth")
         check(0.0 <= self.min_growth <= 1.0, "0 <= explore.min_growth <= 1", self.min_growth)
+        check_finite(self.episode_share, "explore.episode_share")
+        check(0.0 <= self.episode_share <= 1.0, "0 <= explore.episode_share <= 1", self.episode_share)
 
     @property
     def abstract_bins(self) -> tuple[int, ...]:
@@ -908,6 +919,9 @@ class ControlPreset:
     """stable-baselines3's DQN, the strong baseline (``sb3dqn``, ``sb3upsa``)."""
 
     def __post_init__(self) -> None:
+        if self.explore.episode_share > 0:  # the exploration sized by the learner's budget (ExploreConfig)
+            episodes = max(self.explore.range_episodes, math.ceil(round(self.explore.episode_share * self.dqn.episodes, 9)))
+            object.__setattr__(self, "explore", dataclasses.replace(self.explore, episodes=episodes))
         dqn, dimensions = self.dqn, len(self.explore.names)
         check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
                      f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))

@@ -110,6 +110,9 @@ AUTO_ABSTRACT_STATES = 2500
 (Table 4.1), which their exploration budgets covered; ⌊2500^(1/d)⌋ bins per dimension, at least 2."""
 AUTO_EXPLORE_STATES = 25
 """Ours: the exploration-state budget of a task without a preset: the thesis's two-dimensional 5×5."""
+AUTO_EPISODE_SHARE = 0.05
+"""Ours: the exploration's share of the learner's training episodes under the automatic rules
+(:attr:`ExploreConfig.episode_share`): a twentieth, so that exploring costs about 5 % of a run's steps."""
 
 
 def automatic(chosen: ControlPreset) -> ControlPreset:
@@ -118,12 +121,14 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
     where its box is missing or much wider (``explore.bounds = auto``), no goal (the AMDP's terminal states
     are where exploration episodes terminated, its rewards the task's own: ``mean-return``), and Φ in the
     ground reward's units, offset to 0 where the task ends and clipped to the episode returns exploration
-    saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``). Everything else (episodes,
-    γ, the DQN) stays ``chosen``'s."""
+    saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``), and the exploration a
+    twentieth of the learner's training episodes (``explore.episode_share``), the AMDP learning where the
+    task ends from the learner's episodes after it. Everything else (γ, the DQN) stays ``chosen``'s."""
     return override(
         chosen,
         explore=override(chosen.explore, partitions=(), explore_partitions=(), bounds="auto",
-                         abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES),
+                         abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES,
+                         episode_share=AUTO_EPISODE_SHARE),
         amdp=AMDPConfig(reward_mode="mean-return", goal=""),
         shaping=override(chosen.shaping, scale="auto", offset="terminal", clip="returns"),
     )

@@ -182,6 +182,8 @@ def configure(base: AnyPreset, env: str, options: dict[str, Any], keys: Mapping[
     from_set = parse_settings(settings or [])
     changes |= from_set
     sources |= {key: f"--set {key}" for key in from_set}
+    if "explore.episodes" in changes and "explore.episode_share" not in changes and hasattr(base, "explore"):
+        changes["explore.episode_share"] = 0.0  # episodes given: they are not sized by the learner's budget
     return apply_settings(base, changes), sources
 
 

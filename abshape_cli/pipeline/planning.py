@@ -66,10 +66,19 @@ def check_stage(run: SeedRun, key: StageKey, upstream: Upstream) -> None:
             resolve(check)(run.preset, upstream)
         return
     method(run.method).recipe(run.preset.env).check(run.preset)
-    if flat_potential(upstream) and not run.allow_flat_potential:
+    if flat_potential(upstream) and flat_refused(run):
         solved = upstream.need("abstraction").stage_id
         raise AbshapeError(f"the solved AMDP {solved} has the same value in every abstract state, so shaping with "
                            "it changes nothing; explore longer or check the goal (or pass --allow-flat-potential)")
+
+
+def flat_refused(run: SeedRun) -> bool:
+    """Whether a flat potential is refused for ``run``: unless --allow-flat-potential, or the AMDP is
+    goal-free and revised in training, which learns where the task ends from the learner's episodes (a
+    short exploration that never got there starts flat, and shaping begins once the learner does)."""
+    amdp, shaping = getattr(run.preset, "amdp", None), getattr(run.preset, "shaping", None)
+    learns = getattr(amdp, "goal_free", False) and getattr(shaping, "revise", False)
+    return not (run.allow_flat_potential or learns)
 
 
 def check_reused_potential(store: RunStore, run: SeedRun) -> None:
@@ -160,7 +169,7 @@ def plan_training(store: RunStore, method_name: str, preset: AnyPreset, seeds: l
     plans = {seed: remaining(store, run, force) for seed, run in chains.items()}
     if not allow_flat_potential:  # a finished training is reused only where a new one would be allowed
         for seed, run in plans.items():
-            if not run.keys:
+            if not run.keys and flat_refused(chains[seed]):
                 check_reused_potential(store, chains[seed])
     for run in plans.values():  # what can be checked before anything runs (again as each stage starts)
         for key in run.keys:

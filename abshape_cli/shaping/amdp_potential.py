@@ -16,7 +16,10 @@ class AMDPPotential:
     With ``revise=True`` every abstract transition the learner makes that the AMDP lacks is added to it,
     and the AMDP is re-solved at the end of the episode: the thesis's re-solve on meeting an unseen
     abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
-    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
+    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``). With
+    ``terminals=True`` as well (a goal-free AMDP, ours) an abstract state in which a learner's episode
+    terminated becomes terminal, as the exploration's did: a short exploration that never reached the
+    task's end leaves Φ flat until the learner gets there, and from then on Φ leads there.
 
     Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
     thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
@@ -25,13 +28,15 @@ class AMDPPotential:
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
                  reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0,
-                 offset: float = 0.0, bounds: tuple[float, float] | None = None):
+                 offset: float = 0.0, bounds: tuple[float, float] | None = None, terminals: bool = False):
         self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
         self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
+        self.terminals = terminals
+        self._pending_terminal: set[int] = set()
         self.revisions = 0
 
     def _potential(self, values: np.ndarray) -> list[float]:
@@ -44,6 +49,7 @@ class AMDPPotential:
     def summary(self) -> dict:
         """What the revision did over a training run, for the stage's summary."""
         return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src)),
+                "terminal_states_after": int(self.amdp.goal.sum()),
                 "potential_scale": self.scale, "potential_offset": self.offset,
                 "potential_bounds": None if self.bounds is None else list(self.bounds)}
 
@@ -51,16 +57,22 @@ class AMDPPotential:
         return self.values[z]
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
-        if self.revise and z_next != z and (z, z_next) not in self._known:
+        if not self.revise:
+            return
+        if z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
+        if terminated and self.terminals and not self.amdp.goal[z_next]:
+            self._pending_terminal.add(z_next)
 
     def end_episode(self) -> None:
-        if not self._pending:
+        if not self._pending and not self._pending_terminal:
             return
-        pairs = np.array(list(self._pending), dtype=np.int64)
-        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())))
+        pairs = np.array(list(self._pending), dtype=np.int64).reshape(-1, 2)
+        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())),
+                           terminal=np.array(sorted(self._pending_terminal), dtype=np.int64))
         self._known.update(self._pending)
         self._pending.clear()
+        self._pending_terminal.clear()
         solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
         self.values = self._potential(solved.values)
         self.revisions += 1
