@@ -210,7 +210,8 @@ def test_terminal_offset_makes_phi_zero_on_average_where_the_task_ends():
     assert b == pytest.approx(16.0 / 3)
     assert np.mean((values + b)[ends[terminated]]) == pytest.approx(0.0)
     assert potential_offset(values, ends, terminated, "none") == 0.0
-    assert potential_offset(values, ends, np.zeros(4, dtype=bool), "terminal") == 0.0  # nothing terminated
+    assert potential_offset(values, ends, np.zeros(4, dtype=bool), "terminal") == 0.0  # nothing ended: −max V
+    assert potential_offset(np.full(3, -200.0), ends[:3], np.zeros(3, dtype=bool), "terminal") == 200.0  # flat → 0
 
 
 def test_without_the_offset_a_failure_ending_pays_a_bonus_and_with_it_none():
@@ -233,12 +234,34 @@ def test_clip_bounds_phi_by_the_exploration_returns_and_keeps_it_through_revisio
     assert solved.values.max() > 100  # a positive cycle 1 ⇄ 2
     partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
     phi = AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
-                        tol=1e-9, revise=True, offset=0.0, bounds=(0.0, 60.0))
+                        tol=1e-9, revise=True, bounds=(0.0, 60.0))
     assert max(phi.values) == 60.0 and phi.value(0) == 0.0
     phi.observe(0, 2, 1.0, 1, False)
     phi.end_episode()
     assert phi.revisions == 1 and max(phi.values) == 60.0
     assert phi.summary()["potential_bounds"] == [0.0, 60.0]
+
+
+def test_a_goal_free_potential_learns_terminal_states_from_the_learner():
+    # a chain 0 → 1 → 2 seen by an exploration that never ended: V is flat (−1 a step, nowhere to end)
+    amdp = build_amdp(3, np.array([0, 1, 1, 2]), np.array([1, 0, 2, 1]), np.full(4, -1.0), np.array([0]),
+                      np.zeros(3, dtype=bool), "mean-return")
+    solved = value_iteration(amdp, 0.9)
+    assert np.ptp(solved.values) == 0
+    partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
+
+    def potential(terminals):
+        return AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
+                             tol=1e-9, revise=True, terminals=terminals)
+
+    learning, fixed = potential(True), potential(False)
+    for phi in (learning, fixed):
+        phi.observe(1, 2, -1.0, 1, True)  # the learner's episode terminated on entering 2
+        phi.end_episode()
+    assert learning.amdp.goal.tolist() == [False, False, True]
+    assert learning.value(2) == 0.0 and learning.value(0) < learning.value(1) < 0.0  # Φ now leads to 2
+    assert learning.summary()["terminal_states_after"] == 1
+    assert not fixed.amdp.goal.any() and fixed.revisions == 0  # a known transition, no terminals learned
 
 
 # -- the presets ------------------------------------------------------------------------------------
@@ -248,7 +271,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
     "abshape/PuddleWorld-v0": {"explore": {"env": "abshape/PuddleWorld-v0", "partitions": [50, 50], "explore_partitions": [5, 5], "episodes": 1000, "action_repeat": 64, "names": ["x", "y"], "low": [0.0, 0.0], "high": [1.0, 1.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "x > 0.9 and y > 0.9"}, "solve": {"gamma": 0.99, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
     "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
 }
-THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0},
+THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
                     "shaping": {"offset": "none", "clip": "none"}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 
@@ -263,7 +286,7 @@ def test_thesis_presets_keep_their_configuration(env):
         # what is added either keeps the thesis's behaviour or tunes a rule the preset does not use
         for key, value in THESIS_BEHAVIOUR.get(section, {}).items():
             assert added.pop(key) == value
-        assert set(added) <= {"bounds_quantile", "bounds_margin", "bounds_ratio"}
+        assert set(added) <= {"bounds_quantile", "bounds_margin", "bounds_ratio", "episode_share"}
     assert chosen.explore.abstract_bins == chosen.explore.partitions
     assert chosen.explore.exploration_bins == chosen.explore.explore_partitions
 
@@ -278,9 +301,24 @@ def test_automatic_rules_need_nothing_hand_set(env):
     chosen.amdp.require_goal(env)
     d = len(chosen.explore.names)
     assert chosen.explore.abstract_bins == auto_bins(d, 2500)
-    if env in THESIS:  # the thesis's budgets of episodes, γ and DQN stay
-        assert chosen.explore.episodes == PRESETS[env].explore.episodes and chosen.dqn == PRESETS[env].dqn
-        assert chosen.solve == PRESETS[env].solve
+    # the exploration a twentieth of the learner's episodes (at least the range episodes)
+    assert chosen.explore.episodes == max(10, -(-chosen.dqn.episodes // 20))
+    if env in THESIS:  # the thesis's budgets of training episodes, γ and DQN stay
+        assert chosen.dqn == PRESETS[env].dqn and chosen.solve == PRESETS[env].solve
+
+
+def test_the_exploration_share_follows_the_learner_budget_and_given_episodes_win():
+    from abshape_cli.requests import TRAIN_OPTIONS, configure
+
+    chosen = automatic_preset("MountainCar-v0")
+    assert chosen.explore.episode_share == 0.05 and chosen.explore.episodes == 25
+    assert apply_settings(chosen, {"dqn.episodes": 1000}).explore.episodes == 50
+    assert apply_settings(chosen, {"dqn.episodes": 40}).explore.episodes == 10  # never below the range episodes
+    for options, settings in (({"explore_episodes": 77}, None), ({}, ["explore.episodes=77"])):
+        keys = {name: key and key.format(agent="dqn") for name, key in TRAIN_OPTIONS["control"].items()}
+        given, _ = configure(chosen, "MountainCar-v0", options, keys, None, settings)
+        assert given.explore.episodes == 77 and given.explore.episode_share == 0.0
+    assert PRESETS["MountainCar-v0"].explore.episodes == 500  # Table 4.1 keeps its count
 
 
 def test_task_preset_is_the_automatic_one_and_user_settings_still_override():

@@ -97,19 +97,20 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
     the range read the exploration the AMDP was built from (``explored``). ``terminals``: the revision
     also learns terminal states from the learner's episodes (a goal-free AMDP)."""
     shaping = shaping or ShapingConfig()
-    offset, bounds = 0.0, None
+    ends, bounds = None, None
     if shaping.offset != "none" or shaping.clip != "none":
         if explored is None:
             raise AbshapeError(f"shaping.offset={shaping.offset} and shaping.clip={shaping.clip} read the exploration "
                                f"the AMDP was built from; solve {a.stage_id} has none (a Flag Collection AMDP): use "
                                "--set shaping.offset=none --set shaping.clip=none")
         e = explored.exploration
-        offset = potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
+        potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)  # refuses an old exploration
+        ends = e.episode_end[e.episode_terminated]
         bounds = potential_clip(e.episode_return, shaping.clip)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
                          unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
-                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds,
-                         terminals=terminals)
+                         scale=potential_scale(a.amdp, shaping.scale), offset=shaping.offset, ends=ends,
+                         bounds=bounds, terminals=terminals)
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:

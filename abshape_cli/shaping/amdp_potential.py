@@ -21,16 +21,23 @@ class AMDPPotential:
     terminated becomes terminal, as the exploration's did: a short exploration that never reached the
     task's end leaves Φ flat until the learner gets there, and from then on Φ leads there.
 
-    Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
-    thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
-    those of a rule. Offset and bounds are fixed when the potential is made and kept through the revisions.
+    Φ(s) = clip(``scale``·(V(Z(s)) + b), ``bounds``): scale 1, offset rule ``none`` (b = 0) and no bounds
+    are the thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip`
+    give those of a rule. Scale and bounds are fixed when the potential is made; under the ``terminal`` rule
+    b is recomputed at every revision, over ``ends`` (the abstract states where exploration episodes
+    terminated) and where the learner's episodes have terminated since, so that Φ stays about 0 where the
+    task ends as V changes.
     """
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
                  reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0,
-                 offset: float = 0.0, bounds: tuple[float, float] | None = None, terminals: bool = False):
-        self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
-        self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
+                 offset: str = "none", ends: np.ndarray | None = None, bounds: tuple[float, float] | None = None,
+                 terminals: bool = False):
+        self.partition, self.amdp, self.scale, self.bounds = partition, amdp, scale, bounds
+        self.offset_rule = offset
+        self.ends: list[int] = [] if ends is None else np.asarray(ends, dtype=np.int64).tolist()
+        self._solved = np.asarray(values, dtype=np.float64)
+        self.values = self._potential(self._solved)  # a list: its indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
@@ -40,6 +47,8 @@ class AMDPPotential:
         self.revisions = 0
 
     def _potential(self, values: np.ndarray) -> list[float]:
+        self.offset = potential_offset(values, np.array(self.ends, dtype=np.int64), np.ones(len(self.ends), dtype=bool),
+                                       self.offset_rule)
         phi = self.scale * (values + self.offset)
         return (phi if self.bounds is None else np.clip(phi, *self.bounds)).tolist()
 
@@ -61,11 +70,15 @@ class AMDPPotential:
             return
         if z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
-        if terminated and self.terminals and not self.amdp.goal[z_next]:
-            self._pending_terminal.add(z_next)
+        if terminated:
+            self.ends.append(z_next)  # where the task ended: the terminal offset's mean reads it
+            if self.terminals and not self.amdp.goal[z_next]:
+                self._pending_terminal.add(z_next)
 
     def end_episode(self) -> None:
         if not self._pending and not self._pending_terminal:
+            if self.offset_rule != "none" and self.revise:
+                self.values = self._potential(self._solved)  # a new end moves the offset's mean
             return
         pairs = np.array(list(self._pending), dtype=np.int64).reshape(-1, 2)
         self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())),
@@ -73,8 +86,8 @@ class AMDPPotential:
         self._known.update(self._pending)
         self._pending.clear()
         self._pending_terminal.clear()
-        solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
-        self.values = self._potential(solved.values)
+        self._solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid).values
+        self.values = self._potential(self._solved)
         self.revisions += 1
 
 
@@ -92,8 +105,12 @@ def potential_scale(amdp: AMDP, rule: str) -> float:
 
 def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_terminated: np.ndarray, rule: str) -> float:
     """The offset b of Φ = c·(V + b) under ``shaping.offset = rule`` (in V's units): 0 for ``none`` (the
-    thesis); for ``terminal`` minus the mean of V over the abstract states in which exploration episodes
-    terminated (one term per terminated episode), 0 where none terminated (ours).
+    thesis); for ``terminal`` minus the mean of V over the abstract states in which episodes terminated
+    (one term per terminated episode), and where none has terminated, minus the largest V (ours).
+
+    Where nothing has ended yet, the states nearest the task's end are the best ones a goal-free AMDP
+    knows, and a V that no end anchors is flat (−1/(1 − γ) under a step cost of 1): shifted to 0, it pays
+    no shaping at all, where unshifted it would pay (1 − γ)·|V| a step, cancelling the task's step cost.
 
     Why (PBRS, Ng et al. 1999): the shaping is F = γΦ(s') − Φ(s) with Φ(s') = 0 when s' is terminal, so the
     step that ends an episode pays −Φ(s), and Φ should be about 0 where the task ends. A solved AMDP whose
@@ -124,7 +141,7 @@ def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_termin
         raise AbshapeError("this exploration was stored before the abstract state of each episode's end was "
                            "recorded, which shaping.offset=terminal needs; re-explore (explore --force)")
     ends = episode_end[episode_terminated]
-    return float(-np.asarray(values)[ends].mean()) if len(ends) else 0.0
+    return float(-np.asarray(values)[ends].mean()) if len(ends) else float(-np.max(values))
 
 
 def potential_clip(episode_return: np.ndarray, rule: str) -> tuple[float, float] | None:
