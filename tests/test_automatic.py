@@ -210,8 +210,7 @@ def test_terminal_offset_makes_phi_zero_on_average_where_the_task_ends():
     assert b == pytest.approx(16.0 / 3)
     assert np.mean((values + b)[ends[terminated]]) == pytest.approx(0.0)
     assert potential_offset(values, ends, terminated, "none") == 0.0
-    assert potential_offset(values, ends, np.zeros(4, dtype=bool), "terminal") == 0.0  # nothing ended: −max V
-    assert potential_offset(np.full(3, -200.0), ends[:3], np.zeros(3, dtype=bool), "terminal") == 200.0  # flat → 0
+    assert potential_offset(values, ends, np.zeros(4, dtype=bool), "terminal") == 0.0  # nothing terminated
 
 
 def test_without_the_offset_a_failure_ending_pays_a_bonus_and_with_it_none():
@@ -234,34 +233,12 @@ def test_clip_bounds_phi_by_the_exploration_returns_and_keeps_it_through_revisio
     assert solved.values.max() > 100  # a positive cycle 1 ⇄ 2
     partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
     phi = AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
-                        tol=1e-9, revise=True, bounds=(0.0, 60.0))
+                        tol=1e-9, revise=True, offset=0.0, bounds=(0.0, 60.0))
     assert max(phi.values) == 60.0 and phi.value(0) == 0.0
     phi.observe(0, 2, 1.0, 1, False)
     phi.end_episode()
     assert phi.revisions == 1 and max(phi.values) == 60.0
     assert phi.summary()["potential_bounds"] == [0.0, 60.0]
-
-
-def test_a_goal_free_potential_learns_terminal_states_from_the_learner():
-    # a chain 0 → 1 → 2 seen by an exploration that never ended: V is flat (−1 a step, nowhere to end)
-    amdp = build_amdp(3, np.array([0, 1, 1, 2]), np.array([1, 0, 2, 1]), np.full(4, -1.0), np.array([0]),
-                      np.zeros(3, dtype=bool), "mean-return")
-    solved = value_iteration(amdp, 0.9)
-    assert np.ptp(solved.values) == 0
-    partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
-
-    def potential(terminals):
-        return AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
-                             tol=1e-9, revise=True, terminals=terminals)
-
-    learning, fixed = potential(True), potential(False)
-    for phi in (learning, fixed):
-        phi.observe(1, 2, -1.0, 1, True)  # the learner's episode terminated on entering 2
-        phi.end_episode()
-    assert learning.amdp.goal.tolist() == [False, False, True]
-    assert learning.value(2) == 0.0 and learning.value(0) < learning.value(1) < 0.0  # Φ now leads to 2
-    assert learning.summary()["terminal_states_after"] == 1
-    assert not fixed.amdp.goal.any() and fixed.revisions == 0  # a known transition, no terminals learned
 
 
 # -- the presets ------------------------------------------------------------------------------------

@@ -91,23 +91,17 @@ def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: 
     return mask
 
 
-def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray,
-           terminal: np.ndarray | None = None) -> AMDP:
-    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision), and the abstract
-    states of ``terminal`` (indices) added to its goal states (a goal-free AMDP learning where the task ends).
+def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:
+    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision).
 
     Transitions already present keep their reward; a new one takes the reward given for it. ``seen``
     stays as exploration left it: it says which states exploration saw, and the unseen rule reads it."""
-    goal = amdp.goal
-    if terminal is not None and len(terminal):
-        goal = goal.copy()
-        goal[np.asarray(terminal, dtype=np.int64)] = True
     old = amdp.src * amdp.n_states + amdp.dst
     new = np.asarray(src) * amdp.n_states + np.asarray(dst)
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
     return AMDP(n_states=amdp.n_states, src=keys // amdp.n_states, dst=keys % amdp.n_states,
-                reward=rewards, goal=goal, seen=amdp.seen, reward_unit=amdp.reward_unit)
+                reward=rewards, goal=amdp.goal, seen=amdp.seen, reward_unit=amdp.reward_unit)
 
 
 def coverage(amdp: AMDP) -> dict:

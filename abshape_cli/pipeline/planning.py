@@ -74,11 +74,11 @@ def check_stage(run: SeedRun, key: StageKey, upstream: Upstream) -> None:
 
 def flat_refused(run: SeedRun) -> bool:
     """Whether a flat potential is refused for ``run``: unless --allow-flat-potential, or the AMDP is
-    goal-free and revised in training, which learns where the task ends from the learner's episodes (a
-    short exploration that never got there starts flat, and shaping begins once the learner does)."""
-    amdp, shaping = getattr(run.preset, "amdp", None), getattr(run.preset, "shaping", None)
-    learns = getattr(amdp, "goal_free", False) and getattr(shaping, "revise", False)
-    return not (run.allow_flat_potential or learns)
+    goal-free. A goal-free AMDP is flat (V = 0 everywhere) where no exploration episode ended, as a short
+    exploration of a task whose end is hard to reach (Mountain Car's goal) leaves it; the shaping then pays
+    nothing and the run is the unshaped learner's, which the automatic rules accept rather than refuse (the
+    solve's summary says ``flat`` and warns)."""
+    return not (run.allow_flat_potential or getattr(getattr(run.preset, "amdp", None), "goal_free", False))
 
 
 def check_reused_potential(store: RunStore, run: SeedRun) -> None:

@@ -90,35 +90,31 @@ def _timed(train: Callable[..., StageResult]) -> Callable[..., StageResult]:
 
 
 def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfig | None = None,
-                          explored: Explored | None = None, terminals: bool = False) -> AMDPPotential:
+                          explored: Explored | None = None) -> AMDPPotential:
     """Φ from a solved abstraction, re-solved under the rules it was solved under (γ, reward mode, unseen
     rule, tolerance), in the units, offset and range ``shaping``'s rules give (:func:`potential_scale`,
     :func:`potential_offset`, :func:`potential_clip`; the defaults: Φ = V, the thesis's). The offset and
-    the range read the exploration the AMDP was built from (``explored``). ``terminals``: the revision
-    also learns terminal states from the learner's episodes (a goal-free AMDP)."""
+    the range read the exploration the AMDP was built from (``explored``)."""
     shaping = shaping or ShapingConfig()
-    ends, bounds = None, None
+    offset, bounds = 0.0, None
     if shaping.offset != "none" or shaping.clip != "none":
         if explored is None:
             raise AbshapeError(f"shaping.offset={shaping.offset} and shaping.clip={shaping.clip} read the exploration "
                                f"the AMDP was built from; solve {a.stage_id} has none (a Flag Collection AMDP): use "
                                "--set shaping.offset=none --set shaping.clip=none")
         e = explored.exploration
-        potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)  # refuses an old exploration
-        ends = e.episode_end[e.episode_terminated]
+        offset = potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
         bounds = potential_clip(e.episode_return, shaping.clip)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
                          unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
-                         scale=potential_scale(a.amdp, shaping.scale), offset=shaping.offset, ends=ends,
-                         bounds=bounds, terminals=terminals)
+                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds)
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:
-    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3) and,
-    on a goal-free AMDP, with where its episodes terminate, under the preset's shaping rules
-    (``shaping.scale``, ``offset``, ``clip``)."""
+    """UPSA's potential: the solved AMDP's values, revised with the learner's new transitions (§4.3),
+    under the preset's shaping rules (``shaping.scale``, ``offset``, ``clip``)."""
     return abstraction_potential(upstream.need("abstraction"), revise=preset.shaping.revise, shaping=preset.shaping,
-                                 explored=upstream.explored, terminals=preset.amdp.goal_free)
+                                 explored=upstream.explored)
 
 
 def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:

@@ -16,39 +16,25 @@ class AMDPPotential:
     With ``revise=True`` every abstract transition the learner makes that the AMDP lacks is added to it,
     and the AMDP is re-solved at the end of the episode: the thesis's re-solve on meeting an unseen
     abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
-    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``). With
-    ``terminals=True`` as well (a goal-free AMDP, ours) an abstract state in which a learner's episode
-    terminated becomes terminal, as the exploration's did: a short exploration that never reached the
-    task's end leaves Φ flat until the learner gets there, and from then on Φ leads there.
+    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
 
-    Φ(s) = clip(``scale``·(V(Z(s)) + b), ``bounds``): scale 1, offset rule ``none`` (b = 0) and no bounds
-    are the thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip`
-    give those of a rule. Scale and bounds are fixed when the potential is made; under the ``terminal`` rule
-    b is recomputed at every revision, over ``ends`` (the abstract states where exploration episodes
-    terminated) and where the learner's episodes have terminated since, so that Φ stays about 0 where the
-    task ends as V changes.
+    Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
+    thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
+    those of a rule. Offset and bounds are fixed when the potential is made and kept through the revisions.
     """
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
                  reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0,
-                 offset: str = "none", ends: np.ndarray | None = None, bounds: tuple[float, float] | None = None,
-                 terminals: bool = False):
-        self.partition, self.amdp, self.scale, self.bounds = partition, amdp, scale, bounds
-        self.offset_rule = offset
-        self.ends: list[int] = [] if ends is None else np.asarray(ends, dtype=np.int64).tolist()
-        self._solved = np.asarray(values, dtype=np.float64)
-        self.values = self._potential(self._solved)  # a list: its indexing is faster than numpy scalar indexing
+                 offset: float = 0.0, bounds: tuple[float, float] | None = None):
+        self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
+        self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
-        self.terminals = terminals
-        self._pending_terminal: set[int] = set()
         self.revisions = 0
 
     def _potential(self, values: np.ndarray) -> list[float]:
-        self.offset = potential_offset(values, np.array(self.ends, dtype=np.int64), np.ones(len(self.ends), dtype=bool),
-                                       self.offset_rule)
         phi = self.scale * (values + self.offset)
         return (phi if self.bounds is None else np.clip(phi, *self.bounds)).tolist()
 
@@ -58,7 +44,6 @@ class AMDPPotential:
     def summary(self) -> dict:
         """What the revision did over a training run, for the stage's summary."""
         return {"revisions": self.revisions, "abstract_transitions_after": int(len(self.amdp.src)),
-                "terminal_states_after": int(self.amdp.goal.sum()),
                 "potential_scale": self.scale, "potential_offset": self.offset,
                 "potential_bounds": None if self.bounds is None else list(self.bounds)}
 
@@ -66,28 +51,18 @@ class AMDPPotential:
         return self.values[z]
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
-        if not self.revise:
-            return
-        if z_next != z and (z, z_next) not in self._known:
+        if self.revise and z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
-        if terminated:
-            self.ends.append(z_next)  # where the task ended: the terminal offset's mean reads it
-            if self.terminals and not self.amdp.goal[z_next]:
-                self._pending_terminal.add(z_next)
 
     def end_episode(self) -> None:
-        if not self._pending and not self._pending_terminal:
-            if self.offset_rule != "none" and self.revise:
-                self.values = self._potential(self._solved)  # a new end moves the offset's mean
+        if not self._pending:
             return
-        pairs = np.array(list(self._pending), dtype=np.int64).reshape(-1, 2)
-        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())),
-                           terminal=np.array(sorted(self._pending_terminal), dtype=np.int64))
+        pairs = np.array(list(self._pending), dtype=np.int64)
+        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())))
         self._known.update(self._pending)
         self._pending.clear()
-        self._pending_terminal.clear()
-        self._solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid).values
-        self.values = self._potential(self._solved)
+        solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
+        self.values = self._potential(solved.values)
         self.revisions += 1
 
 
@@ -105,12 +80,8 @@ def potential_scale(amdp: AMDP, rule: str) -> float:
 
 def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_terminated: np.ndarray, rule: str) -> float:
     """The offset b of Φ = c·(V + b) under ``shaping.offset = rule`` (in V's units): 0 for ``none`` (the
-    thesis); for ``terminal`` minus the mean of V over the abstract states in which episodes terminated
-    (one term per terminated episode), and where none has terminated, minus the largest V (ours).
-
-    Where nothing has ended yet, the states nearest the task's end are the best ones a goal-free AMDP
-    knows, and a V that no end anchors is flat (−1/(1 − γ) under a step cost of 1): shifted to 0, it pays
-    no shaping at all, where unshifted it would pay (1 − γ)·|V| a step, cancelling the task's step cost.
+    thesis); for ``terminal`` minus the mean of V over the abstract states in which exploration episodes
+    terminated (one term per terminated episode), 0 where none terminated (ours).
 
     Why (PBRS, Ng et al. 1999): the shaping is F = γΦ(s') − Φ(s) with Φ(s') = 0 when s' is terminal, so the
     step that ends an episode pays −Φ(s), and Φ should be about 0 where the task ends. A solved AMDP whose
@@ -141,7 +112,7 @@ def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_termin
         raise AbshapeError("this exploration was stored before the abstract state of each episode's end was "
                            "recorded, which shaping.offset=terminal needs; re-explore (explore --force)")
     ends = episode_end[episode_terminated]
-    return float(-np.asarray(values)[ends].mean()) if len(ends) else float(-np.max(values))
+    return float(-np.asarray(values)[ends].mean()) if len(ends) else 0.0
 
 
 def potential_clip(episode_return: np.ndarray, rule: str) -> tuple[float, float] | None:
