@@ -370,15 +370,25 @@ def sweep_requests(methods: list[str], envs: list[str], *, episodes: int | None,
                    config_file: Path | None, settings: list[str] | None,
                    rules: str | None = None) -> list[tuple[str, AnyPreset]]:
     """``sweep``'s methods × environments, each with its configuration (``--episodes`` its learner's;
-    ``rules``: ``--preset``)."""
-    requests = []
+    ``rules``: ``--preset``). A ``--set`` or ``--config`` setting that none of them reads is refused: it
+    would change nothing of the sweep (one that some read is theirs; the others run without it)."""
+    requests, unread = [], None
     for env_id in envs or ["MountainCar-v0"]:
         base = base_preset(env_id, rules=rules, profile=profile)
         for name in methods or ["upsa"]:
-            agent = method(name).recipe(env_id).agent
-            config, _ = configure(base, env_id, {"episodes": episodes}, {"episodes": f"{agent}.episodes"},
-                                  config_file, settings)
+            recipe = method(name).recipe(env_id)
+            config, sources = configure(base, env_id, {"episodes": episodes}, {"episodes": f"{recipe.agent}.episodes"},
+                                        config_file, settings)
+            sections = read_sections(recipe, config)
+            ignored = {key: source for key, source in sources.items()
+                       if source.startswith(("--set", "--config")) and not reads(key, sections)}
+            unread = ignored if unread is None else {k: v for k, v in unread.items() if k in ignored}
             requests.append((name, config))
+    if unread:
+        key, source = next(iter(unread.items()))
+        where = source if source.startswith("--set") else f"{key} in {source}"
+        raise AbshapeError(f"{where} is read by none of the swept methods ({', '.join(methods or ['upsa'])}): it "
+                           "would change nothing; drop it")
     return requests
 
 

@@ -34,6 +34,7 @@ def test_an_out_path_that_cannot_be_written_is_one_line(cli, tmp_path, explored)
     (["explore", "--partitions", "1000000,1000000"], "TiB"),
     (["train", "--method", "upsa", "--explore-partitions", "100000,100000"], "at most 4,194,304 states"),
     (["train", "--method", "dqn", "--set", "dqn.learning_rate=inf"], "finite"),
+    (["sweep", "--method", "dqn", "--set", "shaping.omega=5"], "read by none of the swept methods (dqn)"),
 ])
 def test_values_that_cannot_run_are_refused_before_anything_is_written(cli, tmp_path, args, message):
     assert_user_error(cli, tmp_path / STORE, args, message)

@@ -94,3 +94,15 @@ def test_the_readings_script_runs_on_sweep(tmp_path):
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if line.startswith("| ") and "variant" not in line]
     assert len(rows) == 3 and "no revision" in rows[1], out.stdout
+
+
+def test_a_setting_some_swept_method_reads_is_theirs_and_one_none_reads_is_refused():
+    from abshape_cli.errors import AbshapeError
+    from abshape_cli.requests import sweep_requests
+
+    asked = sweep_requests(["dqn", "upsa"], ["MountainCar-v0"], episodes=None, profile="small", config_file=None,
+                           settings=["shaping.omega=5"])
+    assert [config.shaping.omega for _, config in asked] == [5.0, 5.0]  # dqn runs as it would without it
+    with pytest.raises(AbshapeError, match="read by none of the swept methods"):
+        sweep_requests(["dqn", "upsa"], ["MountainCar-v0"], episodes=None, profile="small", config_file=None,
+                       settings=["mrl.alpha=0.5"])
