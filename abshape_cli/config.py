@@ -919,9 +919,10 @@ class ControlPreset:
     """stable-baselines3's DQN, the strong baseline (``sb3dqn``, ``sb3upsa``)."""
 
     def __post_init__(self) -> None:
-        if self.explore.episode_share > 0:  # the exploration sized by the learner's budget (ExploreConfig)
-            episodes = max(self.explore.range_episodes, math.ceil(round(self.explore.episode_share * self.dqn.episodes, 9)))
-            object.__setattr__(self, "explore", dataclasses.replace(self.explore, episodes=episodes))
+        explore = self.explore
+        if explore.episode_share > 0:  # the exploration sized by the learner's budget (ExploreConfig)
+            episodes = max(explore.range_episodes, math.ceil(round(explore.episode_share * self.dqn.episodes, 9)))
+            object.__setattr__(self, "explore", dataclasses.replace(explore, episodes=episodes))
         dqn, dimensions = self.dqn, len(self.explore.names)
         check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
                      f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))
