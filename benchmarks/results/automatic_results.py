@@ -43,6 +43,7 @@ from abshape_cli import CODE_VERSION
 from abshape_cli.config import AnyPreset, ControlPreset, override, parse_seeds
 from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import PRESETS, automatic_preset, preset
+from abshape_cli.report.curves import mean_ci
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import draw_groups, metrics_frame, plotted_groups
 from abshape_cli.store import env_name, open_store
@@ -192,7 +193,25 @@ def tables(results: dict) -> str:
         for task, c in goal_rows:
             lines.append(f"| {env_name(task)} | {c['fails'][0]} / {c['fails'][1]} | {_diff(c, 'area', 1)} "
                          f"| {_p(c, 'area')} | {verdict(c)} |")
+    lines += ["", "Per method, mean ± 95 % CI (Student t) over the seeds:", "",
+              "| task | method | best trailing-20 mean | best greedy eval | final greedy eval | exploration steps "
+              "| total steps | fails |", "|---|---|---|---|---|---|---|---|"]
+    for task, data in results["tasks"].items():
+        for label, runs in data["runs"].items():
+            cells = [_mean_ci([r[key] for r in runs]) for key in ("best_mean_20", "best_eval", "final_eval")]
+            lines.append(f"| {env_name(task)} | {label} | {' | '.join(cells)} "
+                         f"| {np.mean([r['exploration_steps'] for r in runs]):,.0f} "
+                         f"| {np.mean([r['total_steps'] for r in runs]):,.0f} "
+                         f"| {sum(r['fails'] for r in runs)} of {len(runs)} |")
     return "\n".join(lines)
+
+
+def _mean_ci(values: list) -> str:
+    finite = np.array([np.nan if v is None else v for v in values], dtype=float)
+    if not np.isfinite(finite).any():
+        return "—"
+    mean, half = mean_ci(finite[:, None])
+    return f"{mean[0]:.1f} ± {half[0]:.1f}" if np.isfinite(half[0]) else f"{mean[0]:.1f}"
 
 
 def _diff(c: dict, key: str, digits: int) -> str:
