@@ -70,12 +70,6 @@ def check_count(value: int, what: str, *, low: int = 1, high: int = MAX_EPISODES
         raise AbshapeError(f"{what} must be between {low:,} and {high:,}, got {value:,}")
 
 
-def check_finite(value: float, what: str) -> None:
-    """Refuse NaN and ±inf: they compare false with every bound and cannot be stored (canonical JSON)."""
-    if not math.isfinite(value):
-        raise AbshapeError(f"{what} must be a finite number, got {value}")
-
-
 def partition_bytes(bins: tuple[int, ...]) -> int:
     """The memory a partition's per-state arrays take, about: the centres (8 B per dimension, twice while
     built), the AMDP's and value iteration's masks and values, and the exploration's Python counts."""
@@ -204,9 +198,12 @@ NAMES = Rule(identifiers, "{key} distinct identifiers that are no Python keyword
 
 def configuration(section: str, **rules: Rule):
     """Declare a configuration class's section and every field's rule; its ``__post_init__`` then checks
-    the types and the rules first."""
+    the types and the rules first. It goes below ``@dataclass``, which makes ``__init__`` call the
+    ``__post_init__`` it finds."""
     def decorate(cls):
-        names = {f.name for f in dataclasses.fields(cls)}
+        if dataclasses.is_dataclass(cls):
+            raise TypeError(f"{cls.__name__}: put @configuration below @dataclass, so that __init__ checks the rules")
+        names = set(cls.__dict__.get("__annotations__", {}))
         if names != set(rules):
             raise TypeError(f"{cls.__name__}: every field needs a rule; missing {sorted(names - set(rules))}, "
                             f"unknown {sorted(set(rules) - names)}")
@@ -324,12 +321,12 @@ def check_memory(what: str, needed: int) -> None:
                            "one process may plan on): choose smaller values")
 
 
+@dataclass(frozen=True)
 @configuration("dqn", episodes=count(), learning_rate=POSITIVE, gamma=DISCOUNT, tau=STEP_SIZE,
                epsilon_start=PROBABILITY, epsilon_end=PROBABILITY, hidden=WIDTHS, batch_size=count(1, MAX_STEPS),
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS),
                train_frequency=count(1, MAX_STEPS), max_grad_norm=optional(POSITIVE), eval_every=count(0),
                eval_episodes=count(1))
-@dataclass(frozen=True)
 class DQNConfig:
     episodes: int = 500
     """Training episodes (Table 4.1)."""
@@ -367,33 +364,20 @@ class DQNConfig:
     eval_episodes: int = 5
     """Greedy episodes per evaluation, their mean returns recorded. Ours: SB3's EvalCallback default."""
 
-    def __post_init__(self) -> None:
-        # Bad values here would silently train nothing (episodes, batch) or diverge (gamma, tau).
-        check(self.episodes >= 1, "episodes >= 1", self.episodes)
-        check_count(self.episodes, "episodes")
-        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
-        check(0.0 < self.tau <= 1.0, "0 < tau <= 1", self.tau)
-        check_finite(self.learning_rate, "learning_rate")
-        check(self.learning_rate > 0, "learning_rate > 0", self.learning_rate)
-        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
-              (self.epsilon_start, self.epsilon_end))
-        check(1 <= self.batch_size <= self.buffer_size, "1 <= batch_size <= buffer_size",
-              (self.batch_size, self.buffer_size))
-        check(self.train_frequency >= 1, "train_frequency >= 1", self.train_frequency)
-        check(self.eval_every >= 0, "eval_every >= 0 (0: no evaluation)", self.eval_every)
-        check(self.eval_episodes >= 1, "eval_episodes >= 1", self.eval_episodes)
+    def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
+        check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))
         key = field_key(self, "hidden").rpartition(".")[0] or "dqn"
         check_memory(f"{key}.hidden={','.join(map(str, self.hidden))} with {key}.buffer_size={self.buffer_size:,}",
                      dqn_bytes(self.hidden, self.buffer_size, self.batch_size))
 
 
+@dataclass(frozen=True)
 @configuration("sb3", n_timesteps=count(1, MAX_STEPS), learning_rate=POSITIVE, batch_size=count(1, MAX_STEPS),
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS), gamma=DISCOUNT,
                target_update_interval=count(1, MAX_STEPS), train_freq=count(1, MAX_STEPS),
                gradient_steps=Rule(lambda v: v == -1 or 1 <= v <= MAX_STEPS, "{key} -1 (as many as steps) or >= 1"),
                exploration_fraction=real(0.0, 1.0, low_open=True), exploration_final_eps=PROBABILITY,
                net_arch=WIDTHS, eval_every=count(0), eval_episodes=count(1))
-@dataclass(frozen=True)
 class SB3Config:
     """stable-baselines3's DQN as the learner (``--method sb3dqn``, ``sb3upsa``): a strong baseline of another
     library, shaped through :func:`abshape_cli.api.shaped`. Field for field SB3's ``DQN`` arguments; the
@@ -419,31 +403,16 @@ class SB3Config:
     """Greedy evaluation after every this many training episodes (0: none), as the DQN's ``eval_every``."""
     eval_episodes: int = 5
 
-    def __post_init__(self) -> None:
-        check_count(self.n_timesteps, "sb3.n_timesteps", high=10 ** 9)
-        check_finite(self.learning_rate, "sb3.learning_rate")
-        check(self.learning_rate > 0, "sb3.learning_rate > 0", self.learning_rate)
-        check(1 <= self.batch_size <= self.buffer_size, "1 <= sb3.batch_size <= sb3.buffer_size",
+    def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
+        check(self.batch_size <= self.buffer_size, "sb3.batch_size <= sb3.buffer_size",
               (self.batch_size, self.buffer_size))
-        check(self.learning_starts >= 0, "sb3.learning_starts >= 0", self.learning_starts)
-        check(0.0 < self.gamma <= 1.0, "0 < sb3.gamma <= 1", self.gamma)
-        check(self.target_update_interval >= 1, "sb3.target_update_interval >= 1", self.target_update_interval)
-        check(self.train_freq >= 1, "sb3.train_freq >= 1", self.train_freq)
-        check(self.gradient_steps == -1 or self.gradient_steps >= 1, "sb3.gradient_steps -1 or >= 1",
-              self.gradient_steps)
-        check(0.0 < self.exploration_fraction <= 1.0, "0 < sb3.exploration_fraction <= 1", self.exploration_fraction)
-        check(0.0 <= self.exploration_final_eps <= 1.0, "0 <= sb3.exploration_final_eps <= 1",
-              self.exploration_final_eps)
-        check(all(width >= 1 for width in self.net_arch), "sb3.net_arch widths >= 1", self.net_arch)
-        check(self.eval_every >= 0, "sb3.eval_every >= 0 (0: no evaluation)", self.eval_every)
-        check(self.eval_episodes >= 1, "sb3.eval_episodes >= 1", self.eval_episodes)
         check_memory(f"sb3.net_arch={','.join(map(str, self.net_arch))} with sb3.buffer_size={self.buffer_size:,}",
                      dqn_bytes(self.net_arch, self.buffer_size, self.batch_size))
 
 
+@dataclass(frozen=True)
 @configuration("qlambda", episodes=count(), alpha=STEP_SIZE, lam=PROBABILITY, gamma=DISCOUNT,
                epsilon_start=PROBABILITY, epsilon_end=PROBABILITY)
-@dataclass(frozen=True)
 class QLambdaConfig:
     episodes: int = 1000
     """Episodes per run. The thesis tunes them per map and does not print them (§3.4; 10 000 on Standard
@@ -460,18 +429,9 @@ class QLambdaConfig:
     epsilon_end: float = 0.05
     """ε at the last episode (§3.4); linear in between, over the run."""
 
-    def __post_init__(self) -> None:
-        check(self.episodes >= 1, "episodes >= 1", self.episodes)
-        check_count(self.episodes, "episodes")
-        check(0.0 < self.alpha <= 1.0, "0 < alpha <= 1", self.alpha)
-        check(0.0 <= self.lam <= 1.0, "0 <= lambda <= 1", self.lam)
-        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
-        check(0 <= self.epsilon_end <= 1 and 0 <= self.epsilon_start <= 1, "epsilons in [0, 1]",
-              (self.epsilon_start, self.epsilon_end))
 
-
-@configuration("rollouts", env=TEXT, episodes=count(), steps=count(), refresh=count())
 @dataclass(frozen=True)
+@configuration("rollouts", env=TEXT, episodes=count(), steps=count(), refresh=count())
 class RolloutConfig:
     env: str
     episodes: int = 100
@@ -483,15 +443,12 @@ class RolloutConfig:
     """Agent steps between policy draws (≈ 20 frames, World Models' action_refresh_rate)."""
 
     def __post_init__(self) -> None:
-        check(self.episodes >= 1, "rollout episodes >= 1", self.episodes)
-        check(self.steps >= 1, "steps per rollout >= 1", self.steps)
         check_count(self.episodes * self.steps, "rollout episodes × steps")
-        check(self.refresh >= 1, "refresh >= 1", self.refresh)
 
 
+@dataclass(frozen=True)
 @configuration("vae", latent=count(1, MAX_COUNT), batch_size=count(1, MAX_COUNT), batches=count(),
                learning_rate=POSITIVE, snapshots=each(count()))
-@dataclass(frozen=True)
 class VAEConfig:
     latent: int = 128
     """Latent dimensions (§5.10)."""
@@ -505,21 +462,13 @@ class VAEConfig:
     """Batches after which reconstructions are kept (Figs 5.6–5.7)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "snapshots", tuple(self.snapshots))
-        check(self.latent >= 1, "latent size >= 1", self.latent)
-        check(self.batch_size >= 1, "VAE batch size >= 1", self.batch_size)
-        check(self.batches >= 1, "VAE batches >= 1", self.batches)
-        check_count(self.batches, "VAE batches")
-        check(self.learning_rate > 0, "VAE learning rate > 0", self.learning_rate)
-        check_finite(self.learning_rate, "VAE learning rate")
-        check(all(1 <= b for b in self.snapshots), "snapshot batch counts >= 1", self.snapshots)
         check_memory(f"the VAE with --latent {self.latent:,} and --batch-size {self.batch_size:,}",
                      vae_bytes(self.latent, self.batch_size))
 
 
+@dataclass(frozen=True)
 @configuration("mdn", hidden=count(1, MAX_COUNT), mixtures=count(1, 1000), sequence_length=count(1, MAX_STEPS),
                batch_size=count(1, MAX_STEPS), learning_rate=POSITIVE, grad_clip=POSITIVE, steps=count())
-@dataclass(frozen=True)
 class MDNRNNConfig:
     """World Models' M, the MDN-RNN (:mod:`abshape_cli.abstraction.mdn_rnn`): architecture and training."""
 
@@ -542,20 +491,11 @@ class MDNRNNConfig:
     frames; our paper-profile rollouts hold ~10 000 transitions, which 500 steps of 100 × 32 pass over
     ~160 times; the loss curve (an artifact) shows whether that is enough."""
 
-    def __post_init__(self) -> None:
-        check(self.hidden >= 1, "MDN-RNN hidden units >= 1", self.hidden)
-        check(self.mixtures >= 1, "MDN-RNN mixtures >= 1", self.mixtures)
-        check(self.sequence_length >= 1, "MDN-RNN sequence length >= 1", self.sequence_length)
-        check(self.batch_size >= 1, "MDN-RNN batch size >= 1", self.batch_size)
-        check(self.learning_rate > 0, "MDN-RNN learning rate > 0", self.learning_rate)
-        check(self.grad_clip > 0, "MDN-RNN gradient clip > 0", self.grad_clip)
-        check(self.steps >= 1, "MDN-RNN steps >= 1", self.steps)
 
-
+@dataclass(frozen=True)
 @configuration("controller", generations=count(), population=count(2, MAX_STEPS),
                episodes_per_member=count(), sigma0=POSITIVE, mean_episodes=count(0), diagonal=FLAG,
                max_steps=optional(count(1, MAX_STEPS)), episode_timeout_s=optional(POSITIVE))
-@dataclass(frozen=True)
 class ControllerConfig:
     """World Models' C, the linear controller, and its CMA-ES run (:mod:`abshape_cli.agents.world_models`)."""
 
@@ -583,18 +523,11 @@ class ControllerConfig:
     few seconds on one core; only a stalled rollout reaches 300 s."""
 
     def __post_init__(self) -> None:
-        check(self.generations >= 1, "CMA-ES generations >= 1", self.generations)
-        check(self.population >= 2, "CMA-ES population >= 2", self.population)
         check_count(self.generations * (self.population * self.episodes_per_member + self.mean_episodes),
                     "CMA-ES episodes (generations × (population × episodes per member + mean episodes))")
-        check(self.episodes_per_member >= 1, "episodes per member >= 1", self.episodes_per_member)
-        check(self.sigma0 > 0, "CMA-ES sigma0 > 0", self.sigma0)
-        check(0 <= self.mean_episodes, "CMA mean episodes >= 0", self.mean_episodes)
-        check(self.max_steps is None or self.max_steps >= 1, "max steps >= 1 (or none)", self.max_steps)
-        check(self.episode_timeout_s is None or self.episode_timeout_s > 0, "episode timeout > 0 (or none)",
-              self.episode_timeout_s)
 
 
+@dataclass(frozen=True)
 @configuration("explore", env=TEXT, partitions=each(count(1, MAX_ABSTRACT_STATES)),
                explore_partitions=each(count(1, MAX_ABSTRACT_STATES)), episodes=count(),
                action_repeat=count(1, 10 ** 6), names=NAMES, low=each(optional(real())), high=each(optional(real())),
@@ -603,7 +536,6 @@ class ControllerConfig:
                abstract_states=count(0, MAX_ABSTRACT_STATES), explore_states=count(0, MAX_ABSTRACT_STATES),
                stop=choice(EXPLORE_STOPS), goal_visits=count(), patience=count(), min_growth=PROBABILITY,
                episode_share=PROBABILITY)
-@dataclass(frozen=True)
 class ExploreConfig:
     env: str
     partitions: tuple[int, ...]
@@ -678,9 +610,7 @@ class ExploreConfig:
     about a twentieth of the area under the learning curve, and a goal-free AMDP goes on learning where the
     task ends from the learner's own episodes (:class:`~abshape_cli.shaping.amdp_potential.AMDPPotential`)."""
 
-    def __post_init__(self) -> None:
-        for name in ("partitions", "explore_partitions", "names", "low", "high"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+    def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         d = len(self.low)
         if len(self.names) != d:
             raise AbshapeError(f"--names (explore.names) gives {len(self.names)} names but {self.env} has {d} "
@@ -696,34 +626,7 @@ class ExploreConfig:
                 raise AbshapeError(
                     f"{option} has {len(bins)} bin counts but {self.env} has {d} dimensions "
                     f"({', '.join(self.names)}); give one count per dimension, e.g. {option} " + ",".join(["10"] * d))
-            check(all(b >= 1 for b in bins), f"{option} counts >= 1", bins)
             check_partition(option, bins)
-        for bound in (*self.low, *self.high):
-            if bound is not None:
-                check_finite(bound, "a partition bound (explore.low, explore.high)")
-        check(self.episodes >= 1, "exploration episodes >= 1", self.episodes)
-        check_count(self.episodes, "exploration episodes")
-        check(self.action_repeat >= 1, "exploration action repeat >= 1", self.action_repeat)
-        check(0.0 <= self.epsilon <= 1.0, "0 <= exploration epsilon <= 1", self.epsilon)
-        check(self.range_episodes >= 1, "range episodes >= 1", self.range_episodes)
-        check_count(self.range_episodes, "range episodes")
-        check(self.bounds in BOUND_RULES, f"explore.bounds in {BOUND_RULES}", self.bounds)
-        check_finite(self.bounds_quantile, "explore.bounds_quantile")
-        check(0.0 <= self.bounds_quantile < 0.5, "0 <= explore.bounds_quantile < 0.5", self.bounds_quantile)
-        check_finite(self.bounds_margin, "explore.bounds_margin")
-        check(self.bounds_margin >= 0.0, "explore.bounds_margin >= 0", self.bounds_margin)
-        check_finite(self.bounds_ratio, "explore.bounds_ratio")
-        check(self.bounds_ratio >= 1.0, "explore.bounds_ratio >= 1", self.bounds_ratio)
-        for option, budget in (("explore.abstract_states", self.abstract_states),
-                               ("explore.explore_states", self.explore_states)):
-            check_count(budget, option, low=0, high=MAX_ABSTRACT_STATES)
-        check(self.stop in EXPLORE_STOPS, f"explore.stop in {EXPLORE_STOPS}", self.stop)
-        check(self.goal_visits >= 1, "explore.goal_visits >= 1", self.goal_visits)
-        check_count(self.patience, "explore.patience")
-        check_finite(self.min_growth, "explore.min_growth")
-        check(0.0 <= self.min_growth <= 1.0, "0 <= explore.min_growth <= 1", self.min_growth)
-        check_finite(self.episode_share, "explore.episode_share")
-        check(0.0 <= self.episode_share <= 1.0, "0 <= explore.episode_share <= 1", self.episode_share)
 
     @property
     def abstract_bins(self) -> tuple[int, ...]:
@@ -764,8 +667,8 @@ class ExploreConfig:
         return None not in self.low and None not in self.high
 
 
-@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT)
 @dataclass(frozen=True)
+@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT)
 class AMDPConfig:
     reward_mode: str
     """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
@@ -773,9 +676,6 @@ class AMDPConfig:
     """Goal predicate on abstract-state centres (§4.6.1–4.6.3). Empty: a goal-free AMDP (ours,
     :func:`abshape_cli.abstraction.amdp.terminal_states`), whose terminal abstract states are those in which
     exploration episodes terminated, with ``mean-return`` rewards, so that V is the task's own return."""
-
-    def __post_init__(self) -> None:
-        check(self.reward_mode in REWARD_MODES, f"reward mode in {REWARD_MODES}", self.reward_mode)
 
     @property
     def goal_free(self) -> bool:
@@ -791,8 +691,8 @@ class AMDPConfig:
                                "condition on the state's dimensions (e.g. --goal \"x0 > 0.5\")")
 
 
-@configuration("solve", gamma=DISCOUNT, tol=POSITIVE, unseen=choice(UNSEEN_RULES))
 @dataclass(frozen=True)
+@configuration("solve", gamma=DISCOUNT, tol=POSITIVE, unseen=choice(UNSEEN_RULES))
 class SolveConfig:
     gamma: float
     """Discount of the AMDP: the ground agent's γ (Table 4.1), so that F = γΦ(s') − Φ(s) is PBRS."""
@@ -802,12 +702,6 @@ class SolveConfig:
     """Value of abstract states exploration never saw: ``zero`` (thesis §4.3), ``worst`` or ``nearest``
     (the mean value of the nearest valued states in the partition's grid; uniform partitions only).
     Ours: ``worst``, from the evidence in docs/readings.md (0 acts as a false goal under negative rewards)."""
-
-    def __post_init__(self) -> None:
-        check(0.0 < self.gamma <= 1.0, "0 < gamma <= 1", self.gamma)
-        check(self.tol > 0, "tol > 0", self.tol)
-        check_finite(self.tol, "tol")
-        check(self.unseen in UNSEEN_RULES, f"unseen rule in {UNSEEN_RULES}", self.unseen)
 
 
 def check_omega(omega: float) -> None:
@@ -823,9 +717,9 @@ def _omega_refusal(omega: float) -> str:
     return f"ω (--omega) must be at least 0, got {omega}; ω = 0 turns the shaping off"
 
 
+@dataclass(frozen=True)
 @configuration("shaping", omega=OMEGA, scale=choice(POTENTIAL_SCALES), offset=choice(POTENTIAL_OFFSETS),
                clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6))
-@dataclass(frozen=True)
 class ShapingConfig:
     omega: float = 1.0
     """Scale ω of F (Table 4.1: 1 in every domain)."""
@@ -856,30 +750,19 @@ class ShapingConfig:
     """Ours: ground steps per learner action in training; 1, since Table 4.1's repeat is read as the
     exploration phase's (docs/readings.md)."""
 
-    def __post_init__(self) -> None:
-        check_omega(self.omega)
-        check(self.scale in POTENTIAL_SCALES, f"shaping.scale in {POTENTIAL_SCALES}", self.scale)
-        check(self.offset in POTENTIAL_OFFSETS, f"shaping.offset in {POTENTIAL_OFFSETS}", self.offset)
-        check(self.clip in POTENTIAL_CLIPS, f"shaping.clip in {POTENTIAL_CLIPS}", self.clip)
-        check(self.shape_on in SHAPE_ON, f"shape_on in {SHAPE_ON}", self.shape_on)
-        check(self.action_repeat >= 1, "training action repeat >= 1", self.action_repeat)
 
-
-@configuration("mrl", alpha=STEP_SIZE)
 @dataclass(frozen=True)
+@configuration("mrl", alpha=STEP_SIZE)
 class MRLConfig:
     alpha: float = 0.1
     """Ours: step size α_v of MRL's TD update over coarse tiles (the papers' values could not be
     recovered, docs/sources.md). The tiles are the preset's abstract partition ("Abs. Size"): MRL's
     "second partition, the same way that we do" (thesis §4.4)."""
 
-    def __post_init__(self) -> None:
-        check(0.0 < self.alpha <= 1.0, "0 < MRL alpha <= 1", self.alpha)
 
-
+@dataclass(frozen=True)
 @configuration("amdp", env=TEXT, layout=TEXT, abstraction=choice(ABSTRACTIONS),
                tile=optional(count(1, 10 ** 6)))
-@dataclass(frozen=True)
 class KnowledgeAMDPConfig:
     """Chapter 3's AMDP from domain knowledge (§3.2) over a Flag Collection map."""
 
@@ -892,9 +775,8 @@ class KnowledgeAMDPConfig:
     """k of a ``tiling``."""
 
     def __post_init__(self) -> None:
-        check(self.abstraction in ABSTRACTIONS, f"abstraction in {ABSTRACTIONS}", self.abstraction)
         if self.abstraction == "tiling":
-            check(self.tile is not None and self.tile >= 1, "a tiling's tile size k >= 1", self.tile)
+            check(self.tile is not None, "a tiling's tile size k >= 1", self.tile)
         elif self.tile is not None:
             raise AbshapeError(f"--tiling {self.tile} and --abstraction {self.abstraction} contradict each other; "
                                "give one of them")
@@ -902,9 +784,9 @@ class KnowledgeAMDPConfig:
 
 # -- what one run of each environment family needs -------------------------------------------------
 
+@dataclass(frozen=True)
 @configuration("", explore=SECTION, amdp=SECTION, solve=SECTION, shaping=SECTION, dqn=SECTION, mrl=SECTION,
                sb3=SECTION)
-@dataclass(frozen=True)
 class ControlPreset:
     """A run on a control task (Chapter 4's domains, or any Gymnasium task with a Box observation):
     UPSA's stages, the shaping, the DQN and MRL."""
@@ -932,8 +814,8 @@ class ControlPreset:
         return self.explore.env
 
 
-@configuration("", amdp=SECTION, solve=SECTION, qlambda=SECTION, omega=OMEGA)
 @dataclass(frozen=True)
+@configuration("", amdp=SECTION, solve=SECTION, qlambda=SECTION, omega=OMEGA)
 class FlagPreset:
     """A Chapter 3 run: the map and its abstraction, value iteration, shaping and Q(λ)."""
 
@@ -943,17 +825,14 @@ class FlagPreset:
     omega: float = 20.0
     """Shaping scale ω (§3.4)."""
 
-    def __post_init__(self) -> None:
-        check_omega(self.omega)
-
     @property
     def env(self) -> str:
         return self.amdp.env
 
 
+@dataclass(frozen=True)
 @configuration("", rollouts=SECTION, vae=SECTION, abstract=SECTION, ground=SECTION, omega=OMEGA,
                mdn=SECTION, controller=SECTION, device=DEVICES)
-@dataclass(frozen=True)
 class LPSAPreset:
     """A Chapter 5 run: the VAE's data and training, the abstract agent, the ground agent, ω, and World
     Models' M and C."""
@@ -974,9 +853,6 @@ class LPSAPreset:
     device: str = "auto"
     """Where the CNN ground agent (``dqn``, ``lpsa``) learns: ``auto`` (a GPU when there is one), ``cpu``
     or ``cuda``; resolved before a run is recorded. The abstract agent's MLP stays on the CPU."""
-
-    def __post_init__(self) -> None:
-        check_omega(self.omega)
 
     @property
     def env(self) -> str:
