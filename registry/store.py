@@ -449,7 +449,7 @@ class RunStore:
         process runs one command; a stage its earlier command left running is taken over)."""
         if row["status"] != "running" or time.time() - row["heartbeat"] > STALE_AFTER_S:
             return None
-        owner = json.loads(row["owner"]) if row.get("owner") else {"host": row["host"], "pid": None}
+        owner: dict[str, Any] = json.loads(row["owner"]) if row.get("owner") else {"host": row["host"], "pid": None}
         if owner.get("token") == self._token:
             return None
         if owner.get("host") == socket.gethostname():
