@@ -86,6 +86,8 @@ def _shown(value) -> str:
         return "on" if value else "off"
     if isinstance(value, float):
         return f"{value:g}"
+    if value == "":
+        return "none"  # an empty goal: the goal-free AMDP
     if isinstance(value, str) and len(value) > 24:
         return "#" + hashlib.sha256(value.encode()).hexdigest()[:6]
     return str(value)

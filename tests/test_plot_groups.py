@@ -10,7 +10,7 @@ def _run(config: dict, seed: int, version: str = "v1") -> dict:
 
 
 UPSA = {"method": "upsa", "env": "MountainCar-v0", "dqn": {"learning_rate": 1e-3}, "shaping": {"omega": 1.0},
-        "explore": {"partitions": [50, 50], "action_repeat": 64}}
+        "explore": {"partitions": [50, 50], "action_repeat": 64}, "amdp": {"goal": "x0 > 0.5"}}
 
 
 def _with(path: str, value) -> dict:
@@ -20,7 +20,8 @@ def _with(path: str, value) -> dict:
 
 def test_each_kind_of_difference_is_its_own_labelled_group():
     variants = {"explore.partitions": ([20, 20], "partitions 20×20"), "shaping.omega": (0.1, "ω = 0.1"),
-                "explore.action_repeat": (16, "action_repeat 16"), "dqn.learning_rate": (3e-4, "learning_rate 0.0003")}
+                "explore.action_repeat": (16, "action_repeat 16"), "dqn.learning_rate": (3e-4, "learning_rate 0.0003"),
+                "amdp.goal": ("", "goal none")}
     for path, (value, shown) in variants.items():
         runs = [_run(UPSA, s) for s in (0, 1)] + [_run(_with(path, value), s) for s in (0, 1)]
         groups = group_runs(runs)
