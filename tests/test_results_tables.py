@@ -20,6 +20,8 @@ INTERVAL = re.compile(r"-?\d+\.\d+ \[-?\d+\.\d+, -?\d+\.\d+\]")
     ("chapter4_results", "mountaincar", "results-mountaincar"),
     ("chapter5_results", "chapter5-small", "results-ch5"),
     ("new_tasks_results", "new-tasks", "results-new-tasks"),
+    ("automatic_results", "automatic", "results-automatic"),
+    ("automatic_results", "automatic-sb3", "results-automatic"),
 ])
 def test_every_bootstrap_cell_a_script_prints_is_on_its_page(script, stored, page, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
