@@ -719,7 +719,8 @@ def _omega_refusal(omega: float) -> str:
 
 @dataclass(frozen=True)
 @configuration("shaping", omega=OMEGA, scale=choice(POTENTIAL_SCALES), offset=choice(POTENTIAL_OFFSETS),
-               clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6))
+               clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6),
+               interpolate=FLAG)
 class ShapingConfig:
     omega: float = 1.0
     """Scale ω of F (Table 4.1: 1 in every domain)."""
@@ -749,6 +750,11 @@ class ShapingConfig:
     action_repeat: int = 1
     """Ours: ground steps per learner action in training; 1, since Table 4.1's repeat is read as the
     exploration phase's (docs/readings.md)."""
+    interpolate: bool = False
+    """Ours: Φ at a ground state interpolated multilinearly between the values of the abstract states whose
+    centres surround it, instead of its own abstract state's value (a constant over each abstract state,
+    with a jump at its boundary); uniform partitions only. Off by default and in every preset
+    (docs/upsa.md#an-interpolated-potential has the evidence for it)."""
 
 
 @dataclass(frozen=True)

@@ -249,7 +249,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
     "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
 }
 THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
-                    "shaping": {"offset": "none", "clip": "none"}}
+                    "shaping": {"offset": "none", "clip": "none", "interpolate": False}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 
 

@@ -224,3 +224,37 @@ def test_auto_scale_puts_the_potential_in_ground_reward_units_through_revisions(
     assert potential.summary()["potential_scale"] == 0.5
     with pytest.raises(AbshapeError, match="rebuild"):
         potential_scale(AMDP(4, amdp.src, amdp.dst, amdp.reward, goal, amdp.seen, reward_unit=float("nan")), "auto")
+
+
+def test_an_interpolated_potential_is_v_at_the_centres_and_multilinear_between():
+    partition = UniformPartition((0.0, 0.0), (4.0, 2.0), (4, 2), ("x", "y"))  # centres x 0.5…3.5, y 0.5, 1.5
+    values = np.arange(8, dtype=float)  # V(z) = z, z = 2·i_x + i_y
+    amdp = AMDP(8, np.array([0]), np.array([1]), np.array([-1.0]), np.zeros(8, bool), np.ones(8, bool))
+    potential = AMDPPotential(partition, amdp, values, gamma=1.0, reward_mode="step-penalty", unseen="worst",
+                              tol=1e-9, revise=False, interpolate=True)
+    for z, centre in enumerate(partition.centres()):
+        assert potential.value_at(centre, partition.index(centre)) == pytest.approx(values[z])
+    assert potential.value_at(np.array([1.0, 1.0]), 0) == pytest.approx((0 + 1 + 2 + 3) / 4)  # four centres
+    assert potential.value_at(np.array([1.25, 0.5]), 0) == pytest.approx(0.25 * 0 + 0.75 * 2)  # ¾ of the way
+    assert potential.value_at(np.array([-5.0, 9.0]), 1) == pytest.approx(1.0)  # beyond the outer centres
+    index, weight = partition.corners(np.array([2.2, 1.1]))
+    assert len(index) == 4 and weight.sum() == pytest.approx(1.0) and (weight >= 0).all()
+    plain = AMDPPotential(partition, amdp, values, gamma=1.0, reward_mode="step-penalty", unseen="worst",
+                          tol=1e-9, revise=False)
+    assert plain.value_at(np.array([1.0, 1.0]), 3) == 3.0  # off: the abstract state's own value
+
+
+def test_the_wrapper_shapes_with_the_interpolated_potential_within_an_abstract_state():
+    partition = UniformPartition((-1.2, -0.07), (0.6, 0.07), (2, 2), ("position", "velocity"))
+    amdp = AMDP(4, np.array([0]), np.array([1]), np.array([-1.0]), np.zeros(4, bool), np.ones(4, bool))
+    potential = AMDPPotential(partition, amdp, np.array([-4.0, -3.0, -2.0, -1.0]), gamma=1.0,
+                              reward_mode="step-penalty", unseen="worst", tol=1e-9, revise=False, interpolate=True)
+    env = PotentialShaping(gym.make("MountainCar-v0"), potential, gamma=1.0)
+    obs, _ = env.reset(seed=0)
+    shapings = []
+    for _ in range(5):  # Mountain Car starts within one abstract state and stays there for some steps
+        before = potential.value_at(obs, partition.index(obs))
+        obs, _, _, _, info = env.step(2)
+        assert info["shaping"] == pytest.approx(potential.value_at(obs, partition.index(obs)) - before)
+        shapings.append(info["shaping"])
+    assert any(s != 0.0 for s in shapings)  # Φ moved within the abstract state (a constant Φ would pay 0)

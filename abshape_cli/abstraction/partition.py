@@ -84,6 +84,19 @@ class UniformPartition:
         b = np.floor((np.asarray(states, dtype=np.float64) - self.low) * self._scale).astype(np.int64)
         return np.clip(b, 0, np.array(self.bins) - 1) @ np.array(self._strides)
 
+    def corners(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """The 2^d abstract states whose centres surround ``obs`` and their multilinear weights (ours, for an
+        interpolated potential): the weights sum to 1, and at a centre its own state has weight 1. Beyond
+        the outermost centres a dimension takes the outermost's value (a state then appears twice)."""
+        bins = np.array(self.bins)
+        u = np.clip((np.asarray(obs, dtype=np.float64) - self.low) * self._scale - 0.5, 0.0, bins - 1)
+        lower = np.floor(u).astype(np.int64)
+        upper = np.minimum(lower + 1, bins - 1)
+        frac = u - lower
+        pick = (np.arange(2 ** len(bins))[:, None] >> np.arange(len(bins))) & 1 == 1  # (2^d, d): upper or lower
+        index = np.where(pick, upper, lower) @ np.array(self._strides)
+        return index, np.prod(np.where(pick, frac, 1.0 - frac), axis=1)
+
     def centres(self) -> np.ndarray:
         """The central ground state s* of every abstract state, shape (n_states, d) (thesis §4.2.1)."""
         axes = [lo + (np.arange(n) + 0.5) / scale for lo, n, scale in zip(self.low, self.bins, self._scale)]

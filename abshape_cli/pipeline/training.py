@@ -107,7 +107,8 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
         bounds = potential_clip(e.episode_return, shaping.clip)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
                          unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
-                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds)
+                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds,
+                         interpolate=shaping.interpolate)
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:

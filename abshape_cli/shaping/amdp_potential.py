@@ -21,11 +21,17 @@ class AMDPPotential:
     Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
     thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
     those of a rule. Offset and bounds are fixed when the potential is made and kept through the revisions.
+    With ``interpolate`` (ours) Φ at a ground state is interpolated multilinearly between the values of the
+    abstract states whose centres surround it (:meth:`UniformPartition.corners`), so that it changes
+    within an abstract state instead of jumping at its boundary.
     """
 
     def __init__(self, partition: StateAbstraction, amdp: AMDP, values: np.ndarray, *, gamma: float,
                  reward_mode: str, unseen: str, tol: float, revise: bool, scale: float = 1.0,
-                 offset: float = 0.0, bounds: tuple[float, float] | None = None):
+                 offset: float = 0.0, bounds: tuple[float, float] | None = None, interpolate: bool = False):
+        self._corners = getattr(partition, "corners", None) if interpolate else None
+        if interpolate and self._corners is None:
+            raise AbshapeError("shaping.interpolate needs a uniform partition (its abstract states' centres)")
         self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
         self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
@@ -36,7 +42,9 @@ class AMDPPotential:
 
     def _potential(self, values: np.ndarray) -> list[float]:
         phi = self.scale * (values + self.offset)
-        return (phi if self.bounds is None else np.clip(phi, *self.bounds)).tolist()
+        phi = phi if self.bounds is None else np.clip(phi, *self.bounds)
+        self._array = phi  # the interpolation's lookups
+        return phi.tolist()
 
     def abstract_state(self, obs) -> int:
         return self.partition.index(obs)
@@ -49,6 +57,13 @@ class AMDPPotential:
 
     def value(self, z: int) -> float:
         return self.values[z]
+
+    def value_at(self, obs, z: int) -> float:
+        """Φ at the ground state ``obs`` (in abstract state ``z``): V(z), or interpolated (``interpolate``)."""
+        if self._corners is None:
+            return self.values[z]
+        index, weight = self._corners(obs)
+        return float(weight @ self._array[index])
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
         if self.revise and z_next != z and (z, z_next) not in self._known:

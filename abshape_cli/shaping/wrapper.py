@@ -23,6 +23,9 @@ from abshape_cli.errors import AbshapeError
 
 
 class Potential(Protocol):
+    """What the wrapper reads. A potential may also define ``value_at(obs, z)``, Φ at the ground state itself
+    (an interpolated :class:`~abshape_cli.shaping.amdp_potential.AMDPPotential`); the wrapper then uses it."""
+
     def abstract_state(self, obs) -> int: ...
     def value(self, z: int) -> float: ...
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None: ...
@@ -63,12 +66,13 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
         self.potential, self.gamma, self.omega = potential, gamma, omega
         self.every_step = shape_on == "every-step"
+        self._value_at = getattr(potential, "value_at", lambda obs, z: potential.value(z))
         self._z, self._phi, self._tile_reward, self._tile_steps = 0, 0.0, 0.0, 0
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self._z = self.potential.abstract_state(obs)
-        self._phi = self.potential.value(self._z)
+        self._phi = self._value_at(obs, self._z)
         self._tile_reward, self._tile_steps = 0.0, 0
         return obs, info
 
@@ -81,7 +85,7 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if changed or terminated:
             self.potential.observe(self._z, z, self._tile_reward, self._tile_steps, terminated)
             self._tile_reward, self._tile_steps = 0.0, 0
-        phi_next = 0.0 if terminated else self.potential.value(z)
+        phi_next = 0.0 if terminated else self._value_at(obs, z)
         shaping = self.omega * (self.gamma * phi_next - self._phi) if self.every_step or changed or terminated else 0.0
         if self.every_step or changed:
             self._z, self._phi = z, phi_next
