@@ -44,6 +44,8 @@ class UniformPartition:
     """Dimension names, used by goal expressions (``"position > 0.5"``)."""
     _scale: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _strides: tuple[int, ...] = field(init=False, repr=False, compare=False)
+    _corner_pick: np.ndarray = field(init=False, repr=False, compare=False)
+    """(2^d, d): which of its two neighbouring centres each corner takes on each dimension (:meth:`corners`)."""
 
     def __post_init__(self) -> None:
         for name in ("low", "high", "bins", "names"):
@@ -64,6 +66,7 @@ class UniformPartition:
         object.__setattr__(self, "_scale", tuple(n / (hi - lo) for n, lo, hi in zip(self.bins, self.low, self.high)))
         strides = np.cumprod((1,) + self.bins[:0:-1])[::-1]
         object.__setattr__(self, "_strides", tuple(int(s) for s in strides))
+        object.__setattr__(self, "_corner_pick", (np.arange(2 ** d)[:, None] >> np.arange(d)) & 1 == 1)
 
     @property
     def n_states(self) -> int:
@@ -93,9 +96,8 @@ class UniformPartition:
         lower = np.floor(u).astype(np.int64)
         upper = np.minimum(lower + 1, bins - 1)
         frac = u - lower
-        pick = (np.arange(2 ** len(bins))[:, None] >> np.arange(len(bins))) & 1 == 1  # (2^d, d): upper or lower
-        index = np.where(pick, upper, lower) @ np.array(self._strides)
-        return index, np.prod(np.where(pick, frac, 1.0 - frac), axis=1)
+        index = np.where(self._corner_pick, upper, lower) @ np.array(self._strides)
+        return index, np.prod(np.where(self._corner_pick, frac, 1.0 - frac), axis=1)
 
     def centres(self) -> np.ndarray:
         """The central ground state s* of every abstract state, shape (n_states, d) (thesis §4.2.1)."""

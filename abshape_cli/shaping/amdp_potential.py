@@ -33,18 +33,19 @@ class AMDPPotential:
         if interpolate and self._corners is None:
             raise AbshapeError("shaping.interpolate needs a uniform partition (its abstract states' centres)")
         self.partition, self.amdp, self.scale, self.offset, self.bounds = partition, amdp, scale, offset, bounds
-        self.values = self._potential(values)  # a list: its indexing is faster than numpy scalar indexing
+        self._set_potential(values)
         self.gamma, self.reward_mode, self.unseen, self.tol, self.revise = gamma, reward_mode, unseen, tol, revise
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
         self.revisions = 0
 
-    def _potential(self, values: np.ndarray) -> list[float]:
+    def _set_potential(self, values: np.ndarray) -> None:
+        """Φ from V: ``values`` a list (its indexing is faster than numpy scalar indexing), ``_array`` the same
+        as an array, for the interpolation's lookups."""
         phi = self.scale * (values + self.offset)
         phi = phi if self.bounds is None else np.clip(phi, *self.bounds)
-        self._array = phi  # the interpolation's lookups
-        return phi.tolist()
+        self._array, self.values = phi, phi.tolist()
 
     def abstract_state(self, obs) -> int:
         return self.partition.index(obs)
@@ -77,7 +78,7 @@ class AMDPPotential:
         self._known.update(self._pending)
         self._pending.clear()
         solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
-        self.values = self._potential(solved.values)
+        self._set_potential(solved.values)
         self.revisions += 1
 
 
