@@ -26,6 +26,7 @@ the markdown tables of docs/results-automatic.md.
 
     python benchmarks/results/automatic_results.py --seeds 0-9 --jobs 2                 # every task, both learners
     python benchmarks/results/automatic_results.py --seeds 100-104 --learners dqn --store design --json design.json
+    python benchmarks/results/automatic_results.py --seeds 0-9 --learners dqn --set shaping.interpolate=true
     python benchmarks/results/automatic_results.py --quick                               # a smoke run (CI)
     python benchmarks/results/automatic_results.py --tables-from docs/results/automatic.json
 """
@@ -40,7 +41,7 @@ import numpy as np
 
 import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli import CODE_VERSION
-from abshape_cli.config import AnyPreset, ControlPreset, override, parse_seeds
+from abshape_cli.config import AnyPreset, ControlPreset, apply_settings, override, parse_seeds, parse_settings
 from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import PRESETS, automatic_preset, preset
 from abshape_cli.report.curves import mean_ci
@@ -48,7 +49,7 @@ from abshape_cli.report.statistics import difference, iqm, probability_of_improv
 from abshape_cli.results import draw_groups, metrics_frame, plotted_groups
 from abshape_cli.store import env_name, open_store
 from machine import describe
-from quick import add_executor, add_quick, add_tables_from, outputs, pick, tiny_control, train_all
+from quick import add_executor, add_quick, add_settings, add_tables_from, outputs, pick, tiny_control, train_all
 
 TASKS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "abshape/Catcher-v0", "LunarLander-v3",
          "abshape/PuddleWorld-v0")
@@ -67,9 +68,11 @@ HAND_GOAL = "upsa-goal"
 """The label of UPSA under the automatic rules but with Table 4.1's goal and reward (the thesis's domains)."""
 
 
-def requests(task: str, learners: list[str], quick: bool) -> list[tuple[str, str, AnyPreset]]:
-    """(label, method, configuration) for every run on ``task``."""
-    base, automatic = preset(task), automatic_preset(task)
+def requests(task: str, learners: list[str], quick: bool, settings: dict | None = None
+             ) -> list[tuple[str, str, AnyPreset]]:
+    """(label, method, configuration) for every run on ``task``, each with ``settings`` (``--set``) applied: a
+    setting changes only the runs whose method reads it (``shaping.*`` the shaped ones)."""
+    base, automatic = (apply_settings(chosen, settings or {}) for chosen in (preset(task), automatic_preset(task)))
     assert isinstance(base, ControlPreset) and isinstance(automatic, ControlPreset)
     if quick:
         base, automatic = tiny_control(base), tiny_control(automatic)
@@ -168,8 +171,9 @@ def verdict(comparison: dict) -> str:
 
 
 def tables(results: dict) -> str:
-    lines = [f"Seeds {results['seeds']}; threshold reached by the trailing {WINDOW}-episode mean; 95 % intervals "
-             "(Welch for differences, stratified bootstrap for IQM and P).", ""]
+    settings = "".join(f"; --set {key}={value}" for key, value in results.get("settings", {}).items())
+    lines = [f"Seeds {results['seeds']}{settings}; threshold reached by the trailing {WINDOW}-episode mean; 95 % "
+             "intervals (Welch for differences, stratified bootstrap for IQM and P).", ""]
     for learner, label in (("dqn", "abshape's DQN"), ("sb3", "SB3's DQN (rl-baselines3-zoo values)")):
         rows = [(task, data) for task, data in results["tasks"].items() if learner in data["comparisons"]]
         if not rows:
@@ -237,6 +241,7 @@ def main() -> None:
     parser.add_argument("--figures", default="docs/figures", help="folder of the per-task figures")
     parser.add_argument("--json", default="docs/results/automatic.json")
     add_quick(parser)
+    add_settings(parser)
     add_executor(parser)
     add_tables_from(parser)
     args = parser.parse_args()
@@ -248,10 +253,11 @@ def main() -> None:
         tasks = [t for t in args.tasks.split(",") if t] if not args.quick else ["MountainCar-v0", "CartPole-v1"]
         learners = [name for name in args.learners.split(",") if name]
         store = open_store(args.store)
+        settings = parse_settings(args.settings)
         results: dict = {"code_version": CODE_VERSION, "machine": describe(), "seeds": args.seeds or "0-9",
-                         "window": WINDOW, "tasks": {}}
+                         "window": WINDOW, "settings": settings, "tasks": {}}
         for task in tasks:
-            runs = requests(task, learners, args.quick)
+            runs = requests(task, learners, args.quick, settings)
             # a seed whose AMDP came out flat trains as the unshaped learner would: it is one of the results
             train_all(store, [(method, config) for _, method, config in runs], seeds, args, allow_flat_potential=True)
             by_label: dict[str, list[dict]] = {}
