@@ -53,6 +53,7 @@ benchmarks: $(STAMP)  ## speed benchmarks (installs stable-baselines3 for the DQ
 	$(BIN)/python benchmarks/speed/value_iteration_speed.py
 	$(BIN)/python benchmarks/speed/exploration_speed.py
 	$(BIN)/python benchmarks/speed/env_speed.py
+	$(BIN)/python benchmarks/speed/shaping_speed.py
 	$(BIN)/python benchmarks/speed/dqn_speed.py
 	$(BIN)/python benchmarks/speed/batched_dqn_speed.py
 	$(BIN)/python benchmarks/speed/qlambda_speed.py --long
@@ -65,6 +66,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/speed/value_iteration_speed.py --quick
 	$(BIN)/python benchmarks/speed/exploration_speed.py --quick
 	$(BIN)/python benchmarks/speed/env_speed.py --quick
+	$(BIN)/python benchmarks/speed/shaping_speed.py --quick
 	$(BIN)/python benchmarks/speed/dqn_speed.py --quick
 	$(BIN)/python benchmarks/speed/batched_dqn_speed.py --quick
 	$(BIN)/python benchmarks/speed/qlambda_speed.py --quick

@@ -46,6 +46,8 @@ class UniformPartition:
     _strides: tuple[int, ...] = field(init=False, repr=False, compare=False)
     _corner_pick: np.ndarray = field(init=False, repr=False, compare=False)
     """(2^d, d): which of its two neighbouring centres each corner takes on each dimension (:meth:`corners`)."""
+    _arrays: tuple[np.ndarray, ...] = field(init=False, repr=False, compare=False)
+    """low, _scale, the last bin and _strides as arrays, for :meth:`corners` on every step."""
 
     def __post_init__(self) -> None:
         for name in ("low", "high", "bins", "names"):
@@ -67,6 +69,8 @@ class UniformPartition:
         strides = np.cumprod((1,) + self.bins[:0:-1])[::-1]
         object.__setattr__(self, "_strides", tuple(int(s) for s in strides))
         object.__setattr__(self, "_corner_pick", (np.arange(2 ** d)[:, None] >> np.arange(d)) & 1 == 1)
+        object.__setattr__(self, "_arrays", (np.array(self.low), np.array(self._scale),
+                                             np.array(self.bins, dtype=np.float64) - 1, np.array(self._strides)))
 
     @property
     def n_states(self) -> int:
@@ -91,12 +95,13 @@ class UniformPartition:
         """The 2^d abstract states whose centres surround ``obs`` and their multilinear weights (ours, for an
         interpolated potential): the weights sum to 1, and at a centre its own state has weight 1. Beyond
         the outermost centres a dimension takes the outermost's value (a state then appears twice)."""
-        bins = np.array(self.bins)
-        u = np.clip((np.asarray(obs, dtype=np.float64) - self.low) * self._scale - 0.5, 0.0, bins - 1)
-        lower = np.floor(u).astype(np.int64)
-        upper = np.minimum(lower + 1, bins - 1)
+        low, scale, last, strides = self._arrays
+        u = np.clip((np.asarray(obs, dtype=np.float64) - low) * scale - 0.5, 0.0, last)
+        lower = np.floor(u)
         frac = u - lower
-        index = np.where(self._corner_pick, upper, lower) @ np.array(self._strides)
+        # a corner's index: the lower centres' plus a stride on each dimension it takes the upper one (none
+        # on a dimension already at its last centre)
+        index = int(lower @ strides) + self._corner_pick @ ((lower < last) * strides)
         return index, np.prod(np.where(self._corner_pick, frac, 1.0 - frac), axis=1)
 
     def centres(self) -> np.ndarray:
