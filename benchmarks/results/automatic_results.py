@@ -47,9 +47,10 @@ from abshape_cli.presets import PRESETS, automatic_preset, preset
 from abshape_cli.report.curves import mean_ci
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
 from abshape_cli.results import draw_groups, metrics_frame, plotted_groups
-from abshape_cli.store import env_name, open_store
+from abshape_cli.store import env_name, existing_store, open_store
 from machine import describe
 from quick import add_executor, add_quick, add_settings, add_tables_from, outputs, pick, tiny_control, train_all
+from registry import UnknownStage
 
 TASKS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "abshape/Catcher-v0", "LunarLander-v3",
          "abshape/PuddleWorld-v0")
@@ -161,6 +162,26 @@ def compare(shaped: list[dict], unshaped: list[dict]) -> dict:
     return out
 
 
+def versus(task: str, by_label: dict[str, list[dict]], earlier: dict, store) -> dict:
+    """Each shaped method of this run against the same method of an ``earlier`` results json of this script
+    (its runs read from ``store``): a rule's change, all else equal. The area is over both runs' common
+    horizon; needs the curves, so it runs before they are dropped."""
+    unshaped = {pair[0] for pair in LEARNERS.values()}
+    theirs = earlier["tasks"].get(task, {}).get("runs", {})
+    out = {}
+    for label in [label for label in by_label if label in theirs and label not in unshaped]:
+        try:
+            stored = [store.get(run["id"]) for run in theirs[label]]
+        except UnknownStage:
+            raise SystemExit(f"--versus: {task}'s {label} runs are not in that store; give the store they trained "
+                             "in (--versus-store)") from None
+        then = [per_seed(store, run, THRESHOLDS[task]) for run in stored]
+        now = [dict(run) for run in by_label[label]]
+        areas(now + then, min(run["total_steps"] for run in now + then))
+        out[label] = compare(now, then)
+    return out
+
+
 def verdict(comparison: dict) -> str:
     """better / worse / no difference, by the area's Welch interval (the score that sees the whole run)."""
     area = comparison.get("area")
@@ -197,6 +218,17 @@ def tables(results: dict) -> str:
         for task, c in goal_rows:
             lines.append(f"| {env_name(task)} | {c['fails'][0]} / {c['fails'][1]} | {_diff(c, 'area', 1)} "
                          f"| {_p(c, 'area')} | {verdict(c)} |")
+    versus_rows = [(task, label, c) for task, data in results["tasks"].items()
+                   for label, c in data.get("versus", {}).items()]
+    if versus_rows:
+        lines += ["", f"**Against {results['versus']} (each shaped method, this run − that one's, at their common "
+                  "horizon)**", "",
+                  "| task | method | fails (this / that) | steps to threshold, this − that | area, this − that "
+                  "| P(this better), area | best eval, this − that | verdict |", "|---|---|---|---|---|---|---|---|"]
+        for task, label, c in versus_rows:
+            lines.append(f"| {env_name(task)} | {label} | {c['fails'][0]} / {c['fails'][1]} "
+                         f"| {_diff(c, 'steps_to_threshold', 0)} | {_diff(c, 'area', 1)} | {_p(c, 'area')} "
+                         f"| {_diff(c, 'best_eval', 1)} | {verdict(c)} |")
     lines += ["", "Per method, mean ± 95 % CI (Student t) over the seeds:", "",
               "| task | method | best trailing-20 mean | best greedy eval | final greedy eval | exploration steps "
               "| total steps | fails |", "|---|---|---|---|---|---|---|---|"]
@@ -240,6 +272,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--figures", default="docs/figures", help="folder of the per-task figures")
     parser.add_argument("--json", default="docs/results/automatic.json")
+    parser.add_argument("--versus", metavar="JSON", help="also compare each shaped method with the same method "
+                        "in this script's json of an earlier run (another rule, another --set), seed for seed")
+    parser.add_argument("--versus-store", metavar="DIR", help="--versus: the store that run trained in [--store]")
     add_quick(parser)
     add_settings(parser)
     add_executor(parser)
@@ -256,6 +291,11 @@ def main() -> None:
         settings = parse_settings(args.settings)
         results: dict = {"code_version": CODE_VERSION, "machine": describe(), "seeds": args.seeds or "0-9",
                          "window": WINDOW, "settings": settings, "tasks": {}}
+        earlier = json.loads(Path(args.versus).read_text()) if args.versus else None
+        if earlier is not None:
+            results["versus"] = f"{Path(args.versus).name} (code version {earlier['code_version']})"
+            earlier_store = store if args.versus_store in (None, args.store) else \
+                existing_store(args.versus_store, read_only=True)
         for task in tasks:
             runs = requests(task, learners, args.quick, settings)
             # a seed whose AMDP came out flat trains as the unshaped learner would: it is one of the results
@@ -271,11 +311,13 @@ def main() -> None:
                            for learner in learners if LEARNERS[learner][0] in by_label}
             if HAND_GOAL in by_label:
                 comparisons["goal"] = compare(by_label["upsa"], by_label[HAND_GOAL])
+            results["tasks"][task] = {"threshold": THRESHOLDS[task], "horizon": horizon, "runs": by_label,
+                                      "comparisons": comparisons}
+            if earlier is not None:
+                results["tasks"][task]["versus"] = versus(task, by_label, earlier, earlier_store)
             for group in by_label.values():
                 for run in group:
                     run.pop("curve")
-            results["tasks"][task] = {"threshold": THRESHOLDS[task], "horizon": horizon, "runs": by_label,
-                                      "comparisons": comparisons}
             figure = Path(args.figures) / f"automatic-{env_name(task).lower()}"
             ids = [run["id"] for group in by_label.values() for run in group]
             draw_groups(store, plotted_groups(store, ids, task), figure, 25)
