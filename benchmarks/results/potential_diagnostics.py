@@ -2,9 +2,12 @@
 some seeds, and report what the learner would meet.
 
 For each seed: the abstract states seen and terminal; Φ's range; the mean Φ over the abstract states in
-which exploration episodes terminated (the step that ends an episode pays −ω·Φ there); and the local
+which exploration episodes terminated (the step that ends an episode pays −ω·Φ there); the local
 maxima of Φ over the partition's grid that are neither goal nor terminal (states whose every grid
-neighbour has a lower potential: a learner following Φ is held there).
+neighbour has a lower potential: a learner following Φ is held there); and the terminal states that are
+local maxima of Φ over the seen states, with the median share of the entries into them that ended the
+episode (near 1 where the task ends at that place; low where a goal-free AMDP took for terminal a place
+where episodes merely happened to end, a trap).
 
     python benchmarks/results/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
         [--set shaping.scale=auto ...]
@@ -29,9 +32,10 @@ from abshape_cli.presets import automatic_preset, preset
 from quick import add_quick, pick, tiny_control
 
 
-def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[int, int]:
-    """(strict, plateau): states not in ``exempt`` whose potential is above every face neighbour's in the
-    grid (strict), or at least every neighbour's with one equal and some neighbour lower (plateau)."""
+def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(strict, plateau) masks over the abstract states: those not in ``exempt`` whose potential is above every
+    face neighbour's in the grid (strict), or at least every neighbour's with one equal and some neighbour
+    lower (plateau)."""
     v = phi.reshape(grid)
     above = np.ones(v.shape, dtype=bool)
     at_least = np.ones(v.shape, dtype=bool)
@@ -46,9 +50,7 @@ def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> 
             at_least &= v >= rolled
             some_lower |= v > rolled
     free = ~exempt.reshape(grid)
-    strict = above & free
-    plateau = at_least & ~above & some_lower & free
-    return int(strict.sum()), int(plateau.sum())
+    return (above & free).ravel(), (at_least & ~above & some_lower & free).ravel()
 
 
 def diagnose(chosen, seed: int) -> dict:
@@ -70,6 +72,12 @@ def diagnose(chosen, seed: int) -> dict:
     end_phi = phi[result.episode_end[terminated]]
     strict, plateau = local_maxima(phi, partition.bins, goal | ends)
     seen_strict, _ = local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, goal | ends | ~amdp.seen)
+    # terminal states that are maxima of Φ, and how often entering one ended the episode: near 1 where the
+    # task ends at a place (a goal, a fall), low where it ends for a reason the state does not show (Catcher's
+    # lives running out while the paddle rests against a wall), which makes that place a trap
+    peak = np.logical_or(*local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, ~amdp.seen)) & ends
+    entries = np.bincount(np.concatenate([result.dst, result.starts]), minlength=n)
+    share = np.bincount(result.episode_end[terminated], minlength=n) / np.maximum(entries, 1)
     return {
         "seed": seed, "bins": list(partition.bins), "bounds": explored.summary.get("bounds", {}).get("source"),
         "low": [round(x, 3) for x in partition.low], "high": [round(x, 3) for x in partition.high],
@@ -81,7 +89,9 @@ def diagnose(chosen, seed: int) -> dict:
         "scale": potential.scale, "offset": potential.offset, "phi_min": float(phi.min()), "phi_max": float(phi.max()),
         "phi_seen_min": float(phi[amdp.seen].min()), "phi_seen_max": float(phi[amdp.seen].max()),
         "termination_shaping_mean": float(-chosen.shaping.omega * end_phi.mean()) if len(end_phi) else None,
-        "local_maxima_strict": strict, "local_maxima_plateau": plateau, "local_maxima_seen_strict": seen_strict,
+        "local_maxima_strict": int(strict.sum()), "local_maxima_plateau": int(plateau.sum()),
+        "local_maxima_seen_strict": int(seen_strict.sum()), "terminal_maxima": int(peak.sum()),
+        "terminal_maxima_ended_share": float(np.median(share[peak])) if peak.any() else None,
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
