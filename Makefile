@@ -137,8 +137,11 @@ results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/results/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds; then the same with the interpolated potential, against both
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS)
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--set shaping.interpolate=true --versus docs/results/automatic.json \
+		--json docs/results/automatic-interpolated.json --figures docs/figures/automatic-interpolated
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

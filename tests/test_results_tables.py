@@ -22,6 +22,8 @@ INTERVAL = re.compile(r"-?\d+\.\d+ \[-?\d+\.\d+, -?\d+\.\d+\]")
     ("new_tasks_results", "new-tasks", "results-new-tasks"),
     ("automatic_results", "automatic", "results-automatic"),
     ("automatic_results", "automatic-sb3", "results-automatic"),
+    ("automatic_results", "automatic-interpolated", "results-automatic"),
+    ("automatic_results", "automatic-interpolated-sb3", "results-automatic"),
 ])
 def test_every_bootstrap_cell_a_script_prints_is_on_its_page(script, stored, page, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
@@ -31,3 +33,36 @@ def test_every_bootstrap_cell_a_script_prints_is_on_its_page(script, stored, pag
     assert cells
     text = (ROOT / "docs" / f"{page}.md").read_text().replace("−", "-")  # pages may use the minus sign
     assert [c for c in cells if c not in text] == []
+
+
+def test_versus_compares_each_shaped_method_with_the_earlier_runs_of_that_method(monkeypatch):
+    """``automatic_results.py --versus``: a shaped method against the same method of an earlier json, seed for
+    seed, at both runs' common horizon; unshaped methods and methods the earlier run lacks are left out."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
+    script = importlib.import_module("automatic_results")
+
+    def run(seed: int, level: float, steps: float = 1000.0) -> dict:
+        return {"seed": seed, "id": f"{level}-{seed}", "fails": False, "total_steps": steps,
+                "steps_to_threshold": steps / 2, "best_eval": level, "final_eval": level,
+                "curve": {"steps": [steps / 2, steps], "returns": [level + seed, level + seed]}}
+
+    class Store:
+        def get(self, run_id: str) -> dict:
+            if run_id.startswith("missing"):
+                raise script.UnknownStage(run_id)
+            return {"id": run_id}
+
+    earlier_runs = {f"{level}-{seed}": run(seed, level, 800.0) for level in (1.0,) for seed in range(3)}
+    monkeypatch.setattr(script, "per_seed", lambda store, stored, threshold: dict(earlier_runs[stored["id"]]))
+    now = {"upsa": [run(seed, 3.0) for seed in range(3)], "dqn": [run(seed, 0.0) for seed in range(3)],
+           "upsa-goal": [run(seed, 2.0) for seed in range(3)]}
+    earlier = {"tasks": {"CartPole-v1": {"runs": {"upsa": [{"id": f"1.0-{s}"} for s in range(3)],
+                                                  "dqn": [{"id": "missing-0"}]}}}}
+    out = script.versus("CartPole-v1", now, earlier, Store())
+    assert list(out) == ["upsa"]  # the unshaped dqn and the earlier run's missing upsa-goal left out
+    assert out["upsa"]["area"]["difference"] == pytest.approx(2.0)  # 3 + seed against 1 + seed, every step
+    assert out["upsa"]["best_eval"]["difference"] == pytest.approx(2.0)
+    assert "area" not in now["upsa"][0]  # this run's own areas (its common horizon) are not overwritten
+    earlier["tasks"]["CartPole-v1"]["runs"]["upsa"] = [{"id": "missing-1"}]
+    with pytest.raises(SystemExit, match="--versus-store"):
+        script.versus("CartPole-v1", now, earlier, Store())
