@@ -283,6 +283,10 @@ def main() -> None:
     if args.tables_from:
         print(tables(json.loads(Path(args.tables_from).read_text())))
         return
+    if args.versus is not None and not Path(args.versus).is_file():
+        parser.error(f"--versus {args.versus}: no such file; give a json this script wrote")
+    if args.versus_store is not None and args.versus is None:
+        parser.error("--versus-store names the store of a --versus json; add --versus")
     with outputs(args, json="automatic.json", figures="figures", store="store"):
         seeds = parse_seeds(None, pick(args.seeds, args.quick, "0-1", "0-9"))
         tasks = [t for t in args.tasks.split(",") if t] if not args.quick else ["MountainCar-v0", "CartPole-v1"]

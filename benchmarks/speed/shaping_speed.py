@@ -11,7 +11,6 @@ reset at episode ends; best of 3 runs of 20 000 steps. Run: `python benchmarks/s
 from __future__ import annotations
 
 import argparse
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +22,7 @@ from abshape_cli.abstraction.partition import UniformPartition, auto_bins
 from abshape_cli.api import shaped
 from abshape_cli.presets import AUTO_ABSTRACT_STATES
 from abshape_cli.shaping.amdp_potential import AMDPPotential
+from env_speed import rate
 from machine import describe
 from quick import add_quick
 
@@ -43,19 +43,12 @@ def potential(env: gym.Env, interpolate: bool) -> AMDPPotential:
                          tol=1e-6, revise=False, interpolate=interpolate)
 
 
-def rate(env_id: str, shaping: str, steps: int) -> float:
-    """Steps/s of ``env_id`` under random actions, ``shaping`` none, piecewise or interpolated."""
-    env = gym.make(env_id)
-    if shaping != "none":
-        env = shaped(env, potential(env, shaping == "interpolated"), gamma=0.99)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(env.action_space.n, size=steps).tolist()
-    t0 = time.perf_counter()
-    for a in actions:
-        _, _, terminated, truncated, _ = env.step(a)
-        if terminated or truncated:
-            env.reset()
-    return steps / (time.perf_counter() - t0)
+def make(shaping: str):
+    """``gym.make`` of a task raw (``shaping`` none) or shaped with a piecewise or interpolated potential."""
+    def made(env_id: str) -> gym.Env:
+        env = gym.make(env_id)
+        return env if shaping == "none" else shaped(env, potential(env, shaping == "interpolated"), gamma=0.99)
+    return made
 
 
 def main() -> None:
@@ -70,7 +63,7 @@ def main() -> None:
           "| µs per step added, interpolated |")
     print("|---|---|---|---|---|---|")
     for env_id in TASKS:
-        raw, piecewise, interpolated = (max(rate(env_id, shaping, steps) for _ in range(repeats))
+        raw, piecewise, interpolated = (max(rate(env_id, steps, make(shaping)) for _ in range(repeats))
                                         for shaping in ("none", "piecewise", "interpolated"))
         print(f"| {env_id} | {raw:,.0f} | {piecewise:,.0f} | {interpolated:,.0f} "
               f"| {1e6 / piecewise - 1e6 / raw:.1f} | {1e6 / interpolated - 1e6 / raw:.1f} |")
