@@ -32,14 +32,20 @@ def rate(env_id: str, steps: int = 100_000, make=gym.make) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def step_budget(quick: bool, quick_steps: int, full_steps: int) -> tuple[int, int]:
+    """(steps, repeats) of a step-rate run: one short run in quick mode, best of 3 otherwise; prints the
+    machine, and in quick mode that its timings are not the full run's."""
+    steps, repeats = (quick_steps, 1) if quick else (full_steps, 3)
+    print(f"machine: {describe()}")
+    if quick:
+        print(f"quick mode: best of {repeats} x {steps:,} steps, timings are not comparable to the full run")
+    return steps, repeats
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_quick(parser, "one run of 2 000 steps per environment")
-    args = parser.parse_args()
-    steps, repeats = (2_000, 1) if args.quick else (100_000, 3)
-    print(f"machine: {describe()}")
-    if args.quick:
-        print(f"quick mode: best of {repeats} x {steps:,} steps, timings are not comparable to the full run")
+    steps, repeats = step_budget(parser.parse_args().quick, 2_000, 100_000)
     print("| environment | steps/s |")
     print("|---|---|")
     for env_id in ("MountainCar-v0", "abshape/PuddleWorld-v0", "abshape/Catcher-v0"):

@@ -22,8 +22,7 @@ from abshape_cli.abstraction.partition import UniformPartition, auto_bins
 from abshape_cli.api import shaped
 from abshape_cli.presets import AUTO_ABSTRACT_STATES
 from abshape_cli.shaping.amdp_potential import AMDPPotential
-from env_speed import rate
-from machine import describe
+from env_speed import rate, step_budget
 from quick import add_quick
 
 TASKS = ("CartPole-v1", "Acrobot-v1", "LunarLander-v3")
@@ -54,11 +53,7 @@ def make(shaping: str):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_quick(parser, "one run of 500 steps per task")
-    args = parser.parse_args()
-    steps, repeats = (500, 1) if args.quick else (20_000, 3)
-    print(f"machine: {describe()}")
-    if args.quick:
-        print(f"quick mode: best of {repeats} x {steps:,} steps, timings are not comparable to the full run")
+    steps, repeats = step_budget(parser.parse_args().quick, 500, 20_000)
     print("| task | raw steps/s | piecewise Φ steps/s | interpolated Φ steps/s | µs per step added, piecewise "
           "| µs per step added, interpolated |")
     print("|---|---|---|---|---|---|")
