@@ -23,6 +23,10 @@ from abshape_cli.errors import AbshapeError, ConfigError, check
 REWARD_MODES = ("step-penalty", "mean-return")
 """An abstract transition's reward: −1 (Puddle World, Catcher) or the mean ground reward seen over it
 (Mountain Car), thesis §4.6.4."""
+TERMINATIONS = ("states", "end-state")
+"""Where a goal-free AMDP's task ends: in the abstract states where exploration episodes terminated, fixed
+at V = 0, or in one added END state that every terminating step leads to (ours,
+:func:`abshape_cli.abstraction.amdp.end_state_amdp`)."""
 UNSEEN_RULES = ("worst", "zero", "nearest")
 """The value of an abstract state exploration never saw: the worst seen value (ours), 0 (§4.3), or the mean
 of its nearest valued neighbours in the partition's grid (ours)."""
@@ -668,7 +672,7 @@ class ExploreConfig:
 
 
 @dataclass(frozen=True)
-@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT)
+@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT, termination=choice(TERMINATIONS))
 class AMDPConfig:
     reward_mode: str
     """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
@@ -676,6 +680,13 @@ class AMDPConfig:
     """Goal predicate on abstract-state centres (§4.6.1–4.6.3). Empty: a goal-free AMDP (ours,
     :func:`abshape_cli.abstraction.amdp.terminal_states`), whose terminal abstract states are those in which
     exploration episodes terminated, with ``mean-return`` rewards, so that V is the task's own return."""
+    termination: str = "states"
+    """A goal-free AMDP's ends (ours). ``states``: the abstract states in which exploration episodes
+    terminated, V = 0 there. ``end-state``: termination is an abstract action into one END state
+    (:func:`abshape_cli.abstraction.amdp.end_state_amdp`), worth the reward of the step that ended the
+    episode, and no abstract state is fixed; it removes the trap that V = 0 makes of a place where episodes
+    happen to end when the task's returns are negative (docs/upsa.md#the-goal-free-amdps-terminal-trap).
+    Default ``states``, the rule the stored results were made with."""
 
     @property
     def goal_free(self) -> bool:
@@ -689,6 +700,9 @@ class AMDPConfig:
             raise AbshapeError(f"{env}: an AMDP without a goal needs --set amdp.reward_mode=mean-return (its "
                                "terminal states are where the task ended, good or bad); or give --goal, a "
                                "condition on the state's dimensions (e.g. --goal \"x0 > 0.5\")")
+        if not self.goal_free and self.termination != "states":
+            raise AbshapeError(f"{env}: amdp.termination={self.termination} is a rule of an AMDP without a goal; "
+                               "drop --goal, or use --set amdp.termination=states")
 
 
 @dataclass(frozen=True)

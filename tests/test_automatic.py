@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from abshape_cli.abstraction.amdp import build_amdp, terminal_states
+from abshape_cli.abstraction.amdp import build_amdp, coverage, end_state_amdp, terminal_states
 from abshape_cli.abstraction.bounds import choose_bounds, observed_states, resolve_bounds, robust_range
 from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
 from abshape_cli.abstraction.partition import UniformPartition, auto_bins
@@ -159,6 +159,86 @@ def test_goal_free_amdp_of_a_goal_task_has_its_best_states_at_the_goal():
     assert v[0] == 0.0 and np.all(np.diff(v) < 0)  # the goal the highest, the farther the lower
 
 
+def test_exploration_records_every_terminating_step_and_the_amdp_only_changes_of_state():
+    env = gym.make("CartPole-v1", max_episode_steps=10)
+    partition = UniformPartition((-2.4, -3.0, -0.21, -3.0), (2.4, 3.0, 0.21, 3.0), (3, 3, 5, 3),
+                                 ("x", "v", "angle", "w"))
+    coarse = UniformPartition(partition.low, partition.high, (1, 1, 2, 1), partition.names)
+    result = explore(env, partition, coarse, episodes=40, epsilon=1.0, action_repeat=4, seed=1)
+    assert result.has_terminal_rows and result.terminal.sum() == result.episode_terminated.sum()
+    stayed = result.src == result.dst
+    assert stayed.any() and np.all(result.terminal[stayed])  # only a terminating step may stay in its state
+    # every row's reward is counted once: the rows and the unrecorded tails sum to the episodes' returns
+    assert result.reward.sum() <= result.episode_return.sum() + 1e-9
+    amdp = build_amdp(partition.n_states, result.src, result.dst, result.reward, result.starts,
+                      np.zeros(partition.n_states, dtype=bool), "mean-return")
+    assert not np.any(amdp.src == amdp.dst)
+    moved = {(a, b) for a, b, s in zip(result.src.tolist(), result.dst.tolist(), stayed) if not s}
+    assert set(zip(amdp.src.tolist(), amdp.dst.tolist())) == moved
+
+
+def catcher_like():
+    """Abstract states 0 (paddle under the fruit), 1 (middle), 2 (against the wall): −1 a move, +1 a catch;
+    in 2 the episode sometimes ends (the last life lost, −6 on that step) and sometimes goes on to 1."""
+    src = np.array([2, 1, 0, 1, 2, 2])
+    dst = np.array([1, 0, 1, 2, 2, 2])
+    reward = np.array([-1.0, -1.0, +1.0, -1.0, -6.0, -6.0])
+    terminal = np.array([False, False, False, False, True, True])
+    return src, dst, reward, terminal
+
+
+def test_end_state_amdp_values_the_end_by_the_terminating_step_and_fixes_no_abstract_state():
+    src, dst, reward, terminal = catcher_like()
+    old = value_iteration(build_amdp(3, src, dst, reward, np.array([1]), terminal_states(3, np.array([2]),
+                                                                                         np.array([True])),
+                                     "mean-return"), 0.9).values
+    assert old[2] == 0.0 and old[2] > old[1]  # the wall above its neighbour: the terminal trap
+    amdp = end_state_amdp(3, src, dst, reward, terminal, np.array([1]))
+    assert amdp.end and amdp.n_states == 4 and amdp.abstract_states == 3 and amdp.goal.tolist() == [0, 0, 0, 1]
+    assert (2, 3) in set(zip(amdp.src.tolist(), amdp.dst.tolist()))  # the wall → END, the step's −6
+    solved = value_iteration(amdp, 0.9)
+    v = solved.values
+    assert len(v) == 3 and len(solved.reaches_goal) == 3  # END's 0 is no abstract state's value
+    assert v[2] < v[1] < v[0]  # the wall is no longer the best place, but the worst
+    assert coverage(amdp)["abstract_states"] == 3 and coverage(amdp)["terminating_transitions"] == 1
+    # stored and loaded, the END state survives
+    assert end_state_amdp(3, src, dst, reward, terminal, np.array([1])).to_arrays()["end"]
+
+
+def test_end_state_revision_sends_a_terminating_step_to_end_and_the_offset_is_zero():
+    src, dst, reward, terminal = catcher_like()
+    keep = ~terminal  # exploration never ended: no way into END yet
+    amdp = end_state_amdp(3, src[keep], dst[keep], reward[keep], terminal[keep], np.array([1]))
+    solved = value_iteration(amdp, 0.9)
+    assert not solved.reaches_goal.any()
+    partition = UniformPartition((0.0,), (3.0,), (3,), ("x",))
+    phi = AMDPPotential(partition, amdp, solved.values, gamma=0.9, reward_mode="mean-return", unseen="worst",
+                        tol=1e-9, revise=True)
+    phi.observe(1, 1, -6.0, 1, terminated=True)  # ended within state 1: an edge 1 → END
+    phi.end_episode()
+    assert (1, 3) in set(zip(phi.amdp.src.tolist(), phi.amdp.dst.tolist())) and len(phi.values) == 3
+    # 0 ⇄ 1 earns −1 + 0.9·1 every two moves, better than ending: V(1) = −0.1 / (1 − 0.81)
+    assert phi.values == pytest.approx([0.1 / 0.19, -0.1 / 0.19, -1.0 - 0.9 * 0.1 / 0.19], abs=1e-6)
+    config = AMDPConfig(reward_mode="mean-return", goal="x0 > 1", termination="end-state")
+    with pytest.raises(AbshapeError, match="without a goal"):
+        config.require_goal("CartPole-v1")
+
+
+def test_end_state_amdp_trains_from_the_automatic_preset_with_nothing_else():
+    from abshape_cli.pipeline.records import Upstream
+    from abshape_cli.pipeline.training import upsa_potential
+    from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
+
+    chosen = apply_settings(automatic_preset("CartPole-v1"), {"amdp.termination": "end-state",
+                                                              "explore.episodes": 20, "explore.episode_share": 0.0})
+    _, upstream = compute_explore(chosen, 3, Upstream(), None, "test")
+    built, upstream = compute_amdp(chosen, 3, upstream, None, "test")
+    assert built.summary["end_state"] and built.summary["terminating_transitions"] > 0
+    _, upstream = compute_solve(chosen, 3, upstream, None, "test")
+    phi = upsa_potential(chosen, upstream)
+    assert phi.offset == 0.0 and len(phi.values) == upstream.explored.partition.n_states
+
+
 # -- Φ's offset and clip -----------------------------------------------------------------------------
 
 
@@ -249,6 +329,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
     "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
 }
 THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
+                    "amdp": {"termination": "states"},
                     "shaping": {"offset": "none", "clip": "none", "interpolate": False}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 

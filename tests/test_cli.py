@@ -50,7 +50,8 @@ def test_goal_and_reward_options_make_a_new_amdp(cli, pipeline):
     other = run_json(cli, "build-amdp", "--explore", explored["id"], "--reward", "step-penalty",
                      "--goal", "position > 0.3 and velocity > 0")
     assert other["id"] != amdp["id"] and other["config"] == {"reward_mode": "step-penalty",
-                                                             "goal": "position > 0.3 and velocity > 0"}
+                                                             "goal": "position > 0.3 and velocity > 0",
+                                                             "termination": "states"}
 
 
 def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):

@@ -3,13 +3,14 @@
 A(s̄) = {s̄' : s̄ → s̄' was observed}; P is deterministic; the reward of an abstract transition is either
 a step penalty of −1 (Puddle World, Catcher) or the mean ground reward accumulated over it (Mountain
 Car, §4.6.4). Goal states are given by a mask (a predicate on abstract-state centres, §4.2.4), or, in a
-goal-free AMDP (ours), are the abstract states in which the task terminated (:func:`terminal_states`).
+goal-free AMDP (ours), are the abstract states in which the task terminated (:func:`terminal_states`), or
+are one added END state that the task's terminating steps lead to (:func:`end_state_amdp`).
 The AMDP is stored as an edge list sorted by source: ``src``, ``dst``, ``reward``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,25 +35,39 @@ class AMDP:
     (``mean-return``, Chapter 3's AMDPs), the mean |ground reward| accumulated over an observed abstract
     transition for a ``step-penalty`` AMDP; nan in an AMDP stored before it was recorded. ``shaping.scale
     = auto`` multiplies V by it (docs/upsa.md)."""
+    end: bool = False
+    """True when the last state (index ``n_states − 1``) is the END state of :func:`end_state_amdp`, not an
+    abstract state of the partition: the partition's states are the first :attr:`abstract_states`."""
+
+    @property
+    def abstract_states(self) -> int:
+        """The partition's abstract states: ``n_states`` less the END state, if there is one."""
+        return self.n_states - self.end
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"n_states": np.array(self.n_states), "src": self.src, "dst": self.dst,
-                "reward": self.reward, "goal": self.goal, "seen": self.seen, "reward_unit": np.array(self.reward_unit)}
+                "reward": self.reward, "goal": self.goal, "seen": self.seen, "reward_unit": np.array(self.reward_unit),
+                "end": np.array(self.end)}
 
     @classmethod
     def from_arrays(cls, arrays) -> AMDP:
         unit = float(arrays["reward_unit"]) if "reward_unit" in arrays else float("nan")
         return cls(n_states=int(arrays["n_states"]), src=arrays["src"], dst=arrays["dst"],
-                   reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"], reward_unit=unit)
+                   reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"], reward_unit=unit,
+                   end="end" in arrays and bool(arrays["end"]))
 
 
 def build_amdp(
     n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.ndarray, starts: np.ndarray,
     goal: np.ndarray, reward_mode: str,
 ) -> AMDP:
-    """Aggregate observed transitions (one row per occurrence) into the AMDP's edges."""
+    """Aggregate observed transitions (one row per occurrence) into the AMDP's edges. A row whose step stayed
+    in one abstract state (an exploration records the step that terminates an episode wherever it lands)
+    is no abstract transition and is left out."""
     if reward_mode not in REWARD_MODES:
         raise ValueError(f"Expect reward_mode in {REWARD_MODES}, actually: {reward_mode!r}")
+    moved = src != dst
+    src, dst, reward = src[moved], dst[moved], reward[moved]
     keys, inverse = np.unique(src * n_states + dst, return_inverse=True)
     if reward_mode == "mean-return":
         edge_reward = np.bincount(inverse, weights=reward, minlength=len(keys)) / np.bincount(inverse)
@@ -91,6 +106,30 @@ def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: 
     return mask
 
 
+def end_state_amdp(n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.ndarray, terminal: np.ndarray,
+                   starts: np.ndarray) -> AMDP:
+    """A goal-free AMDP in which termination is an abstract action (ours, docs/upsa.md): the ``n_states``
+    abstract states and one END state (index ``n_states``), absorbing with V = 0, the only goal. Every step
+    that terminated an exploration episode (``terminal``) is an abstract transition from the abstract state
+    it was taken in to END, with the ground reward accumulated in that state up to and including the step;
+    the state the terminal observation fell in is not entered. Rewards are the task's own (``mean-return``).
+
+    Unlike :func:`terminal_states` no abstract state is fixed at 0: a state where episodes sometimes end
+    keeps the value of its other exits, and ending is worth what the terminating step paid (a lost life, a
+    crash, a landing), so that where returns are negative the states where the task ends are not Φ's top.
+
+    Example:
+        >>> a = end_state_amdp(2, np.array([0, 1]), np.array([1, 1]), np.array([-1.0, -5.0]),
+        ...                    np.array([False, True]), np.array([0]))
+        >>> a.n_states, a.dst.tolist(), a.reward.tolist(), a.goal.tolist()
+        (3, [1, 2], [-1.0, -5.0], [False, False, True])
+    """
+    goal = np.zeros(n_states + 1, dtype=bool)
+    goal[n_states] = True
+    successor = np.where(np.asarray(terminal, dtype=bool), n_states, dst)
+    return replace(build_amdp(n_states + 1, src, successor, reward, starts, goal, "mean-return"), end=True)
+
+
 def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:
     """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision).
 
@@ -101,21 +140,25 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> 
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
     return AMDP(n_states=amdp.n_states, src=keys // amdp.n_states, dst=keys % amdp.n_states,
-                reward=rewards, goal=amdp.goal, seen=amdp.seen, reward_unit=amdp.reward_unit)
+                reward=rewards, goal=amdp.goal, seen=amdp.seen, reward_unit=amdp.reward_unit, end=amdp.end)
 
 
 def coverage(amdp: AMDP) -> dict:
-    """How much of the abstract state space exploration saw: report it with every AMDP (docs/readings.md)."""
+    """How much of the abstract state space exploration saw: report it with every AMDP (docs/readings.md).
+    An END state counts among the goal states, not among the abstract states."""
     has_exit = np.zeros(amdp.n_states, dtype=bool)
     has_exit[amdp.src] = True
     reached_goals = amdp.goal & amdp.seen
+    seen = amdp.seen[:amdp.abstract_states]
     return {
-        "abstract_states": amdp.n_states,
-        "states_seen": int(amdp.seen.sum()),
-        "fraction_seen": float(amdp.seen.mean()),
+        "abstract_states": amdp.abstract_states,
+        "states_seen": int(seen.sum()),
+        "fraction_seen": float(seen.mean()),
         "abstract_transitions": int(len(amdp.src)),
         "goal_states": int(amdp.goal.sum()),
         "goal_states_reached": int(reached_goals.sum()),
         "dead_ends": int((amdp.seen & ~has_exit & ~amdp.goal).sum()),
         "reward_unit": amdp.reward_unit,
+        **({"end_state": True, "terminating_transitions": int((amdp.dst == amdp.n_states - 1).sum())}
+           if amdp.end else {}),
     }

@@ -3,7 +3,9 @@
 In the current *exploration state* (a coarse partition) the agent takes the action it has chosen least
 often there, ε-greedy, ties broken at random, and repeats it ``action_repeat`` ground steps (our reading
 of Table 4.1's "Action Rep.", docs/readings.md). Every change of *abstract state* (the fine AMDP partition)
-s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entered and the number of steps.
+s̄ → s̄' is recorded with the ground reward accumulated since s̄ was entered and the number of steps, and
+so is the step that terminates an episode, whether or not it changes the abstract state (flagged
+``terminal``: an AMDP in which termination is an abstract action reads it).
 
 It runs a fixed number of episodes (Table 4.1), or, given a :class:`CoverageStop` (ours, docs/upsa.md),
 stops as soon as the goal abstract states have been entered often enough and the abstract states seen have
@@ -47,6 +49,11 @@ class Exploration(NamedTuple):
     """Abstract state of each episode's last observation, int64 (n_episodes,): with ``episode_terminated``
     it says where the task ends, which a goal-free AMDP takes as its terminal abstract states. Empty in an
     exploration stored before it was recorded (:meth:`from_arrays`); :attr:`has_episode_ends` tells."""
+    terminal: np.ndarray = np.empty(0, dtype=bool)
+    """True on the row of the step that terminated an episode, bool (n_transitions,); that row's ``dst`` equals
+    its ``src`` where the step stayed in one abstract state (no change of abstract state, so no abstract
+    transition: :func:`~abshape_cli.abstraction.amdp.build_amdp` drops such rows). Empty in an exploration
+    stored before it was recorded; :attr:`has_terminal_rows` tells."""
 
     @classmethod
     def from_arrays(cls, arrays) -> Exploration:
@@ -58,6 +65,11 @@ class Exploration(NamedTuple):
     def has_episode_ends(self) -> bool:
         """True when ``episode_end`` holds one abstract state per episode."""
         return len(self.episode_end) == len(self.starts)
+
+    @property
+    def has_terminal_rows(self) -> bool:
+        """True when ``terminal`` flags every row."""
+        return len(self.terminal) == len(self.src)
 
 
 @dataclass(frozen=True)
@@ -99,7 +111,7 @@ def explore(
     rng = random.Random(seed)
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
-    src, dst, reward, steps = [], [], [], []
+    src, dst, reward, steps, terminal = [], [], [], [], []
     starts, ends, returns, lengths, times, terminated_flags = [], [], [], [], [], []
     z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
     seen = bytearray(partition.n_states)  # coverage, for the stop rule
@@ -130,14 +142,18 @@ def explore(
                 acc_reward += float(r)
                 acc_steps += 1
                 z_next = z_of(obs)
-                if z_next != z:
+                changed = z_next != z
+                if changed or terminated:
                     src.append(z)
                     dst.append(z_next)
                     reward.append(acc_reward)
                     steps.append(acc_steps)
+                    terminal.append(terminated)
                     ep_return += acc_reward
                     ep_length += acc_steps
-                    acc_reward, acc_steps, z = 0.0, 0, z_next
+                    acc_reward, acc_steps = 0.0, 0
+                if changed:
+                    z = z_next
                     if not seen[z]:
                         seen[z], n_seen = 1, n_seen + 1
                     goal_visits += is_goal[z]
@@ -160,6 +176,7 @@ def explore(
         starts=np.array(starts, dtype=np.int64), episode_return=np.array(returns, dtype=np.float64),
         episode_length=np.array(lengths, dtype=np.int64), episode_time=np.array(times, dtype=np.float64),
         episode_terminated=np.array(terminated_flags, dtype=bool), episode_end=np.array(ends, dtype=np.int64),
+        terminal=np.array(terminal, dtype=bool),
     )
 
 

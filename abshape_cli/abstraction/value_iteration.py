@@ -34,9 +34,10 @@ from abshape_cli.config import UNSEEN_RULES
 
 class VIResult(NamedTuple):
     values: np.ndarray
-    """V over all abstract states, float64 (n_states,), after the rules above: every entry finite."""
+    """V over the partition's abstract states, float64 (:attr:`AMDP.abstract_states`,), after the rules above:
+    every entry finite. An END state's value is 0 and is left out."""
     reaches_goal: np.ndarray
-    """bool (n_states,): the state has a path to a goal in the AMDP (its value is not a rule's)."""
+    """bool (abstract_states,): the state has a path to a goal in the AMDP (its value is not a rule's)."""
     iterations: int
     residual: float
     """The largest rise of a finite value in the last sweep that changed anything."""
@@ -50,8 +51,8 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     """Solve ``amdp``; ``grid`` is the partition's bins per dimension, which ``unseen="nearest"`` needs."""
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
-    if unseen == "nearest" and (grid is None or int(np.prod(grid)) != amdp.n_states):
-        raise ValueError(f"Expect a grid of {amdp.n_states} states for unseen='nearest', actually: {grid}")
+    if unseen == "nearest" and (grid is None or int(np.prod(grid)) != amdp.abstract_states):
+        raise ValueError(f"Expect a grid of {amdp.abstract_states} states for unseen='nearest', actually: {grid}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"Expect 0 < gamma <= 1, actually: {gamma}")
     t0 = time.perf_counter()
@@ -95,10 +96,12 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     finite = values[reaches_goal & ~fixed]
     worst = float(finite.min()) if len(finite) else 0.0
     values[~reaches_goal] = worst
+    k = amdp.abstract_states  # an END state's 0 is no abstract state's value
+    values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.seen[:k]
     if unseen == "zero":
-        values[~amdp.seen & ~reaches_goal] = 0.0
+        values[~seen & ~reaches_goal] = 0.0
     elif unseen == "nearest" and grid is not None:
-        values = fill_nearest(values, amdp.seen | reaches_goal, grid)
+        values = fill_nearest(values, seen | reaches_goal, grid)
     return VIResult(values=values, reaches_goal=reaches_goal, iterations=iterations, residual=residual,
                     seconds=time.perf_counter() - t0, worst=worst)
 

@@ -103,7 +103,8 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
                                f"the AMDP was built from; solve {a.stage_id} has none (a Flag Collection AMDP): use "
                                "--set shaping.offset=none --set shaping.clip=none")
         e = explored.exploration
-        offset = potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
+        # an END-state AMDP's episodes end in END, whose V is 0: the offset the rule gives is 0 by construction
+        offset = 0.0 if a.amdp.end else potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
         bounds = potential_clip(e.episode_return, shaping.clip)
     return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
                          unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,

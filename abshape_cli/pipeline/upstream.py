@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from abshape_cli.abstraction.amdp import build_amdp, coverage, terminal_states
+from abshape_cli.abstraction.amdp import build_amdp, coverage, end_state_amdp, terminal_states
 from abshape_cli.abstraction.bounds import resolve_bounds
 from abshape_cli.abstraction.exploration import CoverageStop, explore
 from abshape_cli.abstraction.goal import goal_mask, parse_goal
@@ -98,7 +98,8 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
                               "time_s": result.episode_time, "env_steps": np.cumsum(result.episode_length),
                               "terminated": result.episode_terminated}),
         summary={"episodes": len(result.episode_return), "episode_budget": cfg.episodes, "stop": cfg.stop,
-                 "abstract_transitions_observed": int(len(result.src)), "abstract_states_seen": int(seen.sum()),
+                 "abstract_transitions_observed": int((result.src != result.dst).sum()),
+                 "abstract_states_seen": int(seen.sum()),
                  "fraction_seen": float(seen.mean()), "seconds": duration,
                  "env_steps": int(result.episode_length.sum()), "goal_episodes": int(result.episode_terminated.sum()),
                  "steps_per_s": float(result.episode_length.sum() / duration),
@@ -116,16 +117,23 @@ def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: R
     cfg, explored = preset.amdp, upstream.need("explored")
     t0 = time.perf_counter()
     partition, exploration = explored.partition, explored.exploration
-    if goal is None and cfg.goal_free:  # the task's own ends (ours): where exploration episodes terminated
-        if not exploration.has_episode_ends:
-            raise AbshapeError(f"exploration {explored.stage_id} was stored before the abstract state of each "
-                               "episode's end was recorded, which an AMDP without a goal needs; re-explore "
+    e = exploration
+    if goal is None and cfg.goal_free and cfg.termination == "end-state":  # termination as an abstract action (ours)
+        if not e.has_terminal_rows:
+            raise AbshapeError(f"exploration {explored.stage_id} was stored before the steps that terminated its "
+                               "episodes were recorded, which amdp.termination=end-state needs; re-explore "
                                "(explore --force)")
-        goal = terminal_states(partition.n_states, exploration.episode_end, exploration.episode_terminated)
-    elif goal is None:
-        goal = goal_mask(cfg.goal, partition.names, partition.centres())
-    amdp = build_amdp(partition.n_states, exploration.src, exploration.dst, exploration.reward,
-                      exploration.starts, goal, cfg.reward_mode)
+        amdp = end_state_amdp(partition.n_states, e.src, e.dst, e.reward, e.terminal, e.starts)
+    else:
+        if goal is None and cfg.goal_free:  # the task's own ends (ours): where exploration episodes terminated
+            if not e.has_episode_ends:
+                raise AbshapeError(f"exploration {explored.stage_id} was stored before the abstract state of each "
+                                   "episode's end was recorded, which an AMDP without a goal needs; re-explore "
+                                   "(explore --force)")
+            goal = terminal_states(partition.n_states, e.episode_end, e.episode_terminated)
+        elif goal is None:
+            goal = goal_mask(cfg.goal, partition.names, partition.centres())
+        amdp = build_amdp(partition.n_states, e.src, e.dst, e.reward, e.starts, goal, cfg.reward_mode)
     summary = coverage(amdp)
     if not summary["goal_states_reached"]:
         summary["warnings"] = [("no exploration episode terminated: the AMDP has no terminal state, and its values "
@@ -169,7 +177,7 @@ def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstr
         artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
         summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
                  "worst_value": result.worst,
-                 "seen_states_reaching_goal": int((result.reaches_goal & built.amdp.seen).sum())},
+                 "seen_states_reaching_goal": int((result.reaches_goal & built.amdp.seen[:len(result.values)]).sum())},
         duration_s=result.seconds,
     )
     abstraction = Abstraction(stage_id, built.partition, built.amdp, result.values, cfg, built.reward_mode)

@@ -67,6 +67,8 @@ class AMDPPotential:
         return float(weight @ self._array[index])
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
+        if terminated and self.amdp.end:  # the task ended: in an END-state AMDP that is the move into END
+            z_next = self.amdp.n_states - 1
         if self.revise and z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
 

@@ -67,27 +67,27 @@ def diagnose(chosen, seed: int) -> dict:
     phi = np.asarray(potential.values)
     n = partition.n_states
     ends = terminal_states(n, result.episode_end, result.episode_terminated)
-    goal = amdp.goal
+    goal, seen = amdp.goal[:n], amdp.seen[:n]  # the partition's states (an END state is none of them)
     terminated = result.episode_terminated
     end_phi = phi[result.episode_end[terminated]]
     strict, plateau = local_maxima(phi, partition.bins, goal | ends)
-    seen_strict, _ = local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, goal | ends | ~amdp.seen)
+    seen_strict, _ = local_maxima(np.where(seen, phi, -np.inf), partition.bins, goal | ends | ~seen)
     # terminal states that are maxima of Φ, and how often entering one ended the episode: near 1 where the
     # task ends at a place (a goal, a fall), low where it ends for a reason the state does not show (Catcher's
     # lives running out while the paddle rests against a wall), which makes that place a trap
-    peak = np.logical_or(*local_maxima(np.where(amdp.seen, phi, -np.inf), partition.bins, ~amdp.seen)) & ends
+    peak = np.logical_or(*local_maxima(np.where(seen, phi, -np.inf), partition.bins, ~seen)) & ends
     entries = np.bincount(np.concatenate([result.dst, result.starts]), minlength=n)
     share = np.bincount(result.episode_end[terminated], minlength=n) / np.maximum(entries, 1)
     return {
         "seed": seed, "bins": list(partition.bins), "bounds": explored.summary.get("bounds", {}).get("source"),
         "low": [round(x, 3) for x in partition.low], "high": [round(x, 3) for x in partition.high],
-        "states_seen": int(amdp.seen.sum()), "states": n, "terminal_states": int(ends.sum()),
-        "goal_states_reached": int((goal & amdp.seen).sum()),
+        "states_seen": int(seen.sum()), "states": n, "terminal_states": int(ends.sum()),
+        "goal_states_reached": int((goal & seen).sum()),
         "reach_goal": solved_out.summary["seen_states_reaching_goal"],
         "episodes_terminated": int(terminated.sum()), "episodes": len(terminated),
         "explore_return_mean": float(result.episode_return.mean()),
         "scale": potential.scale, "offset": potential.offset, "phi_min": float(phi.min()), "phi_max": float(phi.max()),
-        "phi_seen_min": float(phi[amdp.seen].min()), "phi_seen_max": float(phi[amdp.seen].max()),
+        "phi_seen_min": float(phi[seen].min()), "phi_seen_max": float(phi[seen].max()),
         "termination_shaping_mean": float(-chosen.shaping.omega * end_phi.mean()) if len(end_phi) else None,
         "local_maxima_strict": int(strict.sum()), "local_maxima_plateau": int(plateau.sum()),
         "local_maxima_seen_strict": int(seen_strict.sum()), "terminal_maxima": int(peak.sum()),
