@@ -168,25 +168,40 @@ def evaluations(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return frame.index.to_numpy()[ran].astype(int) + 1, values[ran]
 
 
+def pretraining_episodes(store: RunStore, explore: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The episodes a run's chain played before its training, in order: the random episodes that measured
+    the partition's bounds (their cost, recorded in the exploration's summary) and the exploration's own.
+    (returns, cumulative environment steps at each one's end, seconds since the first began); empty
+    without an exploration stage."""
+    if explore is None:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    bounds = (explore.get("summary") or {}).get("bounds") or {}
+    frame = metrics_frame(store, explore["id"])
+    b_returns = np.asarray(bounds.get("episode_return", []), dtype=float)
+    b_steps = np.cumsum(np.asarray(bounds.get("episode_length", []), dtype=float))
+    b_seconds = np.asarray(bounds.get("episode_time", []), dtype=float)
+    b_total, b_time = (b_steps[-1], b_seconds[-1]) if len(b_steps) else (0.0, 0.0)
+    if frame.empty:
+        return b_returns, b_steps, b_seconds
+    return (np.concatenate([b_returns, frame["return"].to_numpy(dtype=float)]),
+            np.concatenate([b_steps, b_total + _env_steps(frame)]),
+            np.concatenate([b_seconds, b_time + frame["time_s"].to_numpy(dtype=float)]))
+
+
 def run_curve(store: RunStore, train: dict, label: str) -> RunCurve:
     """A training run's curve: its episodes, and before them its upstream stages' cost: their seconds
-    and, of an exploration stage, its episodes and environment steps (its ``env_steps`` summary)."""
+    and the episodes and environment steps they played (:func:`pretraining_episodes`)."""
     m = metrics_frame(store, train["id"])
     stages = upstream(store, train)
-    explore = next((s for s in stages if s["kind"] == "explore"), None)
-    frame = metrics_frame(store, explore["id"]) if explore else pd.DataFrame()
-    explore_steps = _env_steps(frame) if not frame.empty else np.zeros(0)
-    offset_steps = (explore.get("summary") or {}).get("env_steps") if explore else 0
-    if offset_steps is None:
-        offset_steps = float(explore_steps[-1]) if len(explore_steps) else 0.0
+    explore_returns, explore_steps, explore_seconds = pretraining_episodes(
+        store, next((s for s in stages if s["kind"] == "explore"), None))
     eval_episodes, eval_returns = evaluations(m)
     return RunCurve(env=train["config"]["env"], label=label, seed=train["seed"],
                     returns=m["return"].to_numpy(dtype=float), steps=_env_steps(m),
                     seconds=m["time_s"].to_numpy(dtype=float),
-                    explore_returns=frame["return"].to_numpy(dtype=float) if not frame.empty else np.zeros(0),
-                    explore_steps=explore_steps,
-                    explore_seconds=frame["time_s"].to_numpy(dtype=float) if not frame.empty else np.zeros(0),
-                    offset_steps=float(offset_steps), offset_seconds=float(sum(s["duration_s"] for s in stages)),
+                    explore_returns=explore_returns, explore_steps=explore_steps, explore_seconds=explore_seconds,
+                    offset_steps=float(explore_steps[-1]) if len(explore_steps) else 0.0,
+                    offset_seconds=float(sum(s["duration_s"] for s in stages)),
                     upstream=bool(stages), eval_episodes=eval_episodes, eval_returns=eval_returns)
 
 
@@ -352,15 +367,10 @@ LOWER_IS_BETTER = frozenset(THRESHOLD_SCORE)
 
 
 def _offset_steps(store: RunStore, run: dict) -> float:
-    """The environment steps a run's chain spent before its training: its exploration's (or rollouts')."""
+    """The environment steps a run's chain spent before its training (:func:`pretraining_episodes`)."""
     explore = next((s for s in upstream(store, run) if s["kind"] == "explore"), None)
-    if explore is None:
-        return 0.0
-    steps = (explore.get("summary") or {}).get("env_steps")
-    if steps is None:
-        frame = metrics_frame(store, explore["id"])
-        steps = float(_env_steps(frame)[-1]) if not frame.empty else 0.0
-    return float(steps)
+    _, steps, _ = pretraining_episodes(store, explore)
+    return float(steps[-1]) if len(steps) else 0.0
 
 
 def run_scores(store: RunStore, run: dict, threshold: float | None = None) -> dict[str, float]:

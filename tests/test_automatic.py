@@ -35,7 +35,10 @@ def test_lunar_lander_declared_bounds_leave_most_bins_empty_and_auto_replaces_th
         assert chosen[i] < declared[i] / cfg.bounds_ratio
     assert record["source"][6:] == ["declared", "declared"]  # the leg contacts' 0 … 1 is what they visit
     # most of the declared velocity bins would hold nothing a random episode visits
-    states = observed_states(gym.make("LunarLander-v3"), episodes=5, seed=100, action_repeat=cfg.action_repeat)
+    states, cost = observed_states(gym.make("LunarLander-v3"), episodes=5, seed=100, action_repeat=cfg.action_repeat)
+    # what measuring the bounds cost is recorded, and it is what those episodes played
+    assert record["observed_steps"] == sum(cost.lengths) == len(states) - 5 and len(record["episode_return"]) == 5
+    assert record["episode_return"] == cost.returns and all(r < 0 for r in cost.returns)  # random landers crash
     declared_bins = np.floor((states[:, 2] + 10.0) / 20.0 * 10).astype(int)
     assert len(np.unique(declared_bins)) <= 4  # of 10
 
@@ -44,7 +47,8 @@ def test_declared_rule_is_exactly_the_old_resolution():
     cartpole = dataclasses.replace(task_preset("CartPole-v1").explore, bounds="declared")
     assert not cartpole.bounded  # its velocities are unbounded
     (low, high), record = resolve_bounds(cartpole, 3, gym.make("CartPole-v1"))
-    seen_low, seen_high = observed_range(gym.make("CartPole-v1"), episodes=cartpole.range_episodes, seed=3)
+    seen_low, seen_high, cost = observed_range(gym.make("CartPole-v1"), episodes=cartpole.range_episodes, seed=3)
+    assert record["observed_steps"] == sum(cost.lengths) and cost.returns == [float(n) for n in cost.lengths]
     assert low == (cartpole.low[0], float(seen_low[1]), cartpole.low[2], float(seen_low[3]))
     assert high == (cartpole.high[0], float(seen_high[1]), cartpole.high[2], float(seen_high[3]))
     assert record["source"] == ["declared", "observed", "declared", "observed"]

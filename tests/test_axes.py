@@ -126,9 +126,9 @@ def test_a_method_keeps_its_colour_in_every_figure(tmp_path):
 
 
 def test_results_read_a_store_into_curves_and_statistics(tmp_path):
-    """Through the store: UPSA's exploration steps (its stage's ``env_steps`` summary) and seconds are
-    its offset; evaluation returns (stored only where an evaluation ran) become the curve's and the
-    statistics' final and best evaluation."""
+    """Through the store: UPSA's exploration steps, after the random episodes that measured its bounds
+    (recorded in the exploration's summary), and its seconds are its offset; evaluation returns (stored only
+    where an evaluation ran) become the curve's and the statistics' final and best evaluation."""
     from abshape_cli.results import draw_evaluation, group_runs, group_statistics, run_curve
     from registry import RunStore
 
@@ -142,7 +142,10 @@ def test_results_read_a_store_into_curves_and_statistics(tmp_path):
                 store.add_metrics(explore, [{"step": i, "key": k, "value": v} for i in range(4) for k, v in
                                             (("return", -200.0), ("time_s", 0.1 * (i + 1)),
                                              ("env_steps", 200 * (i + 1)))])
-                store.finish(explore, summary={"env_steps": 800}, duration_s=0.4)
+                bounds = {"rule": "auto", "source": ["observed"], "observed_steps": 300,
+                          "episode_return": [-100.0, -200.0], "episode_length": [100, 200],
+                          "episode_time": [0.01, 0.03]}
+                store.finish(explore, summary={"env_steps": 800, "bounds": bounds}, duration_s=0.4)
                 parents = [explore]
             sid = store.start("train", {"method": method, "env": ENV, "seed": seed}, parents, seed=seed)
             rows = []
@@ -156,8 +159,13 @@ def test_results_read_a_store_into_curves_and_statistics(tmp_path):
             store.finish(sid, duration_s=0.8)
             runs.append(store.get(sid))
     upsa = run_curve(store, runs[3], "upsa")
-    assert upsa.offset_steps == 800 and upsa.offset_seconds == pytest.approx(0.4) and upsa.upstream
-    assert list(upsa.explore_steps) == [200, 400, 600, 800]
+    assert upsa.offset_steps == 1100 and upsa.offset_seconds == pytest.approx(0.4) and upsa.upstream
+    assert list(upsa.explore_steps) == [100, 300, 500, 700, 900, 1100]
+    assert list(upsa.explore_returns[:3]) == [-100.0, -200.0, -200.0]
+    assert upsa.explore_seconds == pytest.approx([0.01, 0.03, 0.13, 0.23, 0.33, 0.43])
+    from abshape_cli.results import run_scores
+    never = run_scores(store, runs[3], threshold=1000.0)  # never reached: every step counts, the bounds' too
+    assert never["steps_to_threshold"] == 1100 + 20 * 200 and never["reached"] == 0
     assert list(upsa.eval_episodes) == [5, 10, 15, 20] and list(upsa.eval_returns) == [-146.0, -141.0, -136.0, -131.0]
     assert run_curve(store, runs[0], "dqn").offset_steps == 0
     groups = group_runs(runs)

@@ -23,39 +23,47 @@ bins before the edge bins (which take every value outside) absorb them.
 
 from __future__ import annotations
 
+import time
 from typing import cast
 
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.abstraction.exploration import observed_range
+from abshape_cli.abstraction.exploration import RandomEpisodes, observed_range
 from abshape_cli.config import ExploreConfig
 
 Bounds = tuple[tuple[float, ...], tuple[float, ...]]
 
 
-def observed_states(env: gym.Env, *, episodes: int, seed: int, action_repeat: int = 1) -> np.ndarray:
+def observed_states(env: gym.Env, *, episodes: int, seed: int,
+                    action_repeat: int = 1) -> tuple[np.ndarray, RandomEpisodes]:
     """Every observation of ``episodes`` episodes of uniformly random actions, each held for
-    ``action_repeat`` steps (as the exploration holds its actions), float64 (n_steps, d)."""
+    ``action_repeat`` steps (as the exploration holds its actions), float64 (n_steps, d), and what those
+    episodes cost."""
     env.action_space.seed(seed)
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     rng = np.random.default_rng(seed)
     states = []
+    cost, t0 = RandomEpisodes([], [], []), time.perf_counter()
     obs, _ = env.reset(seed=seed)
     for episode in range(episodes):
         if episode:
             obs, _ = env.reset()
         states.append(np.asarray(obs, dtype=np.float64))
-        done = False
+        done, ep_return, ep_length = False, 0.0, 0
         while not done:
             action = int(rng.integers(n_actions))
             for _ in range(action_repeat):
-                obs, _, terminated, truncated, _ = env.step(action)
+                obs, reward, terminated, truncated, _ = env.step(action)
                 states.append(np.asarray(obs, dtype=np.float64))
+                ep_return, ep_length = ep_return + float(reward), ep_length + 1
                 done = terminated or truncated
                 if done:
                     break
-    return np.stack(states)
+        cost.returns.append(ep_return)
+        cost.lengths.append(ep_length)
+        cost.times.append(time.perf_counter() - t0)
+    return np.stack(states), cost
 
 
 def robust_range(states: np.ndarray, *, quantile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -103,8 +111,9 @@ def choose_bounds(declared_low: tuple[float | None, ...], declared_high: tuple[f
 
 def resolve_bounds(cfg: ExploreConfig, seed: int, env: gym.Env) -> tuple[Bounds, dict]:
     """The partition's bounds for ``cfg`` (``cfg.bounds``, module docstring), measured on ``env`` where a
-    rule needs observed states, and a record of the choice for the exploration's summary: the rule and,
-    per dimension, which bound was taken.
+    rule needs observed states, and a record of the choice for the exploration's summary: the rule, per
+    dimension which bound was taken, and where random episodes were run what they cost
+    (:meth:`RandomEpisodes.record`: their steps count on a comparison's steps axis).
 
     ``declared`` computes exactly what the thesis's presets always got: the declared box, untouched when
     every dimension has both bounds; otherwise the raw smallest and largest values of ``range_episodes``
@@ -113,16 +122,16 @@ def resolve_bounds(cfg: ExploreConfig, seed: int, env: gym.Env) -> tuple[Bounds,
         if cfg.bounded:
             bounds = (tuple(cast(float, b) for b in cfg.low), tuple(cast(float, b) for b in cfg.high))
             return bounds, {"rule": "declared", "source": ["declared"] * len(cfg.low)}
-        seen_low, seen_high = observed_range(env, episodes=cfg.range_episodes, seed=seed)
+        seen_low, seen_high, cost = observed_range(env, episodes=cfg.range_episodes, seed=seed)
         low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
         high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
         high = tuple(h if h > lo else lo + 1.0 for lo, h in zip(low, high))
         unbounded = ["observed" if lo is None or hi is None else "declared" for lo, hi in zip(cfg.low, cfg.high)]
-        return (low, high), {"rule": "declared", "source": unbounded}
-    states = observed_states(env, episodes=cfg.range_episodes, seed=seed, action_repeat=cfg.action_repeat)
+        return (low, high), {"rule": "declared", "source": unbounded, **cost.record()}
+    states, cost = observed_states(env, episodes=cfg.range_episodes, seed=seed, action_repeat=cfg.action_repeat)
     seen_low, seen_high = robust_range(states, quantile=cfg.bounds_quantile, margin=cfg.bounds_margin)
     bounds, source = choose_bounds(cfg.low, cfg.high, seen_low, seen_high, rule=cfg.bounds, ratio=cfg.bounds_ratio)
     low, high = bounds
     if any(h <= lo for lo, h in zip(low, high)):  # a declared side beyond the observed other side
         bounds, source = choose_bounds(cfg.low, cfg.high, seen_low, seen_high, rule="observed", ratio=cfg.bounds_ratio)
-    return bounds, {"rule": cfg.bounds, "source": list(source), "observed_steps": int(len(states))}
+    return bounds, {"rule": cfg.bounds, "source": list(source), **cost.record()}

@@ -180,18 +180,39 @@ def explore(
     )
 
 
-def observed_range(env: gym.Env, *, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+class RandomEpisodes(NamedTuple):
+    """What the random episodes that measure the bounds cost: environment steps a shaped run spends before
+    its exploration, which a comparison on the steps axis counts (:meth:`record` goes into the exploration's
+    summary)."""
+
+    returns: list[float]
+    lengths: list[int]
+    times: list[float]
+    """Seconds since the first of them began, at the end of each."""
+
+    def record(self) -> dict:
+        return {"observed_steps": int(sum(self.lengths)), "episode_return": self.returns,
+                "episode_length": self.lengths, "episode_time": self.times}
+
+
+def observed_range(env: gym.Env, *, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray, RandomEpisodes]:
     """The smallest and largest value of each observation dimension over ``episodes`` episodes of
-    uniformly random actions: the bounds of a dimension the observation space leaves unbounded."""
+    uniformly random actions (the bounds of a dimension the observation space leaves unbounded), and what
+    those episodes cost."""
     env.action_space.seed(seed)
     obs, _ = env.reset(seed=seed)
     low = high = np.asarray(obs, dtype=np.float64)
+    cost, t0 = RandomEpisodes([], [], []), time.perf_counter()
     for _ in range(episodes):
-        done = False
+        done, ep_return, ep_length = False, 0.0, 0
         while not done:
-            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
             low, high = np.minimum(low, obs), np.maximum(high, obs)
+            ep_return, ep_length = ep_return + float(reward), ep_length + 1
             done = terminated or truncated
+        cost.returns.append(ep_return)
+        cost.lengths.append(ep_length)
+        cost.times.append(time.perf_counter() - t0)
         obs, _ = env.reset()
         low, high = np.minimum(low, obs), np.maximum(high, obs)
-    return low, high
+    return low, high, cost

@@ -46,7 +46,7 @@ from abshape_cli.pipeline.stages import train_stage
 from abshape_cli.presets import PRESETS, automatic_preset, preset
 from abshape_cli.report.curves import mean_ci
 from abshape_cli.report.statistics import difference, iqm, probability_of_improvement, trailing_means
-from abshape_cli.results import draw_groups, metrics_frame, plotted_groups
+from abshape_cli.results import draw_groups, metrics_frame, plotted_groups, pretraining_episodes
 from abshape_cli.store import env_name, existing_store, open_store
 from machine import describe
 from quick import add_executor, add_quick, add_settings, add_tables_from, outputs, pick, tiny_control, train_all
@@ -98,23 +98,23 @@ def requests(task: str, learners: list[str], quick: bool, settings: dict | None 
 ZOO_TASKS = ("MountainCar-v0", "Acrobot-v1", "CartPole-v1", "LunarLander-v3")
 
 
-def exploration_of(store, run: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The (returns, lengths) of the exploration a shaped run's chain began with; empty for an unshaped run."""
+def pretraining_of(store, run: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The (returns, cumulative steps) of the episodes a shaped run's chain played before training: the
+    random episodes that measured its bounds, then its exploration; empty for an unshaped run."""
     stage = run
     while stage["parents"]:
         stage = store.get(stage["parents"][0])
-    if stage["kind"] != "explore":
-        return np.zeros(0), np.zeros(0)
-    frame = metrics_frame(store, stage["id"])
-    return frame["return"].to_numpy(), frame["length"].to_numpy()
+    returns, steps, _ = pretraining_episodes(store, stage if stage["kind"] == "explore" else None)
+    return returns, steps
 
 
 def per_seed(store, run: dict, threshold: float) -> dict:
-    """One run's curve on the steps axis (exploration first) and its scores but the area (:func:`areas`)."""
+    """One run's curve on the steps axis (bounds' episodes and exploration first) and its scores but the
+    area (:func:`areas`)."""
     frame = metrics_frame(store, run["id"])
     returns, lengths = frame["return"].to_numpy(), frame["length"].to_numpy()
-    explore_returns, explore_lengths = exploration_of(store, run)
-    offset = float(explore_lengths.sum())
+    explore_returns, explore_steps = pretraining_of(store, run)
+    offset = float(explore_steps[-1]) if len(explore_steps) else 0.0
     steps = offset + np.cumsum(lengths)
     means = trailing_means(returns, WINDOW)
     reached = np.flatnonzero(means >= threshold)
@@ -126,7 +126,7 @@ def per_seed(store, run: dict, threshold: float) -> dict:
             "best_eval": float(evaluations.max()) if len(evaluations) else None,
             "final_eval": float(evaluations[-1]) if len(evaluations) else None,
             "train_seconds": run["summary"]["train_seconds"],
-            "curve": {"steps": np.concatenate([np.cumsum(explore_lengths), steps]).tolist(),
+            "curve": {"steps": np.concatenate([explore_steps, steps]).tolist(),
                       "returns": np.concatenate([explore_returns, returns]).tolist()}}
 
 
