@@ -44,6 +44,11 @@ class AMDP:
         """The partition's abstract states: ``n_states`` less the END state, if there is one."""
         return self.n_states - self.end
 
+    @property
+    def abstract_seen(self) -> np.ndarray:
+        """``seen`` over the partition's abstract states (an END state left out)."""
+        return self.seen[:self.abstract_states]
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"n_states": np.array(self.n_states), "src": self.src, "dst": self.dst,
                 "reward": self.reward, "goal": self.goal, "seen": self.seen, "reward_unit": np.array(self.reward_unit),
@@ -149,7 +154,7 @@ def coverage(amdp: AMDP) -> dict:
     has_exit = np.zeros(amdp.n_states, dtype=bool)
     has_exit[amdp.src] = True
     reached_goals = amdp.goal & amdp.seen
-    seen = amdp.seen[:amdp.abstract_states]
+    seen = amdp.abstract_seen
     return {
         "abstract_states": amdp.abstract_states,
         "states_seen": int(seen.sum()),

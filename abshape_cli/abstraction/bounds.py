@@ -60,9 +60,7 @@ def observed_states(env: gym.Env, *, episodes: int, seed: int,
                 done = terminated or truncated
                 if done:
                     break
-        cost.returns.append(ep_return)
-        cost.lengths.append(ep_length)
-        cost.times.append(time.perf_counter() - t0)
+        cost.add(ep_return, ep_length, t0)
     return np.stack(states), cost
 
 

@@ -190,6 +190,12 @@ class RandomEpisodes(NamedTuple):
     times: list[float]
     """Seconds since the first of them began, at the end of each."""
 
+    def add(self, episode_return: float, length: int, t0: float) -> None:
+        """One more episode, ended now (``t0``: when the first began, ``time.perf_counter()``)."""
+        self.returns.append(episode_return)
+        self.lengths.append(length)
+        self.times.append(time.perf_counter() - t0)
+
     def record(self) -> dict:
         return {"observed_steps": int(sum(self.lengths)), "episode_return": self.returns,
                 "episode_length": self.lengths, "episode_time": self.times}
@@ -210,9 +216,7 @@ def observed_range(env: gym.Env, *, episodes: int, seed: int) -> tuple[np.ndarra
             low, high = np.minimum(low, obs), np.maximum(high, obs)
             ep_return, ep_length = ep_return + float(reward), ep_length + 1
             done = terminated or truncated
-        cost.returns.append(ep_return)
-        cost.lengths.append(ep_length)
-        cost.times.append(time.perf_counter() - t0)
+        cost.add(ep_return, ep_length, t0)
         obs, _ = env.reset()
         low, high = np.minimum(low, obs), np.maximum(high, obs)
     return low, high, cost

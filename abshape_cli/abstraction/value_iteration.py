@@ -97,7 +97,7 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     worst = float(finite.min()) if len(finite) else 0.0
     values[~reaches_goal] = worst
     k = amdp.abstract_states  # an END state's 0 is no abstract state's value
-    values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.seen[:k]
+    values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.abstract_seen
     if unseen == "zero":
         values[~seen & ~reaches_goal] = 0.0
     elif unseen == "nearest" and grid is not None:

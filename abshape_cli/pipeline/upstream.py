@@ -116,8 +116,7 @@ def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: R
     replaces the configured goal expression: the Python API's goal predicate on abstract states."""
     cfg, explored = preset.amdp, upstream.need("explored")
     t0 = time.perf_counter()
-    partition, exploration = explored.partition, explored.exploration
-    e = exploration
+    partition, e = explored.partition, explored.exploration
     if goal is None and cfg.goal_free and cfg.termination == "end-state":  # termination as an abstract action (ours)
         if not e.has_terminal_rows:
             raise AbshapeError(f"exploration {explored.stage_id} was stored before the steps that terminated its "
@@ -177,7 +176,7 @@ def compute_solve(preset: ControlPreset | FlagPreset, seed: int, upstream: Upstr
         artifacts={"values.npz": npz_bytes(values=result.values, reaches_goal=result.reaches_goal)},
         summary={"iterations": result.iterations, "residual": result.residual, "seconds": result.seconds,
                  "worst_value": result.worst,
-                 "seen_states_reaching_goal": int((result.reaches_goal & built.amdp.seen[:len(result.values)]).sum())},
+                 "seen_states_reaching_goal": int((result.reaches_goal & built.amdp.abstract_seen).sum())},
         duration_s=result.seconds,
     )
     abstraction = Abstraction(stage_id, built.partition, built.amdp, result.values, cfg, built.reward_mode)

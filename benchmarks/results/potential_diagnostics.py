@@ -67,7 +67,7 @@ def diagnose(chosen, seed: int) -> dict:
     phi = np.asarray(potential.values)
     n = partition.n_states
     ends = terminal_states(n, result.episode_end, result.episode_terminated)
-    goal, seen = amdp.goal[:n], amdp.seen[:n]  # the partition's states (an END state is none of them)
+    goal, seen = amdp.goal[:n], amdp.abstract_seen  # the partition's states (an END state is none of them)
     terminated = result.episode_terminated
     end_phi = phi[result.episode_end[terminated]]
     strict, plateau = local_maxima(phi, partition.bins, goal | ends)
