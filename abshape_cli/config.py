@@ -563,8 +563,10 @@ class ExploreConfig:
     """Ours: ε of the least-count exploration policy; the value of the first measurement on Mountain Car
     (docs/readings.md)."""
     range_episodes: int = 10
-    """Ours: random-action episodes that measure the range of unbounded dimensions before exploring
-    (only where a bound is ``None``): enough to see the states a start-up policy reaches."""
+    """Ours: random-action episodes that measure the observed range: enough to see the states a start-up
+    policy reaches. Under ``bounds`` observed or auto they are the exploration's first episodes (at most
+    ``episodes`` of them); under ``declared`` they run before exploring, one step per action, and only
+    where a bound is ``None``."""
     bounds: str = "declared"
     """The partition's bounds (:mod:`abshape_cli.abstraction.bounds`): ``declared`` (the observation space's
     box, unbounded sides from ``range_episodes`` random episodes: the thesis's domains, whose boxes are

@@ -170,7 +170,9 @@ def evaluations(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
 
 def pretraining_episodes(store: RunStore, explore: dict | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The episodes a run's chain played before its training, in order: the random episodes that measured
-    the partition's bounds (their cost, recorded in the exploration's summary) and the exploration's own.
+    a ``declared`` box's unbounded sides (their cost, recorded in the exploration's summary) and the
+    exploration's own (which under the ``observed`` and ``auto`` bounds begin with the random episodes
+    that measured them).
     (returns, cumulative environment steps at each one's end, seconds since the first began); empty
     without an exploration stage."""
     if explore is None:

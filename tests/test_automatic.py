@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from abshape_cli.abstraction.amdp import build_amdp, coverage, end_state_amdp, terminal_states
-from abshape_cli.abstraction.bounds import choose_bounds, observed_states, resolve_bounds, robust_range
+from abshape_cli.abstraction.amdp import AMDP, build_amdp, coverage, end_state_amdp, terminal_states
+from abshape_cli.abstraction.bounds import choose_bounds, resolve_bounds, robust_range
 from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
 from abshape_cli.abstraction.partition import UniformPartition, auto_bins
 from abshape_cli.abstraction.value_iteration import value_iteration
@@ -26,7 +26,7 @@ from abshape_cli.shaping.wrapper import PotentialShaping
 
 def test_lunar_lander_declared_bounds_leave_most_bins_empty_and_auto_replaces_them():
     cfg = dataclasses.replace(task_preset("LunarLander-v3").explore, range_episodes=5)
-    (low, high), record = resolve_bounds(cfg, 100, gym.make("LunarLander-v3"))
+    (low, high), record, _ = resolve_bounds(cfg, 100, gym.make("LunarLander-v3"))
     assert record["rule"] == "auto"
     declared = np.array(cfg.high) - np.array(cfg.low)
     chosen = np.array(high) - np.array(low)
@@ -35,10 +35,11 @@ def test_lunar_lander_declared_bounds_leave_most_bins_empty_and_auto_replaces_th
         assert chosen[i] < declared[i] / cfg.bounds_ratio
     assert record["source"][6:] == ["declared", "declared"]  # the leg contacts' 0 … 1 is what they visit
     # most of the declared velocity bins would hold nothing a random episode visits
-    states, cost = observed_states(gym.make("LunarLander-v3"), episodes=5, seed=100, action_repeat=cfg.action_repeat)
-    # what measuring the bounds cost is recorded, and it is what those episodes played
-    assert record["observed_steps"] == sum(cost.lengths) == len(states) - 5 and len(record["episode_return"]) == 5
-    assert record["episode_return"] == cost.returns and all(r < 0 for r in cost.returns)  # random landers crash
+    # the random episodes that measured the bounds are the exploration's first: no cost of their own
+    first = resolve_bounds(cfg, 100, gym.make("LunarLander-v3"))[2]
+    assert record["exploration_episodes"] == len(first) == 5 and "observed_steps" not in record
+    assert all(e.rewards.sum() < 0 for e in first)  # random landers crash
+    states = np.concatenate([e.obs for e in first])
     declared_bins = np.floor((states[:, 2] + 10.0) / 20.0 * 10).astype(int)
     assert len(np.unique(declared_bins)) <= 4  # of 10
 
@@ -46,9 +47,10 @@ def test_lunar_lander_declared_bounds_leave_most_bins_empty_and_auto_replaces_th
 def test_declared_rule_is_exactly_the_old_resolution():
     cartpole = dataclasses.replace(task_preset("CartPole-v1").explore, bounds="declared")
     assert not cartpole.bounded  # its velocities are unbounded
-    (low, high), record = resolve_bounds(cartpole, 3, gym.make("CartPole-v1"))
+    (low, high), record, first = resolve_bounds(cartpole, 3, gym.make("CartPole-v1"))
     seen_low, seen_high, cost = observed_range(gym.make("CartPole-v1"), episodes=cartpole.range_episodes, seed=3)
     assert record["observed_steps"] == sum(cost.lengths) and cost.returns == [float(n) for n in cost.lengths]
+    assert first == []  # one step per action: not the exploration's episodes, their cost recorded instead
     assert low == (cartpole.low[0], float(seen_low[1]), cartpole.low[2], float(seen_low[3]))
     assert high == (cartpole.high[0], float(seen_high[1]), cartpole.high[2], float(seen_high[3]))
     assert record["source"] == ["declared", "observed", "declared", "observed"]
@@ -226,6 +228,46 @@ def test_end_state_revision_sends_a_terminating_step_to_end_and_the_offset_is_ze
     config = AMDPConfig(reward_mode="mean-return", goal="x0 > 1", termination="end-state")
     with pytest.raises(AbshapeError, match="without a goal"):
         config.require_goal("CartPole-v1")
+
+
+def puddle_like():
+    """Abstract states 0 … 4 on a line, −1 a step right; the goal is in 4, and every step into 4 ends the
+    episode (rows 3 → 4, terminal): under END nothing enters 4. State 5 is never reached."""
+    src, dst = np.array([0, 1, 2, 3, 3]), np.array([1, 2, 3, 4, 4])
+    return src, dst, -np.ones(5), np.array([False, False, False, True, True])
+
+
+def test_a_state_seen_only_where_episodes_ended_takes_its_neighbours_value_not_the_worst():
+    src, dst, reward, terminal = puddle_like()
+    amdp = end_state_amdp(6, src, dst, reward, terminal, np.array([0]))
+    assert amdp.ended.tolist() == [False, False, False, False, True, False, False] and not amdp.seen[4]
+    v = value_iteration(amdp, 1.0, grid=(6,)).values
+    assert v[:5].tolist() == [-4.0, -3.0, -2.0, -1.0, -1.0]  # 4 as its neighbour 3: no cliff at the goal
+    assert v[5] == -4.0  # never seen: the unseen rule's worst, as before
+    assert value_iteration(amdp, 1.0, unseen="nearest", grid=(6,)).values[5] == -1.0  # 4 counts as seen
+    with pytest.raises(ValueError, match="grid"):
+        value_iteration(amdp, 1.0)
+    # stored and loaded, the mask survives; an AMDP stored without it has none
+    arrays = amdp.to_arrays()
+    assert AMDP.from_arrays(arrays).ended.tolist() == amdp.ended.tolist()
+    del arrays["ended"]
+    assert not AMDP.from_arrays(arrays).ended.any()
+
+
+def test_the_revision_adds_where_the_learners_episodes_end():
+    src, dst, reward, terminal = puddle_like()
+    keep = ~terminal  # exploration never reached the goal
+    amdp = end_state_amdp(6, src[keep], dst[keep], reward[keep], terminal[keep], np.array([0]))
+    partition = UniformPartition((0.0,), (6.0,), (6,), ("x",))
+    phi = AMDPPotential(partition, amdp, value_iteration(amdp, 1.0, grid=(6,)).values, gamma=1.0,
+                        reward_mode="mean-return", unseen="worst", tol=1e-9, revise=True)
+    phi.observe(3, 4, -1.0, 1, terminated=True)  # the learner's step into the goal: 3 → END, 4 ended in
+    phi.end_episode()
+    assert phi.amdp.ended[4] and phi.values[:5] == pytest.approx([-4.0, -3.0, -2.0, -1.0, -1.0])
+    revisions = phi.revisions
+    phi.observe(3, 4, -1.0, 1, terminated=True)  # nothing new: no re-solve
+    phi.end_episode()
+    assert phi.revisions == revisions
 
 
 def test_end_state_amdp_trains_from_the_automatic_preset_with_nothing_else():

@@ -67,3 +67,37 @@ def test_coverage_stop_waits_for_the_goal_and_for_growth_to_stop():
     assert not stop.done(5, [10, 10])  # not yet a window of 2 episodes after a first count
     assert not stop.done(5, [10, 20, 21])  # grew by 11 over the last 2: more than 10 %
     assert stop.done(5, [10, 20, 21, 21])  # grew by 1 over 20: less than 10 %
+
+
+def test_abstract_transitions_of_a_ground_episode():
+    from abshape_cli.abstraction.exploration import GroundEpisode, abstract_transitions
+
+    line = UniformPartition((0.0,), (4.0,), (4,), ("x",))
+    # 0.2 → 0.7 → 1.5 → 1.8 → 3.5, the last step terminating: rows on 0 → 1 and 1 → 3 (the terminating one)
+    episode = GroundEpisode(np.array([[0.2], [0.7], [1.5], [1.8], [3.5]]), np.array([0, 1, 0, 1]),
+                            np.array([-1.0, -2.0, -3.0, -4.0]), True, 0.5)
+    rows = abstract_transitions(line, [episode])
+    assert rows.src.tolist() == [0, 1] and rows.dst.tolist() == [1, 3]
+    assert rows.reward.tolist() == [-3.0, -7.0] and rows.steps.tolist() == [2, 2]
+    assert rows.terminal.tolist() == [False, True] and rows.episode_end.tolist() == [3]
+    assert rows.episode_return.tolist() == [-10.0] and rows.episode_length.tolist() == [4]
+    # cut by the time limit within a state: no row for the last stretch, and none terminal
+    cut = abstract_transitions(line, [episode._replace(obs=episode.obs[:4], actions=episode.actions[:3],
+                                                       rewards=episode.rewards[:3], terminated=False)])
+    assert cut.src.tolist() == [0] and not cut.terminal.any() and cut.episode_return.tolist() == [-6.0]
+
+
+def test_random_episodes_are_the_explorations_first():
+    from abshape_cli.abstraction.exploration import abstract_transitions, random_episodes
+
+    fine, coarse = mountain_car_partitions()
+    env = gym.make("MountainCar-v0")
+    first = random_episodes(env, episodes=2, seed=5, action_repeat=4)
+    assert all(len(e.obs) == len(e.actions) + 1 == len(e.rewards) + 1 for e in first)
+    assert all((e.actions.reshape(-1, 4) == e.actions[::4, None]).all() for e in first)  # each held 4 steps
+    result = explore(env, fine, coarse, episodes=5, epsilon=0.1, action_repeat=4, seed=5, first=first)
+    assert len(result.episode_return) == 5  # the two random episodes count among the five
+    own = abstract_transitions(fine, first)
+    assert np.array_equal(result.src[:len(own.src)], own.src) and np.array_equal(result.dst[:len(own.dst)], own.dst)
+    assert result.episode_length[:2].tolist() == own.episode_length.tolist()
+    assert np.all(np.diff(result.episode_time) >= 0)  # one clock from the first random episode on

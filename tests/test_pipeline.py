@@ -91,6 +91,8 @@ def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
     assert amdp["config"] == {"reward_mode": "mean-return", "goal": "", "termination": "states"}
     assert explored["config"]["bounds"] == "auto" and explored["config"]["abstract_states"] == 2500
     assert len(explored["summary"]["bounds"]["source"]) == 8  # which bound each dimension took
+    # the random episodes that measured the bounds are the exploration's own, within its 3 episodes
+    assert explored["summary"]["bounds"]["exploration_episodes"] == explored["summary"]["episodes"] == 3
 
 
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):

@@ -10,7 +10,7 @@ The AMDP is stored as an edge list sorted by source: ``src``, ``dst``, ``reward`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -38,6 +38,11 @@ class AMDP:
     end: bool = False
     """True when the last state (index ``n_states − 1``) is the END state of :func:`end_state_amdp`, not an
     abstract state of the partition: the partition's states are the first :attr:`abstract_states`."""
+    ended: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """In an END-state AMDP, the abstract states that a terminating step's observation fell in, bool
+    (n_states,) (empty: none). Such a state is not entered (the step leads to END), so where nothing else
+    entered it, it is seen only as the place an episode ended; value iteration values it from its
+    neighbours (:func:`~abshape_cli.abstraction.value_iteration.value_iteration`)."""
 
     @property
     def abstract_states(self) -> int:
@@ -52,14 +57,15 @@ class AMDP:
     def to_arrays(self) -> dict[str, np.ndarray]:
         return {"n_states": np.array(self.n_states), "src": self.src, "dst": self.dst,
                 "reward": self.reward, "goal": self.goal, "seen": self.seen, "reward_unit": np.array(self.reward_unit),
-                "end": np.array(self.end)}
+                "end": np.array(self.end), "ended": self.ended}
 
     @classmethod
     def from_arrays(cls, arrays) -> AMDP:
         unit = float(arrays["reward_unit"]) if "reward_unit" in arrays else float("nan")
         return cls(n_states=int(arrays["n_states"]), src=arrays["src"], dst=arrays["dst"],
                    reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"], reward_unit=unit,
-                   end="end" in arrays and bool(arrays["end"]))
+                   end="end" in arrays and bool(arrays["end"]),
+                   ended=arrays["ended"] if "ended" in arrays else np.zeros(int(arrays["n_states"]), dtype=bool))
 
 
 def build_amdp(
@@ -117,7 +123,8 @@ def end_state_amdp(n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.n
     abstract states and one END state (index ``n_states``), absorbing with V = 0, the only goal. Every step
     that terminated an exploration episode (``terminal``) is an abstract transition from the abstract state
     it was taken in to END, with the ground reward accumulated in that state up to and including the step;
-    the state the terminal observation fell in is not entered. Rewards are the task's own (``mean-return``).
+    the state the terminal observation fell in is not entered, and is recorded in :attr:`AMDP.ended`.
+    Rewards are the task's own (``mean-return``).
 
     Unlike :func:`terminal_states` no abstract state is fixed at 0: a state where episodes sometimes end
     keeps the value of its other exits, and ending is worth what the terminating step paid (a lost life, a
@@ -131,12 +138,18 @@ def end_state_amdp(n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.n
     """
     goal = np.zeros(n_states + 1, dtype=bool)
     goal[n_states] = True
-    successor = np.where(np.asarray(terminal, dtype=bool), n_states, dst)
-    return replace(build_amdp(n_states + 1, src, successor, reward, starts, goal, "mean-return"), end=True)
+    terminal = np.asarray(terminal, dtype=bool)
+    ended = np.zeros(n_states + 1, dtype=bool)
+    ended[np.asarray(dst)[terminal]] = True
+    successor = np.where(terminal, n_states, dst)
+    return replace(build_amdp(n_states + 1, src, successor, reward, starts, goal, "mean-return"), end=True,
+                   ended=ended)
 
 
-def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> AMDP:
-    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision).
+def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray,
+           ended: np.ndarray | None = None) -> AMDP:
+    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision), and in an
+    END-state AMDP the abstract states ``ended`` (indices) added to :attr:`AMDP.ended`.
 
     Transitions already present keep their reward; a new one takes the reward given for it. ``seen``
     stays as exploration left it: it says which states exploration saw, and the unseen rule reads it."""
@@ -144,8 +157,12 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray) -> 
     new = np.asarray(src) * amdp.n_states + np.asarray(dst)
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
-    return AMDP(n_states=amdp.n_states, src=keys // amdp.n_states, dst=keys % amdp.n_states,
-                reward=rewards, goal=amdp.goal, seen=amdp.seen, reward_unit=amdp.reward_unit, end=amdp.end)
+    mask = amdp.ended
+    if ended is not None and len(ended):
+        mask = np.zeros(amdp.n_states, dtype=bool)
+        mask[:len(amdp.ended)] = amdp.ended
+        mask[np.asarray(ended)] = True
+    return replace(amdp, src=keys // amdp.n_states, dst=keys % amdp.n_states, reward=rewards, ended=mask)
 
 
 def coverage(amdp: AMDP) -> dict:

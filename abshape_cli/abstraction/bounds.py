@@ -19,49 +19,22 @@ The observed range (:func:`robust_range`) is the ``q`` and ``1 − q`` quantiles
 widened on each side by ``margin`` × their distance: quantiles so that one rare excursion does not
 stretch every bin, a margin so that the states a learner reaches beyond random play still get their own
 bins before the edge bins (which take every value outside) absorb them.
+
+The observed states under ``observed`` and ``auto`` are those of the exploration's first episodes
+(``explore.range_episodes`` of uniformly random actions): measuring the bounds costs no step of its own.
 """
 
 from __future__ import annotations
 
-import time
 from typing import cast
 
 import gymnasium as gym
 import numpy as np
 
-from abshape_cli.abstraction.exploration import RandomEpisodes, observed_range
+from abshape_cli.abstraction.exploration import GroundEpisode, observed_range, random_episodes
 from abshape_cli.config import ExploreConfig
 
 Bounds = tuple[tuple[float, ...], tuple[float, ...]]
-
-
-def observed_states(env: gym.Env, *, episodes: int, seed: int,
-                    action_repeat: int = 1) -> tuple[np.ndarray, RandomEpisodes]:
-    """Every observation of ``episodes`` episodes of uniformly random actions, each held for
-    ``action_repeat`` steps (as the exploration holds its actions), float64 (n_steps, d), and what those
-    episodes cost."""
-    env.action_space.seed(seed)
-    n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
-    rng = np.random.default_rng(seed)
-    states = []
-    cost, t0 = RandomEpisodes([], [], []), time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    for episode in range(episodes):
-        if episode:
-            obs, _ = env.reset()
-        states.append(np.asarray(obs, dtype=np.float64))
-        done, ep_return, ep_length = False, 0.0, 0
-        while not done:
-            action = int(rng.integers(n_actions))
-            for _ in range(action_repeat):
-                obs, reward, terminated, truncated, _ = env.step(action)
-                states.append(np.asarray(obs, dtype=np.float64))
-                ep_return, ep_length = ep_return + float(reward), ep_length + 1
-                done = terminated or truncated
-                if done:
-                    break
-        cost.add(ep_return, ep_length, t0)
-    return np.stack(states), cost
 
 
 def robust_range(states: np.ndarray, *, quantile: float, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -107,29 +80,35 @@ def choose_bounds(declared_low: tuple[float | None, ...], declared_high: tuple[f
     return (tuple(low), tuple(high)), tuple(source)
 
 
-def resolve_bounds(cfg: ExploreConfig, seed: int, env: gym.Env) -> tuple[Bounds, dict]:
+def resolve_bounds(cfg: ExploreConfig, seed: int, env: gym.Env) -> tuple[Bounds, dict, list[GroundEpisode]]:
     """The partition's bounds for ``cfg`` (``cfg.bounds``, module docstring), measured on ``env`` where a
-    rule needs observed states, and a record of the choice for the exploration's summary: the rule, per
-    dimension which bound was taken, and where random episodes were run what they cost
-    (:meth:`RandomEpisodes.record`: their steps count on a comparison's steps axis).
+    rule needs observed states; a record of the choice for the exploration's summary (the rule, and per
+    dimension which bound was taken); and the episodes played to measure them.
 
-    ``declared`` computes exactly what the thesis's presets always got: the declared box, untouched when
-    every dimension has both bounds; otherwise the raw smallest and largest values of ``range_episodes``
-    random episodes (one step per action) on the unbounded sides."""
+    Under ``observed`` and ``auto`` those are ``range_episodes`` random episodes (at most the exploration's
+    ``episodes``), each action held for ``action_repeat`` steps (:func:`random_episodes`): they are the
+    exploration's first episodes, and ``env`` goes on from them. ``declared`` computes exactly what the
+    thesis's presets always got: the declared box, untouched when every dimension has both bounds;
+    otherwise the raw smallest and largest values of ``range_episodes`` random episodes (one step per
+    action) on the unbounded sides, which are not the exploration's: what they cost is in the record
+    (:class:`~abshape_cli.abstraction.exploration.RandomEpisodes`) and counts on a comparison's steps axis
+    before the exploration."""
     if cfg.bounds == "declared":
         if cfg.bounded:
             bounds = (tuple(cast(float, b) for b in cfg.low), tuple(cast(float, b) for b in cfg.high))
-            return bounds, {"rule": "declared", "source": ["declared"] * len(cfg.low)}
+            return bounds, {"rule": "declared", "source": ["declared"] * len(cfg.low)}, []
         seen_low, seen_high, cost = observed_range(env, episodes=cfg.range_episodes, seed=seed)
         low = tuple(float(s) if b is None else b for b, s in zip(cfg.low, seen_low))
         high = tuple(float(s) if b is None else b for b, s in zip(cfg.high, seen_high))
         high = tuple(h if h > lo else lo + 1.0 for lo, h in zip(low, high))
         unbounded = ["observed" if lo is None or hi is None else "declared" for lo, hi in zip(cfg.low, cfg.high)]
-        return (low, high), {"rule": "declared", "source": unbounded, **cost.record()}
-    states, cost = observed_states(env, episodes=cfg.range_episodes, seed=seed, action_repeat=cfg.action_repeat)
+        return (low, high), {"rule": "declared", "source": unbounded, **cost.record()}, []
+    first = random_episodes(env, episodes=max(1, min(cfg.range_episodes, cfg.episodes)), seed=seed,
+                            action_repeat=cfg.action_repeat)
+    states = np.concatenate([episode.obs for episode in first])
     seen_low, seen_high = robust_range(states, quantile=cfg.bounds_quantile, margin=cfg.bounds_margin)
     bounds, source = choose_bounds(cfg.low, cfg.high, seen_low, seen_high, rule=cfg.bounds, ratio=cfg.bounds_ratio)
     low, high = bounds
     if any(h <= lo for lo, h in zip(low, high)):  # a declared side beyond the observed other side
         bounds, source = choose_bounds(cfg.low, cfg.high, seen_low, seen_high, rule="observed", ratio=cfg.bounds_ratio)
-    return bounds, {"rule": cfg.bounds, "source": list(source), **cost.record()}
+    return bounds, {"rule": cfg.bounds, "source": list(source), "exploration_episodes": len(first)}, first

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, cast
 
@@ -92,6 +92,80 @@ class CoverageStop:
         return seen_after[-1] - before < self.min_growth * before
 
 
+class GroundEpisode(NamedTuple):
+    """One episode as the environment played it: what an exploration records before it knows the partition
+    (:func:`abstract_transitions` reads the abstract transitions from it)."""
+
+    obs: np.ndarray
+    """Every observation, the reset's first, float64 (length + 1, d)."""
+    actions: np.ndarray
+    """The action of each step, int64 (length,)."""
+    rewards: np.ndarray
+    """The ground reward of each step, float64 (length,)."""
+    terminated: bool
+    """True where the last step terminated the episode (the task's goal or failure), not the time limit."""
+    seconds: float
+    """Seconds since the exploration began, at the episode's end."""
+
+
+def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundEpisode]) -> Exploration:
+    """The exploration's record of ``episodes`` in ``partition``'s abstract states: a row for every change of
+    abstract state and for the step that terminates an episode, with the ground reward accumulated since
+    the row's source state was entered and the steps taken in it."""
+    rows: dict[str, list] = {k: [] for k in ("src", "dst", "reward", "steps", "terminal", "starts", "ends")}
+    indices = getattr(partition, "indices", None)  # a uniform partition's batch Z; any abstraction's one by one
+    for episode in episodes:
+        z = indices(episode.obs) if indices else np.array([partition.index(o) for o in episode.obs], dtype=np.int64)
+        row = z[1:] != z[:-1]
+        row[-1:] |= episode.terminated  # the terminating step is a row wherever it lands
+        at = np.flatnonzero(row) + 1  # the steps (1-based) that end a row
+        since = np.r_[0, at[:-1]]  # the step at which each row's source state was entered
+        accumulated = np.r_[0.0, np.cumsum(episode.rewards)]
+        rows["src"].append(z[at - 1])
+        rows["dst"].append(z[at])
+        rows["reward"].append(accumulated[at] - accumulated[since])
+        rows["steps"].append(at - since)
+        rows["terminal"].append(at == len(episode.rewards) if episode.terminated else np.zeros(len(at), dtype=bool))
+        rows["starts"].append(z[:1])
+        rows["ends"].append(z[-1:])
+    joined = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}
+    return Exploration(
+        src=joined["src"].astype(np.int64), dst=joined["dst"].astype(np.int64),
+        reward=joined["reward"].astype(np.float64), steps=joined["steps"].astype(np.int64),
+        starts=joined["starts"].astype(np.int64),
+        episode_return=np.array([e.rewards.sum() for e in episodes], dtype=np.float64),
+        episode_length=np.array([len(e.rewards) for e in episodes], dtype=np.int64),
+        episode_time=np.array([e.seconds for e in episodes], dtype=np.float64),
+        episode_terminated=np.array([e.terminated for e in episodes], dtype=bool),
+        episode_end=joined["ends"].astype(np.int64), terminal=joined["terminal"].astype(bool),
+    )
+
+
+def random_episodes(env: gym.Env, *, episodes: int, seed: int, action_repeat: int = 1) -> list[GroundEpisode]:
+    """``episodes`` episodes of uniformly random actions, each held for ``action_repeat`` steps (as the
+    exploration holds its actions), the first reset with ``seed``: the exploration's first episodes under a
+    rule that measures the partition's bounds (:func:`abshape_cli.abstraction.bounds.resolve_bounds`)."""
+    n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
+    rng = np.random.default_rng(seed)
+    played, t0 = [], time.perf_counter()
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed) if episode == 0 else env.reset()
+        observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
+        terminated = truncated = False
+        while not (terminated or truncated):
+            action = int(rng.integers(n_actions))
+            for _ in range(action_repeat):
+                obs, r, terminated, truncated, _ = env.step(action)
+                observations.append(np.array(obs, dtype=np.float64))
+                actions.append(action)
+                rewards.append(float(r))
+                if terminated or truncated:
+                    break
+        played.append(GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64),
+                                    np.array(rewards), bool(terminated), time.perf_counter() - t0))
+    return played
+
+
 def explore(
     env: gym.Env,
     partition: StateAbstraction,
@@ -101,34 +175,44 @@ def explore(
     epsilon: float,
     action_repeat: int,
     seed: int,
+    first: Sequence[GroundEpisode] = (),
     on_episode: Callable[[int], None] | None = None,
     stop: CoverageStop | None = None,
 ) -> Exploration:
-    """Run the least-count ε-greedy exploration policy for ``episodes`` episodes, or until ``stop`` says
-    coverage is enough (then ``episodes`` is the cap)."""
+    """Run the least-count ε-greedy exploration policy until ``episodes`` episodes are done, or until
+    ``stop`` says coverage is enough (then ``episodes`` is the cap). ``first``: episodes already played on
+    ``env`` (its random episodes that measured the bounds), the exploration's first: they count among the
+    ``episodes``, their actions among the least-count choices, and ``env`` goes on from them unseeded."""
     # Plain Python counts and generator: the choice runs every ground step at action_repeat 1, and on
     # three-element rows list operations are several times faster than numpy's.
     rng = random.Random(seed)
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
-    src, dst, reward, steps, terminal = [], [], [], [], []
-    starts, ends, returns, lengths, times, terminated_flags = [], [], [], [], [], []
-    z_of, e_of = partition.index, explore_partition.index  # hot loop: bind once
-    seen = bytearray(partition.n_states)  # coverage, for the stop rule
+    e_of, z_of = explore_partition.index, partition.index  # hot loop: bind once
+    for done in first:  # each held action was one choice, at the first of its steps
+        for obs, action in zip(done.obs[:-1:action_repeat], done.actions[::action_repeat]):
+            counts[e_of(obs)][int(action)] += 1
+    # coverage, for the stop rule: abstract states seen, entries into a goal, states seen after each episode
+    seen = bytearray(partition.n_states)
     is_goal = bytes(stop.goal.astype(np.uint8)) if stop else bytes(partition.n_states)
     n_seen, goal_visits, seen_after = 0, 0, []
-    t0 = time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    for episode in range(episodes):
-        if episode:
-            obs, _ = env.reset()
+    for done in first:
+        rows = abstract_transitions(partition, [done])
+        for z in np.concatenate([rows.starts, rows.dst]).tolist():
+            seen[z] = 1
+        goal_visits += sum(is_goal[z] for z in rows.dst[rows.src != rows.dst].tolist())
+        n_seen = sum(seen)
+        seen_after.append(n_seen)
+    played = list(first)
+    t0 = time.perf_counter() - (played[-1].seconds if played else 0.0)
+    while len(played) < episodes and not (stop and played and stop.done(goal_visits, seen_after)):
+        obs, _ = env.reset() if played else env.reset(seed=seed)
         z = z_of(obs)
-        starts.append(z)
         if not seen[z]:
             seen[z], n_seen = 1, n_seen + 1
-        acc_reward, acc_steps, ep_return, ep_length = 0.0, 0, 0.0, 0
-        done = terminated = False
-        while not done:
+        observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
+        terminated = truncated = False
+        while not (terminated or truncated):
             row = counts[e_of(obs)]
             if rng.random() < epsilon:
                 action = rng.randrange(n_actions)
@@ -139,51 +223,29 @@ def explore(
             row[action] += 1
             for _ in range(action_repeat):
                 obs, r, terminated, truncated, _ = env.step(action)
-                acc_reward += float(r)
-                acc_steps += 1
+                observations.append(np.array(obs, dtype=np.float64))
+                actions.append(action)
+                rewards.append(float(r))
                 z_next = z_of(obs)
-                changed = z_next != z
-                if changed or terminated:
-                    src.append(z)
-                    dst.append(z_next)
-                    reward.append(acc_reward)
-                    steps.append(acc_steps)
-                    terminal.append(terminated)
-                    ep_return += acc_reward
-                    ep_length += acc_steps
-                    acc_reward, acc_steps = 0.0, 0
-                if changed:
+                if z_next != z:
                     z = z_next
                     if not seen[z]:
                         seen[z], n_seen = 1, n_seen + 1
                     goal_visits += is_goal[z]
                 if terminated or truncated:
-                    done = True
                     break
-        returns.append(ep_return + acc_reward)
-        lengths.append(ep_length + acc_steps)
-        times.append(time.perf_counter() - t0)
-        terminated_flags.append(terminated)
-        ends.append(z)  # z is the abstract state of the last observation
+        played.append(GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64),
+                                    np.array(rewards), bool(terminated), time.perf_counter() - t0))
         seen_after.append(n_seen)
         if on_episode:
-            on_episode(episode + 1)
-        if stop and stop.done(goal_visits, seen_after):
-            break
-    return Exploration(
-        src=np.array(src, dtype=np.int64), dst=np.array(dst, dtype=np.int64),
-        reward=np.array(reward, dtype=np.float64), steps=np.array(steps, dtype=np.int64),
-        starts=np.array(starts, dtype=np.int64), episode_return=np.array(returns, dtype=np.float64),
-        episode_length=np.array(lengths, dtype=np.int64), episode_time=np.array(times, dtype=np.float64),
-        episode_terminated=np.array(terminated_flags, dtype=bool), episode_end=np.array(ends, dtype=np.int64),
-        terminal=np.array(terminal, dtype=bool),
-    )
+            on_episode(len(played))
+    return abstract_transitions(partition, played)
 
 
 class RandomEpisodes(NamedTuple):
-    """What the random episodes that measure the bounds cost: environment steps a shaped run spends before
-    its exploration, which a comparison on the steps axis counts (:meth:`record` goes into the exploration's
-    summary)."""
+    """What the random episodes that measure the unbounded sides of a ``declared`` box cost (:func:`observed_range`;
+    they are not the exploration's): environment steps a shaped run spends before its exploration, which a
+    comparison on the steps axis counts (:meth:`record` goes into the exploration's summary)."""
 
     returns: list[float]
     lengths: list[int]

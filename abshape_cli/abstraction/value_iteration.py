@@ -18,12 +18,19 @@ A state with no path to a goal keeps −∞ and then gets a value by rule, never
   dead end, which learned far better on Mountain Car (docs/readings.md: unseen states);
   ``unseen="nearest"`` (ours, docs/upsa.md) gives it the value of the nearest state in the partition's
   grid that has one (seen, or reaching a goal) (:func:`fill_nearest`).
+
+In an END-state AMDP a state that exploration saw only as the place an episode ended (:attr:`AMDP.ended`,
+never entered otherwise: the terminating step leads to END) is no unseen state: the task has been there,
+and its neighbours' values are the best guess of what it is worth. It takes the value of the nearest
+state in the grid that reaches a goal (ours, docs/upsa.md), so that where episodes end at the goal
+(Puddle World's corner) Φ stays near 0 instead of dropping to the worst value at the goal's edge. The
+unseen rule then counts it as seen.
 """
 
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 from scipy import ndimage
@@ -48,11 +55,15 @@ class VIResult(NamedTuple):
 
 def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iterations: int = 100_000,
                     unseen: str = "worst", grid: tuple[int, ...] | None = None) -> VIResult:
-    """Solve ``amdp``; ``grid`` is the partition's bins per dimension, which ``unseen="nearest"`` needs."""
+    """Solve ``amdp``; ``grid`` is the partition's bins per dimension, which ``unseen="nearest"`` and an
+    END-state AMDP's states seen only where episodes ended need."""
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
-    if unseen == "nearest" and (grid is None or int(np.prod(grid)) != amdp.abstract_states):
-        raise ValueError(f"Expect a grid of {amdp.abstract_states} states for unseen='nearest', actually: {grid}")
+    k = amdp.abstract_states
+    ended_only = amdp.ended[:k] & ~amdp.abstract_seen if len(amdp.ended) else np.zeros(k, dtype=bool)
+    if (unseen == "nearest" or ended_only.any()) and (grid is None or int(np.prod(grid)) != k):
+        raise ValueError(f"Expect a grid of {k} states for unseen='nearest' or for the states seen only where "
+                         f"episodes ended, actually: {grid}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"Expect 0 < gamma <= 1, actually: {gamma}")
     t0 = time.perf_counter()
@@ -96,8 +107,11 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     finite = values[reaches_goal & ~fixed]
     worst = float(finite.min()) if len(finite) else 0.0
     values[~reaches_goal] = worst
-    k = amdp.abstract_states  # an END state's 0 is no abstract state's value
-    values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.abstract_seen
+    values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.abstract_seen  # END's 0 is no state's value
+    if ended_only.any() and reaches_goal.any():
+        grid = cast(tuple[int, ...], grid)
+        values = np.where(ended_only & ~reaches_goal, fill_nearest(values, reaches_goal, grid), values)
+        seen = seen | ended_only
     if unseen == "zero":
         values[~seen & ~reaches_goal] = 0.0
     elif unseen == "nearest" and grid is not None:

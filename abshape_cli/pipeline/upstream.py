@@ -74,18 +74,20 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
     replace the configured ones: the Python API's in-memory runs."""
     cfg = preset.explore
     t0 = time.perf_counter()
+    env = env or make_env(cfg.env)
     bounds_record: dict = {}
+    first: list = []  # episodes played to measure the bounds: the exploration's first
     if abstraction:  # an abstraction of one's own stands in for the partition (no centres: its goal is a mask)
         partition, explore_partition = cast(tuple[UniformPartition, UniformPartition], abstraction)
     else:
-        bounds, bounds_record = resolve_bounds(cfg, seed, env or make_env(cfg.env))
+        bounds, bounds_record, first = resolve_bounds(cfg, seed, env)
         partition, explore_partition = partitions(cfg, *bounds)
     stop = None
     if cfg.stop == "coverage":
         stop = CoverageStop(goal_mask(preset.amdp.goal, partition.names, partition.centres()), cfg.goal_visits,
                             cfg.patience, cfg.min_growth)
-    result = explore(env or make_env(cfg.env), partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
-                     action_repeat=cfg.action_repeat, seed=seed, stop=stop,
+    result = explore(env, partition, explore_partition, episodes=cfg.episodes, epsilon=cfg.epsilon,
+                     action_repeat=cfg.action_repeat, seed=seed, first=first, stop=stop,
                      on_episode=progress(report, f"explore seed {seed}", cfg.episodes))
     duration = time.perf_counter() - t0
     seen = np.zeros(partition.n_states, dtype=bool)

@@ -16,7 +16,9 @@ class AMDPPotential:
     With ``revise=True`` every abstract transition the learner makes that the AMDP lacks is added to it,
     and the AMDP is re-solved at the end of the episode: the thesis's re-solve on meeting an unseen
     abstract state (§4.3), applied to every new transition (its future work, §6.4.1). A new transition's
-    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``).
+    reward is the ground reward accumulated over it (``mean-return``) or −1 (``step-penalty``). In an
+    END-state AMDP the learner's terminating step is the move into END, and the abstract state its
+    observation fell in joins :attr:`AMDP.ended` as exploration's do.
 
     Φ(s) = clip(``scale``·(V(Z(s)) + ``offset``), ``bounds``): scale 1, offset 0 and no bounds are the
     thesis's potential; :func:`potential_scale`, :func:`potential_offset` and :func:`potential_clip` give
@@ -38,6 +40,8 @@ class AMDPPotential:
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
+        self._ended: set[int] = set(np.flatnonzero(amdp.ended | amdp.seen).tolist()) if amdp.end else set()
+        self._pending_ended: set[int] = set()
         self.revisions = 0
 
     def _set_potential(self, values: np.ndarray) -> None:
@@ -68,17 +72,22 @@ class AMDPPotential:
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
         if terminated and self.amdp.end:  # the task ended: in an END-state AMDP that is the move into END
+            if self.revise and z_next not in self._ended:
+                self._pending_ended.add(z_next)
             z_next = self.amdp.n_states - 1
         if self.revise and z_next != z and (z, z_next) not in self._known:
             self._pending.setdefault((z, z_next), reward if self.reward_mode == "mean-return" else -1.0)
 
     def end_episode(self) -> None:
-        if not self._pending:
+        if not self._pending and not self._pending_ended:
             return
-        pairs = np.array(list(self._pending), dtype=np.int64)
-        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())))
+        pairs = np.array(list(self._pending), dtype=np.int64).reshape(-1, 2)
+        self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())),
+                           ended=np.array(sorted(self._pending_ended), dtype=np.int64))
         self._known.update(self._pending)
+        self._ended.update(self._pending_ended)
         self._pending.clear()
+        self._pending_ended.clear()
         solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
         self._set_potential(solved.values)
         self.revisions += 1

@@ -99,8 +99,8 @@ ZOO_TASKS = ("MountainCar-v0", "Acrobot-v1", "CartPole-v1", "LunarLander-v3")
 
 
 def pretraining_of(store, run: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The (returns, cumulative steps) of the episodes a shaped run's chain played before training: the
-    random episodes that measured its bounds, then its exploration; empty for an unshaped run."""
+    """The (returns, cumulative steps) of the episodes a shaped run's chain played before training: its
+    exploration (whose first episodes measured its bounds); empty for an unshaped run."""
     stage = run
     while stage["parents"]:
         stage = store.get(stage["parents"][0])
@@ -109,7 +109,7 @@ def pretraining_of(store, run: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def per_seed(store, run: dict, threshold: float) -> dict:
-    """One run's curve on the steps axis (bounds' episodes and exploration first) and its scores but the
+    """One run's curve on the steps axis (its exploration first) and its scores but the
     area (:func:`areas`)."""
     frame = metrics_frame(store, run["id"])
     returns, lengths = frame["return"].to_numpy(), frame["length"].to_numpy()
