@@ -241,10 +241,13 @@ def test_a_state_seen_only_where_episodes_ended_takes_its_neighbours_value_not_t
     src, dst, reward, terminal = puddle_like()
     amdp = end_state_amdp(6, src, dst, reward, terminal, np.array([0]))
     assert amdp.ended.tolist() == [False, False, False, False, True, False, False] and not amdp.seen[4]
+    assert coverage(amdp)["states_seen_only_where_episodes_ended"] == 1
     v = value_iteration(amdp, 1.0, grid=(6,)).values
     assert v[:5].tolist() == [-4.0, -3.0, -2.0, -1.0, -1.0]  # 4 as its neighbour 3: no cliff at the goal
     assert v[5] == -4.0  # never seen: the unseen rule's worst, as before
     assert value_iteration(amdp, 1.0, unseen="nearest", grid=(6,)).values[5] == -1.0  # 4 counts as seen
+    zero = value_iteration(amdp, 1.0, unseen="zero", grid=(6,)).values  # not fixed at 0 as an unseen state
+    assert zero[4] == -1.0 and zero[5] == 0.0
     with pytest.raises(ValueError, match="grid"):
         value_iteration(amdp, 1.0)
     # stored and loaded, the mask survives; an AMDP stored without it has none

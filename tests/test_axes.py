@@ -142,7 +142,7 @@ def test_results_read_a_store_into_curves_and_statistics(tmp_path):
                 store.add_metrics(explore, [{"step": i, "key": k, "value": v} for i in range(4) for k, v in
                                             (("return", -200.0), ("time_s", 0.1 * (i + 1)),
                                              ("env_steps", 200 * (i + 1)))])
-                bounds = {"rule": "auto", "source": ["observed"], "observed_steps": 300,
+                bounds = {"rule": "declared", "source": ["observed"], "observed_steps": 300,
                           "episode_return": [-100.0, -200.0], "episode_length": [100, 200],
                           "episode_time": [0.01, 0.03]}
                 store.finish(explore, summary={"env_steps": 800, "bounds": bounds}, duration_s=0.4)

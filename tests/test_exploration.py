@@ -1,5 +1,6 @@
 import gymnasium as gym
 import numpy as np
+import pytest
 
 from abshape_cli.abstraction.exploration import explore
 from abshape_cli.abstraction.partition import UniformPartition
@@ -101,3 +102,20 @@ def test_random_episodes_are_the_explorations_first():
     assert np.array_equal(result.src[:len(own.src)], own.src) and np.array_equal(result.dst[:len(own.dst)], own.dst)
     assert result.episode_length[:2].tolist() == own.episode_length.tolist()
     assert np.all(np.diff(result.episode_time) >= 0)  # one clock from the first random episode on
+
+
+def test_the_coverage_stop_counts_the_first_episodes(corridor):
+    from abshape_cli.abstraction.exploration import CoverageStop, random_episodes
+
+    fine = UniformPartition((0.0,), (10.0,), (10,), ("x",))
+    env = gym.wrappers.TimeLimit(corridor(10), 40)
+    goal = np.zeros(10, dtype=bool)
+    goal[9] = True
+    stop = CoverageStop(goal, goal_visits=2, patience=3, min_growth=0.01)
+    first = random_episodes(env, episodes=4, seed=0)
+    assert sum(e.terminated for e in first) >= 2  # random walks on a 10-cell corridor reach its end
+    after = explore(env, fine, fine, episodes=100, epsilon=0.0, action_repeat=1, seed=0, stop=stop, first=first)
+    # the random episodes entered the goal twice and saw every cell: no least-count episode is needed
+    assert len(after.episode_return) == 4 and (after.dst == 9).sum() >= 2
+    with pytest.raises(ValueError, match="at most 3"):
+        explore(env, fine, fine, episodes=3, epsilon=0.0, action_repeat=1, seed=0, first=first)

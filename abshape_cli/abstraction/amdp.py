@@ -147,9 +147,10 @@ def end_state_amdp(n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.n
 
 
 def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray,
-           ended: np.ndarray | None = None) -> AMDP:
-    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision), and in an
-    END-state AMDP the abstract states ``ended`` (indices) added to :attr:`AMDP.ended`.
+           ended_states: np.ndarray | None = None) -> AMDP:
+    """The AMDP with new abstract transitions added (§4.3's re-solve, §6.4.1's revision), and the abstract
+    states ``ended_states`` (indices: where a learner's episode ended, in an END-state AMDP) added to
+    :attr:`AMDP.ended`.
 
     Transitions already present keep their reward; a new one takes the reward given for it. ``seen``
     stays as exploration left it: it says which states exploration saw, and the unseen rule reads it."""
@@ -158,10 +159,10 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray,
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
     mask = amdp.ended
-    if ended is not None and len(ended):
+    if ended_states is not None and len(ended_states):
         mask = np.zeros(amdp.n_states, dtype=bool)
         mask[:len(amdp.ended)] = amdp.ended
-        mask[np.asarray(ended)] = True
+        mask[np.asarray(ended_states)] = True
     return replace(amdp, src=keys // amdp.n_states, dst=keys % amdp.n_states, reward=rewards, ended=mask)
 
 
@@ -181,6 +182,7 @@ def coverage(amdp: AMDP) -> dict:
         "goal_states_reached": int(reached_goals.sum()),
         "dead_ends": int((amdp.seen & ~has_exit & ~amdp.goal).sum()),
         "reward_unit": amdp.reward_unit,
-        **({"end_state": True, "terminating_transitions": int((amdp.dst == amdp.n_states - 1).sum())}
+        **({"end_state": True, "terminating_transitions": int((amdp.dst == amdp.n_states - 1).sum()),
+            "states_seen_only_where_episodes_ended": int((amdp.ended[:amdp.abstract_states] & ~seen).sum())}
            if amdp.end else {}),
     }

@@ -9,7 +9,11 @@ so is the step that terminates an episode, whether or not it changes the abstrac
 
 It runs a fixed number of episodes (Table 4.1), or, given a :class:`CoverageStop` (ours, docs/upsa.md),
 stops as soon as the goal abstract states have been entered often enough and the abstract states seen have
-stopped growing, with the episode count as the budget's cap.
+stopped growing, with the episode count as the budget's cap. Where the partition's bounds were measured
+from the task (``explore.bounds`` observed or auto), the exploration's first episodes are the random
+episodes that measured them (:func:`random_episodes`). Episodes are recorded as the environment played
+them (:class:`GroundEpisode`) and read into abstract transitions once the partition is known
+(:func:`abstract_transitions`).
 """
 
 from __future__ import annotations
@@ -111,7 +115,9 @@ class GroundEpisode(NamedTuple):
 def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundEpisode]) -> Exploration:
     """The exploration's record of ``episodes`` in ``partition``'s abstract states: a row for every change of
     abstract state and for the step that terminates an episode, with the ground reward accumulated since
-    the row's source state was entered and the steps taken in it."""
+    the row's source state was entered (a difference of the episode's running sum: equal to summing the
+    row's rewards up to rounding, about 1e-14 on Puddle World's and LunarLander's rewards, exact on
+    integer ones) and the steps taken in it."""
     rows: dict[str, list] = {k: [] for k in ("src", "dst", "reward", "steps", "terminal", "starts", "ends")}
     indices = getattr(partition, "indices", None)  # a uniform partition's batch Z; any abstraction's one by one
     for episode in episodes:
@@ -180,36 +186,39 @@ def explore(
     stop: CoverageStop | None = None,
 ) -> Exploration:
     """Run the least-count ε-greedy exploration policy until ``episodes`` episodes are done, or until
-    ``stop`` says coverage is enough (then ``episodes`` is the cap). ``first``: episodes already played on
-    ``env`` (its random episodes that measured the bounds), the exploration's first: they count among the
-    ``episodes``, their actions among the least-count choices, and ``env`` goes on from them unseeded."""
+    ``stop`` says coverage is enough (then ``episodes`` is the cap). ``first``: at most ``episodes``
+    episodes already played on ``env`` with the same ``action_repeat`` (the random episodes that measured
+    the bounds), the exploration's first: they count among the ``episodes``, their actions among the
+    least-count choices, and ``env`` goes on from them unseeded."""
+    if len(first) > episodes:
+        raise ValueError(f"Expect at most {episodes} first episodes, actually: {len(first)}")
     # Plain Python counts and generator: the choice runs every ground step at action_repeat 1, and on
     # three-element rows list operations are several times faster than numpy's.
     rng = random.Random(seed)
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     counts = [[0] * n_actions for _ in range(explore_partition.n_states)]
-    e_of, z_of = explore_partition.index, partition.index  # hot loop: bind once
-    for done in first:  # each held action was one choice, at the first of its steps
-        for obs, action in zip(done.obs[:-1:action_repeat], done.actions[::action_repeat]):
+    e_of = explore_partition.index  # hot loop: bind once
+    for episode in first:  # each held action was one choice, at the first of its steps
+        for obs, action in zip(episode.obs[:-1:action_repeat], episode.actions[::action_repeat]):
             counts[e_of(obs)][int(action)] += 1
     # coverage, for the stop rule: abstract states seen, entries into a goal, states seen after each episode
-    seen = bytearray(partition.n_states)
-    is_goal = bytes(stop.goal.astype(np.uint8)) if stop else bytes(partition.n_states)
-    n_seen, goal_visits, seen_after = 0, 0, []
-    for done in first:
-        rows = abstract_transitions(partition, [done])
-        for z in np.concatenate([rows.starts, rows.dst]).tolist():
-            seen[z] = 1
-        goal_visits += sum(is_goal[z] for z in rows.dst[rows.src != rows.dst].tolist())
-        n_seen = sum(seen)
-        seen_after.append(n_seen)
+    seen = np.zeros(partition.n_states, dtype=bool)
+    goal_visits, seen_after = 0, []
+
+    def cover(episode: GroundEpisode) -> None:
+        nonlocal goal_visits
+        if stop:
+            rows = abstract_transitions(partition, [episode])
+            seen[rows.starts] = seen[rows.dst] = True
+            goal_visits += int(stop.goal[rows.dst[rows.src != rows.dst]].sum())
+            seen_after.append(int(seen.sum()))
+
+    for episode in first:
+        cover(episode)
     played = list(first)
     t0 = time.perf_counter() - (played[-1].seconds if played else 0.0)
     while len(played) < episodes and not (stop and played and stop.done(goal_visits, seen_after)):
         obs, _ = env.reset() if played else env.reset(seed=seed)
-        z = z_of(obs)
-        if not seen[z]:
-            seen[z], n_seen = 1, n_seen + 1
         observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
         terminated = truncated = False
         while not (terminated or truncated):
@@ -226,17 +235,11 @@ def explore(
                 observations.append(np.array(obs, dtype=np.float64))
                 actions.append(action)
                 rewards.append(float(r))
-                z_next = z_of(obs)
-                if z_next != z:
-                    z = z_next
-                    if not seen[z]:
-                        seen[z], n_seen = 1, n_seen + 1
-                    goal_visits += is_goal[z]
                 if terminated or truncated:
                     break
         played.append(GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64),
                                     np.array(rewards), bool(terminated), time.perf_counter() - t0))
-        seen_after.append(n_seen)
+        cover(played[-1])
         if on_episode:
             on_episode(len(played))
     return abstract_transitions(partition, played)

@@ -59,20 +59,21 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     END-state AMDP's states seen only where episodes ended need."""
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
-    k = amdp.abstract_states
-    ended_only = amdp.ended[:k] & ~amdp.abstract_seen if len(amdp.ended) else np.zeros(k, dtype=bool)
+    n, k = amdp.n_states, amdp.abstract_states
+    ended_only = np.zeros(n, dtype=bool)  # seen only where episodes ended: no unseen state (module docstring)
+    if len(amdp.ended):
+        ended_only[:k] = amdp.ended[:k] & ~amdp.abstract_seen
     if (unseen == "nearest" or ended_only.any()) and (grid is None or int(np.prod(grid)) != k):
         raise ValueError(f"Expect a grid of {k} states for unseen='nearest' or for the states seen only where "
                          f"episodes ended, actually: {grid}")
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"Expect 0 < gamma <= 1, actually: {gamma}")
     t0 = time.perf_counter()
-    n = amdp.n_states
     fixed = amdp.goal.copy()
     if unseen == "zero":
         has_exit = np.zeros(n, dtype=bool)
         has_exit[amdp.src] = True
-        fixed |= ~amdp.seen & ~has_exit
+        fixed |= ~amdp.seen & ~has_exit & ~ended_only
     keep = ~fixed[amdp.src]  # fixed states absorb: their own exits play no part
     by_successor = np.argsort(amdp.dst[keep], kind="stable")
     src, dst, reward = (a[keep][by_successor] for a in (amdp.src, amdp.dst, amdp.reward))
@@ -107,10 +108,12 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     finite = values[reaches_goal & ~fixed]
     worst = float(finite.min()) if len(finite) else 0.0
     values[~reaches_goal] = worst
+    to_goal = (reaches_goal & ~(fixed & ~amdp.goal))[:k]  # reaching a goal, not fixed at 0 by unseen="zero"
     values, reaches_goal, seen = values[:k], reaches_goal[:k], amdp.abstract_seen  # END's 0 is no state's value
-    if ended_only.any() and reaches_goal.any():
+    ended_only = ended_only[:k] & ~reaches_goal  # a revision may have given it exits of its own
+    if ended_only.any() and to_goal.any():
         grid = cast(tuple[int, ...], grid)
-        values = np.where(ended_only & ~reaches_goal, fill_nearest(values, reaches_goal, grid), values)
+        values = np.where(ended_only, fill_nearest(values, to_goal, grid), values)
         seen = seen | ended_only
     if unseen == "zero":
         values[~seen & ~reaches_goal] = 0.0

@@ -74,7 +74,7 @@ def compute_explore(preset: ControlPreset, seed: int, upstream: Upstream, report
     replace the configured ones: the Python API's in-memory runs."""
     cfg = preset.explore
     t0 = time.perf_counter()
-    env = env or make_env(cfg.env)
+    env = env or make_env(cfg.env)  # one environment: the bounds' random episodes are the exploration's first
     bounds_record: dict = {}
     first: list = []  # episodes played to measure the bounds: the exploration's first
     if abstraction:  # an abstraction of one's own stands in for the partition (no centres: its goal is a mask)

@@ -40,7 +40,8 @@ class AMDPPotential:
         self.grid: tuple[int, ...] | None = getattr(partition, "bins", None)  # unseen="nearest" fills over it
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
-        self._ended: set[int] = set(np.flatnonzero(amdp.ended | amdp.seen).tolist()) if amdp.end else set()
+        # the states whose value a learner's episode ending there cannot change: seen, or already ended in
+        self._seen_or_ended = set(np.flatnonzero(amdp.seen).tolist()) | set(np.flatnonzero(amdp.ended).tolist())
         self._pending_ended: set[int] = set()
         self.revisions = 0
 
@@ -72,7 +73,7 @@ class AMDPPotential:
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
         if terminated and self.amdp.end:  # the task ended: in an END-state AMDP that is the move into END
-            if self.revise and z_next not in self._ended:
+            if self.revise and z_next not in self._seen_or_ended:
                 self._pending_ended.add(z_next)
             z_next = self.amdp.n_states - 1
         if self.revise and z_next != z and (z, z_next) not in self._known:
@@ -83,9 +84,9 @@ class AMDPPotential:
             return
         pairs = np.array(list(self._pending), dtype=np.int64).reshape(-1, 2)
         self.amdp = extend(self.amdp, pairs[:, 0], pairs[:, 1], np.array(list(self._pending.values())),
-                           ended=np.array(sorted(self._pending_ended), dtype=np.int64))
+                           ended_states=np.array(sorted(self._pending_ended), dtype=np.int64))
         self._known.update(self._pending)
-        self._ended.update(self._pending_ended)
+        self._seen_or_ended.update(self._pending_ended)
         self._pending.clear()
         self._pending_ended.clear()
         solved = value_iteration(self.amdp, self.gamma, tol=self.tol, unseen=self.unseen, grid=self.grid)
