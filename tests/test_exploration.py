@@ -44,14 +44,21 @@ def test_least_count_policy_spreads_actions_evenly_in_one_exploration_state(corr
     assert abs(counts.count(0) - counts.count(1)) <= 1  # with ε = 0 the least-chosen action alternates
 
 
+def corridor_with_goal_stop(corridor):
+    """A 10-cell corridor (time limit 40), its partition into cells, and a stop once its end cell has been
+    entered twice and 3 episodes added under 1 % to the cells seen."""
+    from abshape_cli.abstraction.exploration import CoverageStop
+
+    goal = np.zeros(10, dtype=bool)
+    goal[9] = True
+    return (UniformPartition((0.0,), (10.0,), (10,), ("x",)), gym.wrappers.TimeLimit(corridor(10), 40),
+            CoverageStop(goal, goal_visits=2, patience=3, min_growth=0.01))
+
+
 def test_coverage_stop_ends_once_goals_are_entered_and_coverage_is_flat(corridor):
     from abshape_cli.abstraction.exploration import CoverageStop
 
-    fine = UniformPartition((0.0,), (10.0,), (10,), ("x",))
-    env = gym.wrappers.TimeLimit(corridor(10), 40)
-    goal = np.zeros(10, dtype=bool)
-    goal[9] = True
-    stop = CoverageStop(goal, goal_visits=2, patience=3, min_growth=0.01)
+    fine, env, stop = corridor_with_goal_stop(corridor)
     result = explore(env, fine, fine, episodes=100, epsilon=0.0, action_repeat=1, seed=0, stop=stop)
     assert 3 < len(result.episode_return) < 100  # stopped early, after the patience window
     assert (result.dst == 9).sum() >= 2
@@ -105,13 +112,9 @@ def test_random_episodes_are_the_explorations_first():
 
 
 def test_the_coverage_stop_counts_the_first_episodes(corridor):
-    from abshape_cli.abstraction.exploration import CoverageStop, random_episodes
+    from abshape_cli.abstraction.exploration import random_episodes
 
-    fine = UniformPartition((0.0,), (10.0,), (10,), ("x",))
-    env = gym.wrappers.TimeLimit(corridor(10), 40)
-    goal = np.zeros(10, dtype=bool)
-    goal[9] = True
-    stop = CoverageStop(goal, goal_visits=2, patience=3, min_growth=0.01)
+    fine, env, stop = corridor_with_goal_stop(corridor)
     first = random_episodes(env, episodes=4, seed=0)
     assert sum(e.terminated for e in first) >= 2  # random walks on a 10-cell corridor reach its end
     after = explore(env, fine, fine, episodes=100, epsilon=0.0, action_repeat=1, seed=0, stop=stop, first=first)

@@ -147,29 +147,35 @@ def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundE
     )
 
 
+def play_episode(env: gym.Env, choose: Callable[[np.ndarray], int], *, action_repeat: int, seed: int | None,
+                 t0: float) -> GroundEpisode:
+    """One episode on ``env`` (reset with ``seed``, or unseeded where None), each action ``choose(obs)``
+    held for ``action_repeat`` steps; ``t0``: when the exploration began (``time.perf_counter()``)."""
+    obs, _ = env.reset(seed=seed)
+    observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = choose(obs)
+        for _ in range(action_repeat):
+            obs, r, terminated, truncated, _ = env.step(action)
+            observations.append(np.array(obs, dtype=np.float64))
+            actions.append(action)
+            rewards.append(float(r))
+            if terminated or truncated:
+                break
+    return GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64), np.array(rewards),
+                         bool(terminated), time.perf_counter() - t0)
+
+
 def random_episodes(env: gym.Env, *, episodes: int, seed: int, action_repeat: int = 1) -> list[GroundEpisode]:
     """``episodes`` episodes of uniformly random actions, each held for ``action_repeat`` steps (as the
     exploration holds its actions), the first reset with ``seed``: the exploration's first episodes under a
     rule that measures the partition's bounds (:func:`abshape_cli.abstraction.bounds.resolve_bounds`)."""
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
     rng = np.random.default_rng(seed)
-    played, t0 = [], time.perf_counter()
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed) if episode == 0 else env.reset()
-        observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
-        terminated = truncated = False
-        while not (terminated or truncated):
-            action = int(rng.integers(n_actions))
-            for _ in range(action_repeat):
-                obs, r, terminated, truncated, _ = env.step(action)
-                observations.append(np.array(obs, dtype=np.float64))
-                actions.append(action)
-                rewards.append(float(r))
-                if terminated or truncated:
-                    break
-        played.append(GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64),
-                                    np.array(rewards), bool(terminated), time.perf_counter() - t0))
-    return played
+    t0 = time.perf_counter()
+    return [play_episode(env, lambda obs: int(rng.integers(n_actions)), action_repeat=action_repeat,
+                         seed=None if episode else seed, t0=t0) for episode in range(episodes)]
 
 
 def explore(
@@ -201,6 +207,18 @@ def explore(
     for episode in first:  # each held action was one choice, at the first of its steps
         for obs, action in zip(episode.obs[:-1:action_repeat], episode.actions[::action_repeat]):
             counts[e_of(obs)][int(action)] += 1
+
+    def least_count(obs) -> int:
+        row = counts[e_of(obs)]
+        if rng.random() < epsilon:
+            action = rng.randrange(n_actions)
+        else:
+            fewest = min(row)
+            least = [a for a, c in enumerate(row) if c == fewest]
+            action = least[0] if len(least) == 1 else rng.choice(least)  # ties at random
+        row[action] += 1
+        return action
+
     # coverage, for the stop rule: abstract states seen, entries into a goal, states seen after each episode
     seen = np.zeros(partition.n_states, dtype=bool)
     goal_visits, seen_after = 0, []
@@ -216,29 +234,10 @@ def explore(
     for episode in first:
         cover(episode)
     played = list(first)
-    t0 = time.perf_counter() - (played[-1].seconds if played else 0.0)
+    t0 = time.perf_counter() - (played[-1].seconds if played else 0.0)  # one clock from the first episode
     while len(played) < episodes and not (stop and played and stop.done(goal_visits, seen_after)):
-        obs, _ = env.reset() if played else env.reset(seed=seed)
-        observations, actions, rewards = [np.array(obs, dtype=np.float64)], [], []
-        terminated = truncated = False
-        while not (terminated or truncated):
-            row = counts[e_of(obs)]
-            if rng.random() < epsilon:
-                action = rng.randrange(n_actions)
-            else:
-                fewest = min(row)
-                least = [a for a, c in enumerate(row) if c == fewest]
-                action = least[0] if len(least) == 1 else rng.choice(least)  # ties at random
-            row[action] += 1
-            for _ in range(action_repeat):
-                obs, r, terminated, truncated, _ = env.step(action)
-                observations.append(np.array(obs, dtype=np.float64))
-                actions.append(action)
-                rewards.append(float(r))
-                if terminated or truncated:
-                    break
-        played.append(GroundEpisode(np.stack(observations), np.array(actions, dtype=np.int64),
-                                    np.array(rewards), bool(terminated), time.perf_counter() - t0))
+        played.append(play_episode(env, least_count, action_repeat=action_repeat, seed=None if played else seed,
+                                   t0=t0))
         cover(played[-1])
         if on_episode:
             on_episode(len(played))
