@@ -40,9 +40,13 @@ class AMDP:
     abstract state of the partition: the partition's states are the first :attr:`abstract_states`."""
     ended: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     """In an END-state AMDP, the abstract states that a terminating step's observation fell in, bool
-    (n_states,) (empty: none). Such a state is not entered (the step leads to END), so where nothing else
+    (n_states,); none where not given. Such a state is not entered (the step leads to END), so where nothing else
     entered it, it is seen only as the place an episode ended; value iteration values it from its
     neighbours (:func:`~abshape_cli.abstraction.value_iteration.value_iteration`)."""
+
+    def __post_init__(self) -> None:
+        if not len(self.ended):  # none given: a mask of none, so that every AMDP has one of n_states
+            object.__setattr__(self, "ended", np.zeros(self.n_states, dtype=bool))
 
     @property
     def abstract_states(self) -> int:
@@ -65,7 +69,7 @@ class AMDP:
         return cls(n_states=int(arrays["n_states"]), src=arrays["src"], dst=arrays["dst"],
                    reward=arrays["reward"], goal=arrays["goal"], seen=arrays["seen"], reward_unit=unit,
                    end="end" in arrays and bool(arrays["end"]),
-                   ended=arrays["ended"] if "ended" in arrays else np.zeros(int(arrays["n_states"]), dtype=bool))
+                   ended=arrays["ended"] if "ended" in arrays else np.zeros(0, dtype=bool))
 
 
 def build_amdp(
@@ -158,11 +162,9 @@ def extend(amdp: AMDP, src: np.ndarray, dst: np.ndarray, reward: np.ndarray,
     new = np.asarray(src) * amdp.n_states + np.asarray(dst)
     keys, first = np.unique(np.concatenate([old, new]), return_index=True)
     rewards = np.concatenate([amdp.reward, np.asarray(reward, dtype=np.float64)])[first]
-    mask = amdp.ended
-    if ended_states is not None and len(ended_states):
-        mask = np.zeros(amdp.n_states, dtype=bool)
-        mask[:len(amdp.ended)] = amdp.ended
-        mask[np.asarray(ended_states)] = True
+    mask = amdp.ended.copy()
+    if ended_states is not None:
+        mask[np.asarray(ended_states, dtype=np.int64)] = True
     return replace(amdp, src=keys // amdp.n_states, dst=keys % amdp.n_states, reward=rewards, ended=mask)
 
 

@@ -131,7 +131,7 @@ def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundE
         rows["dst"].append(z[at])
         rows["reward"].append(accumulated[at] - accumulated[since])
         rows["steps"].append(at - since)
-        rows["terminal"].append(at == len(episode.rewards) if episode.terminated else np.zeros(len(at), dtype=bool))
+        rows["terminal"].append((at == len(episode.rewards)) & episode.terminated)
         rows["starts"].append(z[:1])
         rows["ends"].append(z[-1:])
     joined = {k: np.concatenate(v) if v else np.zeros(0) for k, v in rows.items()}

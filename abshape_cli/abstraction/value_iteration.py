@@ -60,9 +60,8 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
     if unseen not in UNSEEN_RULES:
         raise ValueError(f"Expect unseen in {UNSEEN_RULES}, actually: {unseen!r}")
     n, k = amdp.n_states, amdp.abstract_states
-    ended_only = np.zeros(n, dtype=bool)  # seen only where episodes ended: no unseen state (module docstring)
-    if len(amdp.ended):
-        ended_only[:k] = amdp.ended[:k] & ~amdp.abstract_seen
+    ended_only = amdp.ended & ~amdp.seen  # seen only where episodes ended: no unseen state (module docstring)
+    ended_only[k:] = False  # an END state is no abstract state
     if (unseen == "nearest" or ended_only.any()) and (grid is None or int(np.prod(grid)) != k):
         raise ValueError(f"Expect a grid of {k} states for unseen='nearest' or for the states seen only where "
                          f"episodes ended, actually: {grid}")

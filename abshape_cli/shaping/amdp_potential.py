@@ -41,7 +41,7 @@ class AMDPPotential:
         self._known = set(zip(amdp.src.tolist(), amdp.dst.tolist()))
         self._pending: dict[tuple[int, int], float] = {}
         # the states whose value a learner's episode ending there cannot change: seen, or already ended in
-        self._seen_or_ended = set(np.flatnonzero(amdp.seen).tolist()) | set(np.flatnonzero(amdp.ended).tolist())
+        self._seen_or_ended = set(np.flatnonzero(amdp.seen | amdp.ended).tolist())
         self._pending_ended: set[int] = set()
         self.revisions = 0
 
