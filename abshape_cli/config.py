@@ -330,7 +330,7 @@ def check_memory(what: str, needed: int) -> None:
                epsilon_start=PROBABILITY, epsilon_end=PROBABILITY, hidden=WIDTHS, batch_size=count(1, MAX_STEPS),
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS),
                train_frequency=count(1, MAX_STEPS), max_grad_norm=optional(POSITIVE), eval_every=count(0),
-               eval_episodes=count(1))
+               eval_episodes=count(1), replay_exploration=FLAG)
 class DQNConfig:
     episodes: int = 500
     """Training episodes (Table 4.1)."""
@@ -367,6 +367,12 @@ class DQNConfig:
     (no updates). The training run is the same with it on or off, bit for bit."""
     eval_episodes: int = 5
     """Greedy episodes per evaluation, their mean returns recorded. Ours: SB3's EvalCallback default."""
+    replay_exploration: bool = False
+    """Ours, on under the automatic rules (docs/upsa.md): a method that explores before it trains (UPSA)
+    starts its learner's replay with the exploration's ground steps, each reward shaped by the potential
+    solved from them, and makes the updates due at those steps before the first episode, so that the
+    steps the exploration spent are learnt from as the unshaped learner's first steps are. Off in the
+    thesis's presets (its DQN starts from an empty replay); no effect on a method that does not explore."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))
@@ -828,6 +834,10 @@ class ControlPreset:
             episodes = max(explore.range_episodes, math.ceil(round(explore.episode_share * self.dqn.episodes, 9)))
             object.__setattr__(self, "explore", dataclasses.replace(explore, episodes=episodes))
         dqn, dimensions = self.dqn, len(self.explore.names)
+        if dqn.replay_exploration and self.shaping.action_repeat != 1:
+            raise AbshapeError(f"dqn.replay_exploration=true replays the exploration's ground steps one by one, but "
+                               f"the learner holds each action for shaping.action_repeat={self.shaping.action_repeat} "
+                               "steps: give --set dqn.replay_exploration=false or --set shaping.action_repeat=1")
         check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
                      f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))
 

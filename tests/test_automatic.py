@@ -410,8 +410,11 @@ def test_automatic_rules_need_nothing_hand_set(env):
     assert chosen.explore.abstract_bins == auto_bins(d, 2500)
     # the exploration a twentieth of the learner's episodes (at least the range episodes)
     assert chosen.explore.episodes == max(10, -(-chosen.dqn.episodes // 20))
+    assert chosen.dqn.replay_exploration  # the learner learns from the exploration's steps
     if env in THESIS:  # the thesis's budgets of training episodes, γ and DQN stay
-        assert chosen.dqn == PRESETS[env].dqn and chosen.solve == PRESETS[env].solve
+        assert not PRESETS[env].dqn.replay_exploration
+        assert chosen.dqn == dataclasses.replace(PRESETS[env].dqn, replay_exploration=True)
+        assert chosen.solve == PRESETS[env].solve
 
 
 def test_the_exploration_share_follows_the_learner_budget_and_given_episodes_win():
@@ -442,3 +445,11 @@ def test_explore_config_still_validates_its_bounds_fields():
         with pytest.raises(AbshapeError):
             dataclasses.replace(base, **bad)
     assert isinstance(base, ExploreConfig)
+
+
+def test_replaying_the_exploration_needs_the_learner_to_act_every_step():
+    from abshape_cli.errors import AbshapeError
+
+    chosen = automatic_preset("CartPole-v1")
+    with pytest.raises(AbshapeError, match="dqn.replay_exploration=false or --set shaping.action_repeat=1"):
+        dataclasses.replace(chosen, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))

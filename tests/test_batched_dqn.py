@@ -237,3 +237,21 @@ def test_a_sweep_batches_the_seeds_of_every_method_on_one_task_together(cli, tmp
         fx = metrics_frame(open_store(tmp_path / "a"), x["id"]).drop(columns="time_s")
         fy = metrics_frame(open_store(tmp_path / "b"), y["id"]).drop(columns="time_s")
         assert fx.equals(fy)
+
+
+def test_replayed_steps_are_learnt_from_as_if_taken_by_each_trainer():
+    """Transitions given before training (an exploration's) fill the replay and count as steps: the updates
+    due at them are made before the first episode (so its TD loss is not nan), and the batched trainer
+    replays them as train_dqn does, bit for bit, beside a seed that has none."""
+    cfg = DQNConfig(episodes=3, learning_starts=100)
+    rng = np.random.default_rng(0)
+    n = 150
+    obs = rng.uniform(-0.5, 0.5, (n, 4)).astype(np.float32)
+    replayed = Batch(obs, rng.integers(2, size=n), -np.ones(n, np.float32), obs + 0.01, np.arange(n) % 50 == 49)
+    alone = train_dqn(make("CartPole-v1"), cfg, seed=3, replayed=replayed)
+    plain = train_dqn(make("CartPole-v1"), cfg, seed=3)
+    assert np.isfinite(alone.episodes.td_loss[0]) and np.isnan(plain.episodes.td_loss[0])
+    batched = train_dqn_batched([make("CartPole-v1") for _ in range(2)], cfg, seeds=[3, 4],
+                                replayed=[replayed, None])
+    assert_same(batched[0], alone)
+    assert_same(batched[1], train_dqn(make("CartPole-v1"), cfg, seed=4))

@@ -122,3 +122,25 @@ def test_the_coverage_stop_counts_the_first_episodes(corridor):
     assert len(after.episode_return) == 4 and (after.dst == 9).sum() >= 2
     with pytest.raises(ValueError, match="at most 3"):
         explore(env, fine, fine, episodes=3, epsilon=0.0, action_repeat=1, seed=0, first=first)
+
+
+def test_an_exploration_keeps_its_ground_steps_through_the_store():
+    from abshape_cli.abstraction.exploration import Exploration
+    from abshape_cli.pipeline.artifacts import load_npz, npz_bytes
+
+    fine, coarse = mountain_car_partitions()
+    env = gym.make("MountainCar-v0")
+    result = explore(env, fine, coarse, episodes=3, epsilon=0.1, action_repeat=4, seed=2)
+    stored = Exploration.from_arrays(load_npz(npz_bytes(**result._asdict()), "exploration"))
+    episodes = stored.ground_episodes()
+    assert [len(e.rewards) for e in episodes] == result.episode_length.tolist()
+    assert [e.rewards.sum() for e in episodes] == result.episode_return.tolist()
+    # the first episode again, from its seed: the same observations and the recorded actions reproduce it
+    obs, _ = env.reset(seed=2)
+    np.testing.assert_array_equal(episodes[0].obs[0], obs)
+    for action, recorded in zip(episodes[0].actions, episodes[0].obs[1:]):
+        np.testing.assert_array_equal(env.step(int(action))[0], recorded)
+    older = Exploration.from_arrays({k: v for k, v in result._asdict().items() if not k.startswith("ground_")})
+    assert not older.has_ground_steps
+    with pytest.raises(ValueError, match="ground steps"):
+        older.ground_episodes()

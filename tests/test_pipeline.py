@@ -93,6 +93,8 @@ def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
     assert len(explored["summary"]["bounds"]["source"]) == 8  # which bound each dimension took
     # the random episodes that measured the bounds are the exploration's own, within its 3 episodes
     assert explored["summary"]["bounds"]["exploration_episodes"] == explored["summary"]["episodes"] == 3
+    # and the learner's replay starts with every step of them
+    assert run["summary"]["replayed_steps"] == explored["summary"]["env_steps"]
 
 
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
@@ -101,6 +103,8 @@ def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [thesis] = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "3",
                         "--allow-flat-potential")
     assert auto["config"]["shaping"]["scale"] == "auto" and thesis["config"]["shaping"]["scale"] == "value"
-    assert auto["config"]["dqn"] == thesis["config"]["dqn"]  # Table 4.1's learner either way
+    # Table 4.1's learner either way, learning from the exploration's steps under the automatic rules
+    assert auto["config"]["dqn"] == thesis["config"]["dqn"] | {"replay_exploration": True}
+    assert "replayed_steps" in auto["summary"] and "replayed_steps" not in thesis["summary"]
     amdp = run_json(cli, "runs", "show", run_json(cli, "runs", "show", auto["parents"][0])["parents"][0])
     assert amdp["config"]["goal"] == ""

@@ -258,3 +258,26 @@ def test_the_wrapper_shapes_with_the_interpolated_potential_within_an_abstract_s
         assert info["shaping"] == pytest.approx(potential.value_at(obs, partition.index(obs)) - before)
         shapings.append(info["shaping"])
     assert any(s != 0.0 for s in shapings)  # Φ moved within the abstract state (a constant Φ would pay 0)
+
+
+@pytest.mark.parametrize("shape_on", ["every-step", "abstract-change"])
+def test_shaped_rewards_of_a_recorded_episode_are_what_the_wrapper_pays(corridor, shape_on):
+    """A recorded episode's rewards, shaped afterwards, equal those the wrapper paid while it was played;
+    the potential's hooks are not called (nothing is revised) and the wrapper's own episode goes on."""
+    potential = TablePotential([-5.0, -4.0, -3.0, -2.0, -1.0])
+    env = PotentialShaping(corridor(5), potential, gamma=0.9, shape_on=shape_on)
+    obs, _ = env.reset()
+    observations, raw, paid = [obs], [], []
+    for action in (0, 1, 1, 0, 1, 1, 1):
+        obs, reward, terminated, _, info = env.step(action)
+        observations.append(obs)
+        raw.append(info["raw_reward"])
+        paid.append(reward)
+    assert terminated
+    calls = len(potential.observed)
+    env.reset()
+    env.step(1)
+    held = env._z, env._phi
+    shaped = env.shaped_rewards(np.stack(observations), np.array(raw), True)
+    np.testing.assert_allclose(shaped, paid)
+    assert len(potential.observed) == calls + 1 and (env._z, env._phi) == held

@@ -58,6 +58,14 @@ class Exploration(NamedTuple):
     its ``src`` where the step stayed in one abstract state (no change of abstract state, so no abstract
     transition: :func:`~abshape_cli.abstraction.amdp.build_amdp` drops such rows). Empty in an exploration
     stored before it was recorded; :attr:`has_terminal_rows` tells."""
+    ground_obs: np.ndarray = np.empty((0, 0))
+    """Every episode's observations as the environment gave them, the episodes one after another, float64
+    (Σ (length + 1), d): with ``ground_action`` and ``ground_reward`` what a learner can replay
+    (:meth:`ground_episodes`). Empty in an exploration stored before it was recorded."""
+    ground_action: np.ndarray = np.empty(0, dtype=np.int64)
+    """The action of every ground step, int64 (Σ length,)."""
+    ground_reward: np.ndarray = np.empty(0)
+    """The ground reward of every ground step, float64 (Σ length,)."""
 
     @classmethod
     def from_arrays(cls, arrays) -> Exploration:
@@ -74,6 +82,21 @@ class Exploration(NamedTuple):
     def has_terminal_rows(self) -> bool:
         """True when ``terminal`` flags every row."""
         return len(self.terminal) == len(self.src)
+
+    @property
+    def has_ground_steps(self) -> bool:
+        """True when the ground steps of every episode are recorded."""
+        return len(self.ground_action) == int(self.episode_length.sum()) == len(self.ground_obs) - len(self.starts)
+
+    def ground_episodes(self) -> list[GroundEpisode]:
+        """The episodes as the environment played them (needs :attr:`has_ground_steps`)."""
+        if not self.has_ground_steps:
+            raise ValueError("Expect an exploration with its ground steps recorded, actually: none")
+        steps = np.r_[0, np.cumsum(self.episode_length)]
+        return [GroundEpisode(self.ground_obs[a + k:b + k + 1], self.ground_action[a:b], self.ground_reward[a:b],
+                              bool(terminated), float(seconds))
+                for k, (a, b, terminated, seconds) in enumerate(zip(steps[:-1], steps[1:], self.episode_terminated,
+                                                                      self.episode_time))]
 
 
 @dataclass(frozen=True)
@@ -144,6 +167,9 @@ def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundE
         episode_time=np.array([e.seconds for e in episodes], dtype=np.float64),
         episode_terminated=np.array([e.terminated for e in episodes], dtype=bool),
         episode_end=joined["ends"].astype(np.int64), terminal=joined["terminal"].astype(bool),
+        ground_obs=np.concatenate([e.obs for e in episodes]) if episodes else np.empty((0, 0)),
+        ground_action=np.concatenate([e.actions for e in episodes] or [np.empty(0)]).astype(np.int64),
+        ground_reward=np.concatenate([e.rewards for e in episodes] or [np.empty(0)]).astype(np.float64),
     )
 
 

@@ -55,6 +55,7 @@ from abshape_cli.agents.dqn import (
     new_metrics,
     q_network,
     training_state,
+    update_due,
 )
 from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
@@ -292,7 +293,8 @@ def _fields(replay: _Replay) -> tuple[np.ndarray, ...]:
 def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       on_episode: Callable[[int, int], None] | None = None,
                       checkpoints: list[Checkpoint | None] | None = None,
-                      eval_envs: list[gym.Env | None] | None = None) -> list[DQNResult]:
+                      eval_envs: list[gym.Env | None] | None = None,
+                      replayed: list[Batch | None] | None = None) -> list[DQNResult]:
     """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i])`` for every i, in one process
     with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
     each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
@@ -304,13 +306,16 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     either's) and saves its own at its episode ends; seeds resumed at different points have different
     step counts, and each updates when its own count says so. ``eval_envs[i]``: seed i's unshaped
     evaluation env (``train_dqn``'s ``eval_env``); its evaluations are ``train_dqn``'s, and the time
-    they take is charged to no seed."""
+    they take is charged to no seed. ``replayed[i]``: seed i's transitions taken before training
+    (``train_dqn``'s ``replayed``), replayed and updated on as it does, the time charged to seed i."""
     check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
           (len(envs), len(seeds)))
     n_seeds = len(seeds)
     checkpoints = checkpoints or [None] * n_seeds
     eval_envs = eval_envs or [None] * n_seeds
-    check(len(eval_envs) == n_seeds, "one evaluation env (or None) per seed", len(eval_envs))
+    replayed = replayed or [None] * n_seeds
+    check(len(eval_envs) == n_seeds == len(replayed), "one evaluation env and one replayed batch (or None) per seed",
+          (len(eval_envs), len(replayed)))
     obs_shape = cast(gym.spaces.Box, envs[0].observation_space).shape
     n_actions = int(cast(gym.spaces.Discrete, envs[0].action_space).n)
     for env in envs:
@@ -350,7 +355,35 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     epsilon = [epsilon_at(episode[s], cfg) for s in range(n_seeds)]
     learner_return = [0.0] * n_seeds
     losses: list[list[float]] = [[] for _ in seeds]
+
+    def batched_update(updating: list[int]) -> list[float]:
+        """One gradient step for the seeds at ``updating`` (positions in ``active``); their losses by position."""
+        sampled = replay.sample([active[k] for k in updating], cfg.batch_size)
+        if len(updating) == len(active):
+            batch, positions = sampled, None
+        else:  # the other seeds' rows are computed on zeros and discarded
+            batch = tuple(torch.zeros((len(active), *t.shape[1:]), dtype=t.dtype).index_copy_(
+                0, torch.tensor(updating), t) for t in sampled)
+            positions = tuple(updating)
+        b_obs, b_action, b_reward, b_next_obs, b_terminated = batch
+        return learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg, seeds=positions).tolist()
+
     last = time.perf_counter()  # each seed's share of the wall clock goes into seconds
+    # transitions taken before training, as train_dqn replays them: step t of every seed that has one
+    before = [r if r is not None and checkpoints[s] is None else None for s, r in enumerate(replayed)]
+    for t in range(max((len(r.action) for r in before if r is not None), default=0)):
+        taking = [s for s, r in enumerate(before) if r is not None and t < len(r.action)]
+        for s in taking:
+            r = cast(Batch, before[s])
+            replay.add(s, r.obs[t], int(r.action[t]), float(r.reward[t]), r.next_obs[t], bool(r.terminated[t]))
+            steps[s] += 1
+        updating = [s for s in taking if update_due(steps[s], cfg)]  # before any seed ends, position = seed
+        if updating:
+            batched_update(updating)
+        now = time.perf_counter()
+        for s in taking:
+            seconds[s] += (now - last) / len(taking)
+        last = now
     while active:
         ended = []
         for k, s in enumerate(active):
@@ -372,19 +405,9 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             seconds[s] += own
             last += own
         # train_dqn's condition on each seed's own step count (the same for all unless some resumed)
-        updating = [k for k, s in enumerate(active)
-                    if steps[s] >= cfg.learning_starts and steps[s] % cfg.train_frequency == 0]
+        updating = [k for k, s in enumerate(active) if update_due(steps[s], cfg)]
         if updating:
-            sampled = replay.sample([active[k] for k in updating], cfg.batch_size)
-            if len(updating) == len(active):
-                batch, positions = sampled, None
-            else:  # the other seeds' rows are computed on zeros and discarded
-                batch = tuple(torch.zeros((len(active), *t.shape[1:]), dtype=t.dtype).index_copy_(
-                    0, torch.tensor(updating), t) for t in sampled)
-                positions = tuple(updating)
-            b_obs, b_action, b_reward, b_next_obs, b_terminated = batch
-            seed_losses = learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg,
-                                         seeds=positions).tolist()
+            seed_losses = batched_update(updating)
             for k in updating:
                 losses[active[k]].append(seed_losses[k])
         now = time.perf_counter()

@@ -191,6 +191,11 @@ def epsilon_at(episode: int, cfg: DQNConfig) -> float:
     return cfg.epsilon_start + fraction * (cfg.epsilon_end - cfg.epsilon_start)
 
 
+def update_due(steps: int, cfg: DQNConfig) -> bool:
+    """Whether a gradient step follows the environment step that brought the count to ``steps``."""
+    return steps >= cfg.learning_starts and steps % cfg.train_frequency == 0
+
+
 def learner_state(learner: QLearner) -> dict:
     """The learner's part of a checkpoint: both networks, and Adam's step count and moments per parameter
     (the layout :mod:`~abshape_cli.agents.batched_dqn` saves a seed in, so either trainer resumes either's)."""
@@ -219,7 +224,7 @@ def load_learner_state(learner: QLearner, state: dict) -> None:
 
 def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
               frames: bool = False, device: str = "cpu", checkpoint: Checkpoint | None = None,
-              eval_env: gym.Env | None = None) -> DQNResult:
+              eval_env: gym.Env | None = None, replayed: Batch | None = None) -> DQNResult:
     """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
     ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
     network, and a replay that stores each frame once. ``device``: where that network learns (the replay
@@ -229,7 +234,10 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     (:mod:`~abshape_cli.agents.checkpoint`); the run's metrics are the uninterrupted run's.
     ``eval_env``: the task made as ``env`` was but without shaping; with it, every ``cfg.eval_every``
     episodes :func:`evaluate` plays ``cfg.eval_episodes`` greedy episodes there (``Episodes.eval_return``).
-    The training run is the same with or without it, bit for bit, and ``time`` leaves the evaluations out."""
+    The training run is the same with or without it, bit for bit, and ``time`` leaves the evaluations out.
+    ``replayed``: transitions taken before training (UPSA's exploration, shaped as ``env`` shapes), which the
+    replay starts with as if the learner had taken them: each counts as an environment step, and the
+    updates due at those steps are made before the first episode (a resumed run has them in its replay)."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -261,6 +269,12 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         load_metrics(metrics, saved["metrics"], start)
         restore_env(env, saved["env"])
     t0 = time.perf_counter() - elapsed
+    if replayed is not None and saved is None:
+        for obs_t, action, reward, next_obs, terminated in zip(*replayed):
+            buffer.add(obs_t, int(action), float(reward), next_obs, bool(terminated))
+            steps += 1
+            if update_due(steps, cfg):
+                update(buffer.sample(cfg.batch_size), learner, cfg)
     for episode in range(start, cfg.episodes):
         if episode:
             obs, _ = env.reset()
@@ -280,7 +294,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             obs, done = next_obs, terminated or truncated
             learner_return += reward
             steps += 1
-            if steps >= cfg.learning_starts and steps % cfg.train_frequency == 0:
+            if update_due(steps, cfg):
                 losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
         stats = info.get("episode", {"r": learner_return, "l": 0})
         row = (float(stats["r"]), learner_return, int(stats["l"]), time.perf_counter() - t0, epsilon,

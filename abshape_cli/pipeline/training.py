@@ -24,6 +24,7 @@ from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.checkpoint import Checkpoint
 from abshape_cli.agents.dqn import DQNResult, eval_seed, evaluate, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda as qlambda
+from abshape_cli.agents.replay import Batch
 from abshape_cli.agents.world_models import (
     ControllerResult,
     EpisodeEvaluator,
@@ -129,6 +130,25 @@ def mrl_potential(preset: ControlPreset, upstream: Upstream) -> MRLPotential:
                         alpha=preset.mrl.alpha)
 
 
+def exploration_replay(env: PotentialShaping, explored: Explored) -> Batch:
+    """Every ground step of an exploration as a transition the DQN replays (``dqn.replay_exploration``), its
+    reward shaped as ``env`` shapes the learner's (the potential solved from this exploration, unrevised);
+    an episode's last step is terminal where the episode terminated, and bootstraps where the time limit
+    cut it."""
+    exploration = explored.exploration
+    if not exploration.has_ground_steps:
+        raise AbshapeError(f"explore {explored.stage_id} was stored without its ground steps, which "
+                           "dqn.replay_exploration=true replays: explore again, or give "
+                           "--set dqn.replay_exploration=false")
+    episodes = exploration.ground_episodes()
+    return Batch(obs=np.concatenate([e.obs[:-1] for e in episodes]),
+                 action=np.concatenate([e.actions for e in episodes]),
+                 reward=np.concatenate([env.shaped_rewards(e.obs, e.rewards, e.terminated) for e in episodes]),
+                 next_obs=np.concatenate([e.obs[1:] for e in episodes]),
+                 terminated=np.concatenate([np.arange(len(e.rewards)) == len(e.rewards) - 1 if e.terminated
+                                            else np.zeros(len(e.rewards), dtype=bool) for e in episodes]))
+
+
 def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
     """What seeds must share to train in one batch (:func:`train_control`): the environment and the whole
     DQN configuration; None for a method without a batched form. Seeds of different methods (plain,
@@ -152,20 +172,25 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
         raise ValueError("seeds of one batch need one environment and one DQN configuration (batch_key)")
     potentials = []
     envs: list[gym.Env] = []
+    replayed: list[Batch | None] = []
     for run, preset in zip(runs, presets):
         shaper = method(run.method).recipe(preset.env).potential
         potential = resolve(shaper)(preset, run.upstream) if shaper else None
         shaping = preset.shaping
         env = make_env(preset.env, action_repeat=shaping.action_repeat)
-        envs.append(env if potential is None else PotentialShaping(
-            env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
+        if potential is not None:
+            env = PotentialShaping(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on)
+        explored = run.upstream.explored
+        replayed.append(exploration_replay(cast(PotentialShaping, env), explored)
+                        if cfg.replay_exploration and explored is not None else None)
+        envs.append(env)
         potentials.append(potential)
     # greedy evaluation episodes on the unshaped task, seeded apart from training (it changes no training step)
     eval_envs = [make_env(p.env, action_repeat=p.shaping.action_repeat) if cfg.eval_every else None for p in presets]
     ticks = [progress(report, f"{run.method} seed {run.seed}", cfg.episodes) for run, report in zip(runs, reports)]
     if len(runs) == 1:
         results = [train_dqn(envs[0], cfg, seed=runs[0].seed, on_episode=ticks[0], checkpoint=checkpoints[0],
-                             eval_env=eval_envs[0])]
+                             eval_env=eval_envs[0], replayed=replayed[0])]
     else:
         def on_episode(i: int, done: int) -> None:
             tick = ticks[i]
@@ -173,11 +198,12 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
                 tick(done)
 
         results = train_dqn_batched(envs, cfg, seeds=[run.seed for run in runs], on_episode=on_episode,
-                                    checkpoints=checkpoints, eval_envs=eval_envs)
+                                    checkpoints=checkpoints, eval_envs=eval_envs, replayed=replayed)
     share = (time.perf_counter() - t0) / len(runs)  # a batched seed's duration: its share of the batch
     batch = {"batch_seeds": len(runs)} if len(runs) > 1 else {}
-    outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch)
-            for result, potential in zip(results, potentials)]
+    outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch
+                        | ({"replayed_steps": len(r.action)} if r is not None else {}))
+            for result, potential, r in zip(results, potentials, replayed)]
     for out in outs:
         out.duration_s = share
     return outs

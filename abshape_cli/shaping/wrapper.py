@@ -17,6 +17,7 @@ import warnings
 from typing import Protocol
 
 import gymnasium as gym
+import numpy as np
 
 from abshape_cli.config import SHAPE_ON
 from abshape_cli.errors import AbshapeError
@@ -71,8 +72,7 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._z = self.potential.abstract_state(obs)
-        self._phi = self._value_at(obs, self._z)
+        self._start(obs)
         self._tile_reward, self._tile_steps = 0.0, 0
         return obs, info
 
@@ -81,18 +81,40 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         z = self.potential.abstract_state(obs)
         self._tile_reward += reward
         self._tile_steps += 1
-        changed = z != self._z
-        if changed or terminated:
+        if z != self._z or terminated:
             self.potential.observe(self._z, z, self._tile_reward, self._tile_steps, terminated)
             self._tile_reward, self._tile_steps = 0.0, 0
-        phi_next = 0.0 if terminated else self._value_at(obs, z)
-        shaping = self.omega * (self.gamma * phi_next - self._phi) if self.every_step or changed or terminated else 0.0
-        if self.every_step or changed:
-            self._z, self._phi = z, phi_next
+        shaping = self._shaping(obs, z, terminated)
         if terminated or truncated:
             self.potential.end_episode()
         info["raw_reward"], info["shaping"] = reward, shaping
         return obs, reward + shaping, terminated, truncated, info
+
+    def _start(self, obs) -> None:
+        self._z = self.potential.abstract_state(obs)
+        self._phi = self._value_at(obs, self._z)
+
+    def _shaping(self, obs, z: int, terminated: bool) -> float:
+        """F of the step into ``obs`` (abstract state ``z``) from the state the wrapper holds, which then moves
+        to ``obs`` (on every step, or where the abstract state changed)."""
+        changed = z != self._z
+        phi_next = 0.0 if terminated else self._value_at(obs, z)
+        shaping = self.omega * (self.gamma * phi_next - self._phi) if self.every_step or changed or terminated else 0.0
+        if self.every_step or changed:
+            self._z, self._phi = z, phi_next
+        return shaping
+
+    def shaped_rewards(self, obs: np.ndarray, rewards: np.ndarray, terminated: bool) -> np.ndarray:
+        """The rewards a learner would have received on an episode played without the wrapper (``obs``: its
+        length + 1 observations; ``terminated``: whether its last step terminated it), shaped by the current
+        potential, which it does not revise (the potential's AMDP has seen an exploration's episodes already)."""
+        held = self._z, self._phi
+        self._start(obs[0])
+        last = len(rewards) - 1
+        shaped = np.array([r + self._shaping(o, self.potential.abstract_state(o), terminated and t == last)
+                           for t, (o, r) in enumerate(zip(obs[1:], rewards))])
+        self._z, self._phi = held
+        return shaped
 
     def checkpoint_state(self) -> dict:
         """What carries over to the next episode: the potential (UPSA revises it, MRL learns it)."""
