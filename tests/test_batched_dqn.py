@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from abshape_cli.agents.batched_dqn import BatchedLearner, initial_network, train_dqn_batched
+from abshape_cli.agents.checkpoint import Checkpoint
 from abshape_cli.agents.dqn import q_learner, q_network, q_row, train_dqn, update
 from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
@@ -252,6 +253,6 @@ def test_replayed_steps_are_learnt_from_as_if_taken_by_each_trainer():
     plain = train_dqn(make("CartPole-v1"), cfg, seed=3)
     assert np.isfinite(alone.episodes.td_loss[0]) and np.isnan(plain.episodes.td_loss[0])
     batched = train_dqn_batched([make("CartPole-v1") for _ in range(2)], cfg, seeds=[3, 4],
-                                replayed=[replayed, None])
+                                replayed=[replayed, None], checkpoints=[Checkpoint(), None])  # a fresh start
     assert_same(batched[0], alone)
     assert_same(batched[1], train_dqn(make("CartPole-v1"), cfg, seed=4))

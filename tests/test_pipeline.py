@@ -97,6 +97,24 @@ def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
     assert run["summary"]["replayed_steps"] == explored["summary"]["env_steps"]
 
 
+def test_the_learner_updates_on_the_replayed_exploration_before_its_first_episode(cli, tmp_path):
+    """With the exploration's steps past the warm-up, the first training episode already updates (a TD loss);
+    without the replay it cannot (its own steps are fewer than the warm-up)."""
+    from abshape_cli import CODE_VERSION
+    from registry import RunStore
+
+    args = ["--method", "upsa", "--env", "CartPole-v1", "--episodes", "1", "--explore-episodes", "10",
+            "--set", "dqn.learning_starts=120"]
+    [replayed] = run_json(cli, "train", *args)
+    [plain] = run_json(cli, "train", *args, "--set", "dqn.replay_exploration=false")
+    assert replayed["summary"]["replayed_steps"] > 120 > replayed["summary"]["env_steps"]
+    assert replayed["parents"] == plain["parents"]  # one exploration, one AMDP, one solve
+    with RunStore(tmp_path / STORE, code_version=CODE_VERSION) as store:
+        loss = {run["id"]: [row["value"] for row in store.metrics(run["id"]) if row["key"] == "td_loss"]
+                for run in (replayed, plain)}
+    assert loss[replayed["id"]][0] > 0 and loss[plain["id"]][0] is None  # none: no update
+
+
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [auto] = run_json(cli, "train", "--method", "upsa", "--preset", "auto", "--episodes", "1", "--explore-episodes",
                       "3", "--allow-flat-potential")

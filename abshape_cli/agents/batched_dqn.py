@@ -370,7 +370,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
 
     last = time.perf_counter()  # each seed's share of the wall clock goes into seconds
     # transitions taken before training, as train_dqn replays them: step t of every seed that has one
-    before = [r if r is not None and checkpoints[s] is None else None for s, r in enumerate(replayed)]
+    before = [r if (c := checkpoints[s]) is None or c.state is None else None for s, r in enumerate(replayed)]
     for t in range(max((len(r.action) for r in before if r is not None), default=0)):
         taking = [s for s, r in enumerate(before) if r is not None and t < len(r.action)]
         for s in taking:
