@@ -92,7 +92,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/results/potential_diagnostics.py --quick
 	$(BIN)/python benchmarks/results/automatic_results.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 13 h 30 min on 2 cores, 8 h 30 min of it results-automatic; SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 14 h on 2 cores, 9 h of it results-automatic; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -137,7 +137,7 @@ results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/results/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds; then the same with the interpolated potential, against both, and with termination as an abstract action (amdp.termination=end-state), abshape's DQN (about 8 h 30 min on 2 cores)
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds; then the same with the interpolated potential, against both, with termination as an abstract action (amdp.termination=end-state) and with the learner replaying the exploration (dqn.replay_exploration), abshape's DQN (about 9 h on 2 cores)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--set shaping.interpolate=true --versus docs/results/automatic.json \
@@ -145,6 +145,9 @@ results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--prese
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--learners dqn --set amdp.termination=end-state --versus docs/results/automatic.json \
 		--json docs/results/automatic-end-state.json --figures docs/figures/automatic-end-state
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --set dqn.replay_exploration=true --versus docs/results/automatic.json \
+		--json docs/results/automatic-replay.json --figures docs/figures/automatic-replay
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

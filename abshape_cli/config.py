@@ -368,11 +368,12 @@ class DQNConfig:
     eval_episodes: int = 5
     """Greedy episodes per evaluation, their mean returns recorded. Ours: SB3's EvalCallback default."""
     replay_exploration: bool = False
-    """Ours, on under the automatic rules (docs/upsa.md): a method that explores before it trains (UPSA)
-    starts its learner's replay with the exploration's ground steps, each reward shaped by the potential
-    solved from them, and makes the updates due at those steps before the first episode, so that the
-    steps the exploration spent are learnt from as the unshaped learner's first steps are. Off in the
-    thesis's presets (its DQN starts from an empty replay); no effect on a method that does not explore."""
+    """Ours: a method that explores before it trains (UPSA) starts its learner's replay with the
+    exploration's ground steps, each reward shaped by the potential solved from them, and makes the
+    updates due at those steps before the first episode, so that the steps the exploration spent are
+    learnt from as the unshaped learner's first steps are. No effect on a method that does not explore.
+    Off by default, the automatic rules' included: on seeds 0–9 it failed two more CartPole seeds than the
+    default (docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))

@@ -123,8 +123,7 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
     ground reward's units, offset to 0 where the task ends and clipped to the episode returns exploration
     saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``), and the exploration a
     twentieth of the learner's training episodes (``explore.episode_share``), the AMDP learning where the
-    task ends from the learner's episodes after it, and the learner replaying the exploration's steps
-    (``dqn.replay_exploration``). Everything else (γ, the DQN) stays ``chosen``'s."""
+    task ends from the learner's episodes after it. Everything else (γ, the DQN) stays ``chosen``'s."""
     return override(
         chosen,
         explore=override(chosen.explore, partitions=(), explore_partitions=(), bounds="auto",
@@ -132,7 +131,6 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
                          episode_share=AUTO_EPISODE_SHARE),
         amdp=AMDPConfig(reward_mode="mean-return", goal=""),
         shaping=override(chosen.shaping, scale="auto", offset="terminal", clip="returns"),
-        dqn=override(chosen.dqn, replay_exploration=True),
     )
 
 

@@ -410,11 +410,9 @@ def test_automatic_rules_need_nothing_hand_set(env):
     assert chosen.explore.abstract_bins == auto_bins(d, 2500)
     # the exploration a twentieth of the learner's episodes (at least the range episodes)
     assert chosen.explore.episodes == max(10, -(-chosen.dqn.episodes // 20))
-    assert chosen.dqn.replay_exploration  # the learner learns from the exploration's steps
+    assert not chosen.dqn.replay_exploration  # an option, measured, not a rule
     if env in THESIS:  # the thesis's budgets of training episodes, γ and DQN stay
-        assert not PRESETS[env].dqn.replay_exploration
-        assert chosen.dqn == dataclasses.replace(PRESETS[env].dqn, replay_exploration=True)
-        assert chosen.solve == PRESETS[env].solve
+        assert chosen.dqn == PRESETS[env].dqn and chosen.solve == PRESETS[env].solve
 
 
 def test_the_exploration_share_follows_the_learner_budget_and_given_episodes_win():
@@ -451,5 +449,6 @@ def test_replaying_the_exploration_needs_the_learner_to_act_every_step():
     from abshape_cli.errors import AbshapeError
 
     chosen = automatic_preset("CartPole-v1")
+    replaying = dataclasses.replace(chosen, dqn=dataclasses.replace(chosen.dqn, replay_exploration=True))
     with pytest.raises(AbshapeError, match="dqn.replay_exploration=false or --set shaping.action_repeat=1"):
-        dataclasses.replace(chosen, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))
+        dataclasses.replace(replaying, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))

@@ -93,21 +93,24 @@ def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
     assert len(explored["summary"]["bounds"]["source"]) == 8  # which bound each dimension took
     # the random episodes that measured the bounds are the exploration's own, within its 3 episodes
     assert explored["summary"]["bounds"]["exploration_episodes"] == explored["summary"]["episodes"] == 3
-    # and the learner's replay starts with every step of them
-    assert run["summary"]["replayed_steps"] == explored["summary"]["env_steps"]
 
 
 def test_the_learner_updates_on_the_replayed_exploration_before_its_first_episode(cli, tmp_path):
-    """With the exploration's steps past the warm-up, the first training episode already updates (a TD loss);
-    without the replay it cannot (its own steps are fewer than the warm-up)."""
+    """``dqn.replay_exploration``: the learner's replay starts with every step of the exploration, and with
+    them past the warm-up the first training episode already updates (a TD loss); without the replay it
+    cannot (its own steps are fewer than the warm-up)."""
     from abshape_cli import CODE_VERSION
     from registry import RunStore
 
     args = ["--method", "upsa", "--env", "CartPole-v1", "--episodes", "1", "--explore-episodes", "10",
             "--set", "dqn.learning_starts=120"]
-    [replayed] = run_json(cli, "train", *args)
-    [plain] = run_json(cli, "train", *args, "--set", "dqn.replay_exploration=false")
+    [replayed] = run_json(cli, "train", *args, "--set", "dqn.replay_exploration=true")
+    [plain] = run_json(cli, "train", *args)
+    explored = run_json(cli, "runs", "show", run_json(cli, "runs", "show", run_json(
+        cli, "runs", "show", replayed["parents"][0])["parents"][0])["parents"][0])
+    assert replayed["summary"]["replayed_steps"] == explored["summary"]["env_steps"]
     assert replayed["summary"]["replayed_steps"] > 120 > replayed["summary"]["env_steps"]
+    assert "replayed_steps" not in plain["summary"]
     assert replayed["parents"] == plain["parents"]  # one exploration, one AMDP, one solve
     with RunStore(tmp_path / STORE, code_version=CODE_VERSION) as store:
         loss = {run["id"]: [row["value"] for row in store.metrics(run["id"]) if row["key"] == "td_loss"]
@@ -121,8 +124,6 @@ def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [thesis] = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "3",
                         "--allow-flat-potential")
     assert auto["config"]["shaping"]["scale"] == "auto" and thesis["config"]["shaping"]["scale"] == "value"
-    # Table 4.1's learner either way, learning from the exploration's steps under the automatic rules
-    assert auto["config"]["dqn"] == thesis["config"]["dqn"] | {"replay_exploration": True}
-    assert "replayed_steps" in auto["summary"] and "replayed_steps" not in thesis["summary"]
+    assert auto["config"]["dqn"] == thesis["config"]["dqn"]  # Table 4.1's learner either way
     amdp = run_json(cli, "runs", "show", run_json(cli, "runs", "show", auto["parents"][0])["parents"][0])
     assert amdp["config"]["goal"] == ""
