@@ -45,6 +45,8 @@ POTENTIAL_CLIPS = ("none", "returns")
 :func:`abshape_cli.shaping.amdp_potential.potential_clip`)."""
 EXPLORE_STOPS = ("episodes", "coverage")
 """When exploration ends: after ``explore.episodes`` (Table 4.1), or once coverage is enough (ours)."""
+REPLAY_UPDATES = ("before", "spread")
+"""When a learner makes the updates due at the exploration's replayed steps (:attr:`DQNConfig.replay_updates`)."""
 SHAPE_ON = ("every-step", "abstract-change")
 """When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
 ABSTRACTIONS = ("none", "tiling", "rooms")
@@ -330,7 +332,7 @@ def check_memory(what: str, needed: int) -> None:
                epsilon_start=PROBABILITY, epsilon_end=PROBABILITY, hidden=WIDTHS, batch_size=count(1, MAX_STEPS),
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS),
                train_frequency=count(1, MAX_STEPS), max_grad_norm=optional(POSITIVE), eval_every=count(0),
-               eval_episodes=count(1), replay_exploration=FLAG)
+               eval_episodes=count(1), replay_exploration=FLAG, replay_updates=choice(REPLAY_UPDATES))
 class DQNConfig:
     episodes: int = 500
     """Training episodes (Table 4.1)."""
@@ -374,6 +376,10 @@ class DQNConfig:
     learnt from as the unshaped learner's first steps are. No effect on a method that does not explore.
     Off by default, the automatic rules' included: on seeds 0–9 it failed two more CartPole seeds than the
     default (docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
+    replay_updates: str = "before"
+    """When the updates due at the replayed steps are made: ``before`` the first episode, at once, or
+    ``spread``, one after each of the learner's own first steps (beside its own) until all are made, so
+    that no update is made on the exploration's data alone. Ours, ``before`` by default."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import gymnasium as gym
 import numpy as np
@@ -256,3 +257,22 @@ def test_replayed_steps_are_learnt_from_as_if_taken_by_each_trainer():
                                 replayed=[replayed, None], checkpoints=[Checkpoint(), None])  # a fresh start
     assert_same(batched[0], alone)
     assert_same(batched[1], train_dqn(make("CartPole-v1"), cfg, seed=4))
+
+
+def test_spread_replay_updates_are_made_beside_the_learners_first_steps_in_both_trainers():
+    """``replay_updates = "spread"``: none before the first episode (its first steps' losses are there, and
+    the runs differ from ``before``'s), the batched trainer the same as train_dqn, bit for bit."""
+    cfg = DQNConfig(episodes=3, learning_starts=100, replay_updates="spread")
+    rng = np.random.default_rng(1)
+    n = 150
+    obs = rng.uniform(-0.5, 0.5, (n, 4)).astype(np.float32)
+    replayed = Batch(obs, rng.integers(2, size=n), -np.ones(n, np.float32), obs + 0.01, np.arange(n) % 50 == 49)
+    alone = train_dqn(make("CartPole-v1"), cfg, seed=5, replayed=replayed)
+    at_once = train_dqn(make("CartPole-v1"), replace(cfg, replay_updates="before"), seed=5, replayed=replayed)
+    assert np.isfinite(alone.episodes.td_loss[0])
+    assert not np.array_equal(alone.episodes.length, at_once.episodes.length) or not all(
+        torch.equal(alone.q_network[k], at_once.q_network[k]) for k in alone.q_network)
+    batched = train_dqn_batched([make("CartPole-v1") for _ in range(2)], cfg, seeds=[5, 6],
+                                replayed=[replayed, None])
+    assert_same(batched[0], alone)
+    assert_same(batched[1], train_dqn(make("CartPole-v1"), cfg, seed=6))

@@ -54,6 +54,7 @@ from abshape_cli.agents.dqn import (
     load_metrics,
     new_metrics,
     q_network,
+    replay_updates_owed,
     training_state,
     update_due,
 )
@@ -370,6 +371,8 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
 
     last = time.perf_counter()  # each seed's share of the wall clock goes into seconds
     # transitions taken before training, as train_dqn replays them: step t of every seed that has one
+    n_replayed = [0 if r is None else len(r.action) for r in replayed]
+    owed = [replay_updates_owed(n, cfg) for n in n_replayed]
     before = [r if (c := checkpoints[s]) is None or c.state is None else None for s, r in enumerate(replayed)]
     for t in range(max((len(r.action) for r in before if r is not None), default=0)):
         taking = [s for s, r in enumerate(before) if r is not None and t < len(r.action)]
@@ -377,7 +380,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             r = cast(Batch, before[s])
             replay.add(s, r.obs[t], int(r.action[t]), float(r.reward[t]), r.next_obs[t], bool(r.terminated[t]))
             steps[s] += 1
-        updating = [s for s in taking if update_due(steps[s], cfg)]  # before any seed ends, position = seed
+        updating = [s for s in taking if not owed[s] and update_due(steps[s], cfg)]  # position = seed here
         if updating:
             batched_update(updating)
         now = time.perf_counter()
@@ -409,6 +412,11 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
         if updating:
             seed_losses = batched_update(updating)
             for k in updating:
+                losses[active[k]].append(seed_losses[k])
+        spreading = [k for k, s in enumerate(active) if steps[s] - n_replayed[s] <= owed[s]]  # train_dqn's
+        if spreading:
+            seed_losses = batched_update(spreading)
+            for k in spreading:
                 losses[active[k]].append(seed_losses[k])
         now = time.perf_counter()
         for s in active:  # the batched update (and the bookkeeping) is shared

@@ -196,6 +196,13 @@ def update_due(steps: int, cfg: DQNConfig) -> bool:
     return steps >= cfg.learning_starts and steps % cfg.train_frequency == 0
 
 
+def replay_updates_owed(replayed: int, cfg: DQNConfig) -> int:
+    """The updates due at ``replayed`` steps taken before training that are spread over the learner's own
+    first steps (one extra after each) rather than made at once: all of them under ``replay_updates =
+    "spread"``, none under ``"before"``."""
+    return sum(update_due(k, cfg) for k in range(1, replayed + 1)) if cfg.replay_updates == "spread" else 0
+
+
 def learner_state(learner: QLearner) -> dict:
     """The learner's part of a checkpoint: both networks, and Adam's step count and moments per parameter
     (the layout :mod:`~abshape_cli.agents.batched_dqn` saves a seed in, so either trainer resumes either's)."""
@@ -237,7 +244,8 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     The training run is the same with or without it, bit for bit, and ``time`` leaves the evaluations out.
     ``replayed``: transitions taken before training (UPSA's exploration, shaped as ``env`` shapes), which the
     replay starts with as if the learner had taken them: each counts as an environment step, and the
-    updates due at those steps are made before the first episode (a resumed run has them in its replay)."""
+    updates due at those steps are made before the first episode (a resumed run has them in its replay), or
+    with ``cfg.replay_updates = "spread"`` one of them after each of the learner's own first steps."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -269,11 +277,13 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         load_metrics(metrics, saved["metrics"], start)
         restore_env(env, saved["env"])
     t0 = time.perf_counter() - elapsed
+    n_replayed = 0 if replayed is None else len(replayed.action)
+    owed = replay_updates_owed(n_replayed, cfg)
     if replayed is not None and saved is None:
         for obs_t, action, reward, next_obs, terminated in zip(*replayed):
             buffer.add(obs_t, int(action), float(reward), next_obs, bool(terminated))
             steps += 1
-            if update_due(steps, cfg):
+            if not owed and update_due(steps, cfg):
                 update(buffer.sample(cfg.batch_size), learner, cfg)
     for episode in range(start, cfg.episodes):
         if episode:
@@ -295,6 +305,8 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             learner_return += reward
             steps += 1
             if update_due(steps, cfg):
+                losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
+            if steps - n_replayed <= owed:  # one of the replayed steps' updates, spread
                 losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
         stats = info.get("episode", {"r": learner_return, "l": 0})
         row = (float(stats["r"]), learner_return, int(stats["l"]), time.perf_counter() - t0, epsilon,
