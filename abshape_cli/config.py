@@ -372,14 +372,15 @@ class DQNConfig:
     replay_exploration: bool = False
     """Ours: a method that explores before it trains (UPSA) starts its learner's replay with the
     exploration's ground steps, each reward shaped by the potential solved from them, and makes the
-    updates due at those steps before the first episode, so that the steps the exploration spent are
+    updates due at those steps (when: :attr:`replay_updates`), so that the steps the exploration spent are
     learnt from as the unshaped learner's first steps are. No effect on a method that does not explore.
     Off by default, the automatic rules' included: on seeds 0–9 it failed two more CartPole seeds than the
     default (docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
     replay_updates: str = "before"
     """When the updates due at the replayed steps are made: ``before`` the first episode, at once, or
-    ``spread``, one after each of the learner's own first steps (beside its own) until all are made, so
-    that no update is made on the exploration's data alone. Ours, ``before`` by default."""
+    ``spread``, one after each of the learner's own first steps (beside its own) until all are made (a run
+    shorter than that makes fewer), so that no update is made on the exploration's data alone. Ours,
+    ``before`` by default."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))

@@ -200,3 +200,26 @@ def test_force_starts_a_training_again_from_episode_0(tmp_path):
     config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": 6, "dqn.learning_starts": 100})
     train_stage(store, "dqn", config, [0], force=True, report=lambda label, done, total: seen.append(done))
     assert seen[0] == 1  # from the first episode, not the fourth
+
+
+def test_a_run_that_replays_resumes_mid_spread_without_its_replayed_batch():
+    """A run that replayed transitions before training and spreads their updates over its first steps,
+    checkpointed while some are still owed, resumes (by either trainer, without the batch: the checkpoint
+    counts the replayed steps) into the uninterrupted run."""
+    from dataclasses import replace
+
+    from abshape_cli.agents.replay import Batch
+
+    cfg = replace(CFG, replay_updates="spread")
+    rng = np.random.default_rng(2)
+    n = 400  # 301 updates owed, more than the first episode's steps
+    obs = np.column_stack([rng.uniform(-1.2, 0.6, n), rng.uniform(-0.07, 0.07, n)]).astype(np.float32)
+    replayed = Batch(obs, rng.integers(3, size=n), -np.ones(n, np.float32), obs, np.zeros(n, bool))
+    states: list[dict] = []
+    full = train_dqn(shaped_env(), cfg, seed=4, replayed=replayed,
+                     checkpoint=Checkpoint(save=lambda data, _: states.append(decode(data, "x")), every_s=0.0))
+    first = states[0]
+    assert first["replayed"] == n and first["steps"] - n < 301  # saved while updates were still owed
+    assert_same(train_dqn(shaped_env(), cfg, seed=4, checkpoint=Checkpoint(first)), full)
+    [batched] = train_dqn_batched([shaped_env()], cfg, seeds=[4], checkpoints=[Checkpoint(first)])
+    assert_same(batched, full)

@@ -86,7 +86,8 @@ class Exploration(NamedTuple):
     @property
     def has_ground_steps(self) -> bool:
         """True when the ground steps of every episode are recorded."""
-        return len(self.ground_action) == int(self.episode_length.sum()) == len(self.ground_obs) - len(self.starts)
+        steps = int(self.episode_length.sum())
+        return len(self.ground_action) == len(self.ground_reward) == steps == len(self.ground_obs) - len(self.starts)
 
     def ground_episodes(self) -> list[GroundEpisode]:
         """The episodes as the environment played them (needs :attr:`has_ground_steps`)."""
@@ -167,7 +168,7 @@ def abstract_transitions(partition: StateAbstraction, episodes: Sequence[GroundE
         episode_time=np.array([e.seconds for e in episodes], dtype=np.float64),
         episode_terminated=np.array([e.terminated for e in episodes], dtype=bool),
         episode_end=joined["ends"].astype(np.int64), terminal=joined["terminal"].astype(bool),
-        ground_obs=np.concatenate([e.obs for e in episodes]) if episodes else np.empty((0, 0)),
+        ground_obs=np.concatenate([e.obs for e in episodes] or [np.empty((0, 0))]),
         ground_action=np.concatenate([e.actions for e in episodes] or [np.empty(0)]).astype(np.int64),
         ground_reward=np.concatenate([e.rewards for e in episodes] or [np.empty(0)]).astype(np.float64),
     )

@@ -57,6 +57,7 @@ from abshape_cli.agents.dqn import (
     replay_updates_owed,
     training_state,
     update_due,
+    updates_due,
 )
 from abshape_cli.agents.replay import Batch
 from abshape_cli.config import DQNConfig
@@ -296,8 +297,8 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       checkpoints: list[Checkpoint | None] | None = None,
                       eval_envs: list[gym.Env | None] | None = None,
                       replayed: list[Batch | None] | None = None) -> list[DQNResult]:
-    """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i])`` for every i, in one process
-    with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
+    """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i], replayed=replayed[i])`` for every
+    i, in one process with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
     each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
     seed's share of the wall clock: its own action choices and environment steps (with any shaping
     wrapper: seeds of several methods may share a batch), and an even share of each step's batched
@@ -332,6 +333,8 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     metrics = [new_metrics(cfg) for _ in seeds]
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
     episode, steps, seconds = [0] * n_seeds, [0] * n_seeds, [0.0] * n_seeds
+    n_replayed = [0 if r is None else len(r.action) for r in replayed]
+    fresh = [True] * n_seeds  # no checkpoint to resume: the seed replays its transitions first
     learner_states = []
     for s, (net, checkpoint) in enumerate(zip(nets, checkpoints)):
         saved = checkpoint.state if checkpoint else None
@@ -342,6 +345,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                                    "exp_avg_sq": [torch.zeros_like(p) for p in params]})
             continue
         episode[s], steps[s], seconds[s] = saved["episode"], saved["steps"], saved["seconds"]
+        n_replayed[s], fresh[s] = saved.get("replayed", 0), False
         learner_states.append(saved["learner"])
         replay.load_state(s, saved["replay"])
         rngs[s].bit_generator.state = saved["rng"]
@@ -370,22 +374,22 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
         return learner.update(b_obs, b_action, b_reward, b_next_obs, b_terminated, cfg, seeds=positions).tolist()
 
     last = time.perf_counter()  # each seed's share of the wall clock goes into seconds
-    # transitions taken before training, as train_dqn replays them: step t of every seed that has one
-    n_replayed = [0 if r is None else len(r.action) for r in replayed]
+    # transitions taken before training, as train_dqn replays them: step t of every seed that has one (no
+    # seed has ended yet, so a seed's position in the stacks is its index)
     owed = [replay_updates_owed(n, cfg) for n in n_replayed]
-    before = [r if (c := checkpoints[s]) is None or c.state is None else None for s, r in enumerate(replayed)]
+    before = [r if fresh[s] else None for s, r in enumerate(replayed)]
     for t in range(max((len(r.action) for r in before if r is not None), default=0)):
         taking = [s for s, r in enumerate(before) if r is not None and t < len(r.action)]
         for s in taking:
             r = cast(Batch, before[s])
             replay.add(s, r.obs[t], int(r.action[t]), float(r.reward[t]), r.next_obs[t], bool(r.terminated[t]))
             steps[s] += 1
-        updating = [s for s in taking if not owed[s] and update_due(steps[s], cfg)]  # position = seed here
+        updating = [s for s in taking if not owed[s] and update_due(steps[s], cfg)]
         if updating:
             batched_update(updating)
         now = time.perf_counter()
-        for s in taking:
-            seconds[s] += (now - last) / len(taking)
+        for s in active:  # shared as the main loop shares its batched updates
+            seconds[s] += (now - last) / len(active)
         last = now
     while active:
         ended = []
@@ -407,17 +411,15 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             own = time.perf_counter() - started  # its action, environment step (and shaping) are its own
             seconds[s] += own
             last += own
-        # train_dqn's condition on each seed's own step count (the same for all unless some resumed)
-        updating = [k for k, s in enumerate(active) if update_due(steps[s], cfg)]
-        if updating:
-            seed_losses = batched_update(updating)
-            for k in updating:
-                losses[active[k]].append(seed_losses[k])
-        spreading = [k for k, s in enumerate(active) if steps[s] - n_replayed[s] <= owed[s]]  # train_dqn's
-        if spreading:
-            seed_losses = batched_update(spreading)
-            for k in spreading:
-                losses[active[k]].append(seed_losses[k])
+        # train_dqn's updates on each seed's own step count (the same for all unless some resumed or
+        # replayed): a first round for every seed due one, a second for those due two
+        due = [updates_due(steps[s], cfg, n_replayed[s], owed[s]) for s in active]
+        for round_ in (1, 2):
+            updating = [k for k, n in enumerate(due) if n >= round_]
+            if updating:
+                seed_losses = batched_update(updating)
+                for k in updating:
+                    losses[active[k]].append(seed_losses[k])
         now = time.perf_counter()
         for s in active:  # the batched update (and the bookkeeping) is shared
             seconds[s] += (now - last) / len(active)
@@ -439,8 +441,8 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                 last += time.perf_counter() - began  # charged to no seed: the clocks count training only
             checkpoint = checkpoints[s]
             if checkpoint and episode[s] < cfg.episodes and checkpoint.due():
-                checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], learner.seed_state(k),
-                                               replay.state(s), rngs[s], metrics[s], envs[s]))
+                checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], n_replayed[s],
+                                               learner.seed_state(k), replay.state(s), rngs[s], metrics[s], envs[s]))
             if on_episode:
                 on_episode(s, episode[s])
             if episode[s] == cfg.episodes:

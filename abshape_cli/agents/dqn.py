@@ -196,6 +196,13 @@ def update_due(steps: int, cfg: DQNConfig) -> bool:
     return steps >= cfg.learning_starts and steps % cfg.train_frequency == 0
 
 
+def updates_due(steps: int, cfg: DQNConfig, replayed: int = 0, owed: int = 0) -> int:
+    """Gradient steps after the environment step that brought the count to ``steps``: the learner's own
+    (:func:`update_due`), and one more while spread updates of ``replayed`` steps taken before training
+    are ``owed`` (:func:`replay_updates_owed`)."""
+    return int(update_due(steps, cfg)) + int(steps - replayed <= owed)
+
+
 def replay_updates_owed(replayed: int, cfg: DQNConfig) -> int:
     """The updates due at ``replayed`` steps taken before training that are spread over the learner's own
     first steps (one extra after each) rather than made at once: all of them under ``replay_updates =
@@ -247,6 +254,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     updates due at those steps are made before the first episode (a resumed run has them in its replay), or
     with ``cfg.replay_updates = "spread"`` one of them after each of the learner's own first steps."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
+    check(not (frames and replayed is not None), "no replayed transitions for the frame-stack agent", "some")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     n_actions = int(cast(gym.spaces.Discrete, env.action_space).n)
@@ -277,7 +285,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         load_metrics(metrics, saved["metrics"], start)
         restore_env(env, saved["env"])
     t0 = time.perf_counter() - elapsed
-    n_replayed = 0 if replayed is None else len(replayed.action)
+    n_replayed = saved.get("replayed", 0) if saved is not None else 0 if replayed is None else len(replayed.action)
     owed = replay_updates_owed(n_replayed, cfg)
     if replayed is not None and saved is None:
         for obs_t, action, reward, next_obs, terminated in zip(*replayed):
@@ -304,9 +312,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             obs, done = next_obs, terminated or truncated
             learner_return += reward
             steps += 1
-            if update_due(steps, cfg):
-                losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
-            if steps - n_replayed <= owed:  # one of the replayed steps' updates, spread
+            for _ in range(updates_due(steps, cfg, n_replayed, owed)):
                 losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
         stats = info.get("episode", {"r": learner_return, "l": 0})
         row = (float(stats["r"]), learner_return, int(stats["l"]), time.perf_counter() - t0, epsilon,
@@ -319,7 +325,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
                                                        eval_seed(seed, episode + 1)).mean()
             t0 += time.perf_counter() - began  # the clock counts training only
         if checkpoint and episode + 1 < cfg.episodes and checkpoint.due():
-            checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0,
+            checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0, n_replayed,
                                            learner_state(learner), buffer.state(), rng, metrics, env))
         if on_episode:
             on_episode(episode + 1)
@@ -342,9 +348,11 @@ def load_metrics(metrics: dict[str, np.ndarray], saved: dict[str, np.ndarray], e
             metrics[key][:episodes] = saved[key]
 
 
-def training_state(episode: int, episodes: int, steps: int, seconds: float, learner: dict, replay: dict,
-                   rng: np.random.Generator, metrics: dict[str, np.ndarray], env: gym.Env) -> dict:
-    """A seed's checkpoint after ``episode`` of its ``episodes`` (both trainers write this layout)."""
-    return {"episode": episode, "episodes": episodes, "steps": steps, "seconds": seconds, "learner": learner,
+def training_state(episode: int, episodes: int, steps: int, seconds: float, replayed: int, learner: dict,
+                   replay: dict, rng: np.random.Generator, metrics: dict[str, np.ndarray], env: gym.Env) -> dict:
+    """A seed's checkpoint after ``episode`` of its ``episodes`` (both trainers write this layout); ``steps``
+    counts the ``replayed`` steps taken before training."""
+    return {"episode": episode, "episodes": episodes, "steps": steps, "seconds": seconds, "replayed": replayed,
+            "learner": learner,
             "replay": replay, "rng": generator_state(rng), "env": env_state(env),
             "metrics": {key: values[:episode].copy() for key, values in metrics.items()}}

@@ -145,8 +145,8 @@ def exploration_replay(env: PotentialShaping, explored: Explored) -> Batch:
                  action=np.concatenate([e.actions for e in episodes]),
                  reward=np.concatenate([env.shaped_rewards(e.obs, e.rewards, e.terminated) for e in episodes]),
                  next_obs=np.concatenate([e.obs[1:] for e in episodes]),
-                 terminated=np.concatenate([np.arange(len(e.rewards)) == len(e.rewards) - 1 if e.terminated
-                                            else np.zeros(len(e.rewards), dtype=bool) for e in episodes]))
+                 terminated=np.concatenate([(np.arange(len(e.rewards)) == len(e.rewards) - 1) & e.terminated
+                                            for e in episodes]))
 
 
 def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
