@@ -353,6 +353,5 @@ def training_state(episode: int, episodes: int, steps: int, seconds: float, repl
     """A seed's checkpoint after ``episode`` of its ``episodes`` (both trainers write this layout); ``steps``
     counts the ``replayed`` steps taken before training."""
     return {"episode": episode, "episodes": episodes, "steps": steps, "seconds": seconds, "replayed": replayed,
-            "learner": learner,
-            "replay": replay, "rng": generator_state(rng), "env": env_state(env),
+            "learner": learner, "replay": replay, "rng": generator_state(rng), "env": env_state(env),
             "metrics": {key: values[:episode].copy() for key, values in metrics.items()}}
