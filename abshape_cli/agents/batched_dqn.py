@@ -441,8 +441,9 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                 last += time.perf_counter() - began  # charged to no seed: the clocks count training only
             checkpoint = checkpoints[s]
             if checkpoint and episode[s] < cfg.episodes and checkpoint.due():
-                checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], n_replayed[s],
-                                               learner.seed_state(k), replay.state(s), rngs[s], metrics[s], envs[s]))
+                checkpoint.save(training_state(episode[s], cfg.episodes, steps[s], seconds[s], learner.seed_state(k),
+                                               replay.state(s), rngs[s], metrics[s], envs[s],
+                                               replayed=n_replayed[s]))
             if on_episode:
                 on_episode(s, episode[s])
             if episode[s] == cfg.episodes:

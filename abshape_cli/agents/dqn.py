@@ -325,8 +325,9 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
                                                        eval_seed(seed, episode + 1)).mean()
             t0 += time.perf_counter() - began  # the clock counts training only
         if checkpoint and episode + 1 < cfg.episodes and checkpoint.due():
-            checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0, n_replayed,
-                                           learner_state(learner), buffer.state(), rng, metrics, env))
+            checkpoint.save(training_state(episode + 1, cfg.episodes, steps, time.perf_counter() - t0,
+                                           learner_state(learner), buffer.state(), rng, metrics, env,
+                                           replayed=n_replayed))
         if on_episode:
             on_episode(episode + 1)
     state = {key: value.cpu() for key, value in learner.online.state_dict().items()}
@@ -348,8 +349,9 @@ def load_metrics(metrics: dict[str, np.ndarray], saved: dict[str, np.ndarray], e
             metrics[key][:episodes] = saved[key]
 
 
-def training_state(episode: int, episodes: int, steps: int, seconds: float, replayed: int, learner: dict,
-                   replay: dict, rng: np.random.Generator, metrics: dict[str, np.ndarray], env: gym.Env) -> dict:
+def training_state(episode: int, episodes: int, steps: int, seconds: float, learner: dict, replay: dict,
+                   rng: np.random.Generator, metrics: dict[str, np.ndarray], env: gym.Env, *,
+                   replayed: int = 0) -> dict:
     """A seed's checkpoint after ``episode`` of its ``episodes`` (both trainers write this layout); ``steps``
     counts the ``replayed`` steps taken before training."""
     return {"episode": episode, "episodes": episodes, "steps": steps, "seconds": seconds, "replayed": replayed,
