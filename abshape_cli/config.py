@@ -45,7 +45,7 @@ POTENTIAL_CLIPS = ("none", "returns")
 :func:`abshape_cli.shaping.amdp_potential.potential_clip`)."""
 EXPLORE_STOPS = ("episodes", "coverage")
 """When exploration ends: after ``explore.episodes`` (Table 4.1), or once coverage is enough (ours)."""
-REPLAY_UPDATES = ("before", "spread")
+REPLAY_UPDATES = ("before", "spread", "none")
 """When a learner makes the updates due at the exploration's replayed steps (:attr:`DQNConfig.replay_updates`)."""
 SHAPE_ON = ("every-step", "abstract-change")
 """When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
@@ -377,10 +377,11 @@ class DQNConfig:
     Off by default, the automatic rules' included: on seeds 0–9 it failed two more CartPole seeds than the
     default (docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
     replay_updates: str = "before"
-    """When the updates due at the replayed steps are made: ``before`` the first episode, at once, or
+    """When the updates due at the replayed steps are made: ``before`` the first episode, at once;
     ``spread``, one after each of the learner's own first steps (beside its own) until all are made (a run
-    shorter than that makes fewer), so that no update is made on the exploration's data alone. Ours,
-    ``before`` by default."""
+    shorter than that makes fewer), so that no update is made on the exploration's data alone; or
+    ``none``: never (the replayed steps fill the replay and count towards ``learning_starts``, and the
+    learner makes only its own steps' updates). Ours, ``before`` by default."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))

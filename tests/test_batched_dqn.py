@@ -276,3 +276,21 @@ def test_spread_replay_updates_are_made_beside_the_learners_first_steps_in_both_
                                 replayed=[replayed, None])
     assert_same(batched[0], alone)
     assert_same(batched[1], train_dqn(make("CartPole-v1"), cfg, seed=6))
+
+
+
+def test_replayed_steps_without_their_updates_only_fill_the_replay():
+    """``replay_updates = "none"``: the replayed steps count towards the warm-up, so the learner updates from
+    its first own step, once a step; both trainers alike."""
+    cfg = DQNConfig(episodes=2, learning_starts=100, replay_updates="none")
+    rng = np.random.default_rng(3)
+    n = 120
+    obs = rng.uniform(-0.5, 0.5, (n, 4)).astype(np.float32)
+    replayed = Batch(obs, rng.integers(2, size=n), -np.ones(n, np.float32), obs + 0.01, np.zeros(n, bool))
+    alone = train_dqn(make("CartPole-v1"), cfg, seed=7, replayed=replayed)
+    assert np.isfinite(alone.episodes.td_loss[0])  # its first episode is shorter than the warm-up
+    assert alone.episodes.length[0] < cfg.learning_starts
+    at_once = train_dqn(make("CartPole-v1"), replace(cfg, replay_updates="before"), seed=7, replayed=replayed)
+    assert alone.episodes.td_loss[0] != at_once.episodes.td_loss[0]  # the 21 updates before it not made
+    [batched] = train_dqn_batched([make("CartPole-v1")], cfg, seeds=[7], replayed=[replayed])
+    assert_same(batched, alone)

@@ -384,7 +384,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             r = cast(Batch, before[s])
             replay.add(s, r.obs[t], int(r.action[t]), float(r.reward[t]), r.next_obs[t], bool(r.terminated[t]))
             steps[s] += 1
-        updating = [s for s in taking if not owed[s] and update_due(steps[s], cfg)]
+        updating = [s for s in taking if cfg.replay_updates == "before" and update_due(steps[s], cfg)]
         if updating:
             batched_update(updating)
         now = time.perf_counter()

@@ -206,7 +206,7 @@ def updates_due(steps: int, cfg: DQNConfig, replayed: int = 0, owed: int = 0) ->
 def replay_updates_owed(replayed: int, cfg: DQNConfig) -> int:
     """The updates due at ``replayed`` steps taken before training that are spread over the learner's own
     first steps (one extra after each) rather than made at once: all of them under ``replay_updates =
-    "spread"``, none under ``"before"``."""
+    "spread"``, none under ``"before"`` (made at once) and ``"none"`` (never made)."""
     return sum(update_due(k, cfg) for k in range(1, replayed + 1)) if cfg.replay_updates == "spread" else 0
 
 
@@ -251,8 +251,9 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     The training run is the same with or without it, bit for bit, and ``time`` leaves the evaluations out.
     ``replayed``: transitions taken before training (UPSA's exploration, shaped as ``env`` shapes), which the
     replay starts with as if the learner had taken them: each counts as an environment step, and the
-    updates due at those steps are made before the first episode (a resumed run has them in its replay), or
-    with ``cfg.replay_updates = "spread"`` one of them after each of the learner's own first steps."""
+    updates due at those steps are made before the first episode (a resumed run has them in its replay),
+    with ``cfg.replay_updates = "spread"`` one of them after each of the learner's own first steps, or with
+    ``"none"`` not at all."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     check(not (frames and replayed is not None), "no replayed transitions for the frame-stack agent", "some")
     torch.manual_seed(seed)
@@ -291,7 +292,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
         for obs_t, action, reward, next_obs, terminated in zip(*replayed):
             buffer.add(obs_t, int(action), float(reward), next_obs, bool(terminated))
             steps += 1
-            if not owed and update_due(steps, cfg):
+            if cfg.replay_updates == "before" and update_due(steps, cfg):
                 update(buffer.sample(cfg.batch_size), learner, cfg)
     for episode in range(start, cfg.episodes):
         if episode:
