@@ -298,11 +298,12 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       eval_envs: list[gym.Env | None] | None = None,
                       replayed: list[Batch | None] | None = None) -> list[DQNResult]:
     """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i], replayed=replayed[i])`` for every
-    i, in one process with one batched update per step for all seeds that update. ``on_episode(i, episodes_done)`` after
-    each of seed i's episodes. Returns one :class:`DQNResult` per seed, in order; ``episodes.time`` is the
-    seed's share of the wall clock: its own action choices and environment steps (with any shaping
-    wrapper: seeds of several methods may share a batch), and an even share of each step's batched
-    update, so a batched seed's time is what it cost, comparable with a single-seed run's.
+    i, in one process with one batched update per step for all seeds that update.
+    ``on_episode(i, episodes_done)`` after each of seed i's episodes. Returns one :class:`DQNResult` per
+    seed, in order; ``episodes.time`` is the seed's share of the wall clock: its own action choices and
+    environment steps (with any shaping wrapper: seeds of several methods may share a batch), and an even
+    share of each step's batched update, so a batched seed's time is what it cost, comparable with a
+    single-seed run's.
 
     Each seed resumes from its own checkpoint (the layout ``train_dqn`` writes, so either trainer resumes
     either's) and saves its own at its episode ends; seeds resumed at different points have different
@@ -377,6 +378,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     # transitions taken before training, as train_dqn replays them: step t of every seed that has one (no
     # seed has ended yet, so a seed's position in the stacks is its index)
     owed = [replay_updates_owed(n, cfg) for n in n_replayed]
+    at_once = cfg.replay_updates == "before"  # else spread (owed) or none
     before = [r if fresh[s] else None for s, r in enumerate(replayed)]
     for t in range(max((len(r.action) for r in before if r is not None), default=0)):
         taking = [s for s, r in enumerate(before) if r is not None and t < len(r.action)]
@@ -384,7 +386,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
             r = cast(Batch, before[s])
             replay.add(s, r.obs[t], int(r.action[t]), float(r.reward[t]), r.next_obs[t], bool(r.terminated[t]))
             steps[s] += 1
-        updating = [s for s in taking if cfg.replay_updates == "before" and update_due(steps[s], cfg)]
+        updating = [s for s in taking if at_once and update_due(steps[s], cfg)]
         if updating:
             batched_update(updating)
         now = time.perf_counter()
