@@ -332,7 +332,8 @@ def check_memory(what: str, needed: int) -> None:
                epsilon_start=PROBABILITY, epsilon_end=PROBABILITY, hidden=WIDTHS, batch_size=count(1, MAX_STEPS),
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS),
                train_frequency=count(1, MAX_STEPS), max_grad_norm=optional(POSITIVE), eval_every=count(0),
-               eval_episodes=count(1), replay_exploration=FLAG, replay_updates=choice(REPLAY_UPDATES))
+               eval_episodes=count(1), replay_exploration=FLAG, replay_updates=choice(REPLAY_UPDATES),
+               exploration_in_budget=FLAG)
 class DQNConfig:
     episodes: int = 500
     """Training episodes (Table 4.1)."""
@@ -382,6 +383,15 @@ class DQNConfig:
     shorter than that makes fewer), so that no update is made on the exploration's data alone; or
     ``none``: never (the replayed steps fill the replay and count towards ``learning_starts``, and the
     learner makes only its own steps' updates). Ours, ``before`` by default."""
+    exploration_in_budget: bool = False
+    """Ours (with :attr:`replay_exploration`): a method that explores counts the exploration's episodes as
+    its learner's first ones. The learner trains the rest of :attr:`episodes`, its ε schedule going on from
+    the episode the exploration ends at, so that the shaped and the unshaped learner spend one budget of
+    episodes and act with one ε at the same episode. Why: ε is annealed over the episodes, so the ε-greedy
+    returns follow the episode index; a learner whose schedule starts after the exploration is a schedule
+    behind at every step, whatever it learnt from the exploration's steps (Acrobot: a DQN given 15 random
+    episodes in its replay before its own was as far behind as one that never saw them). No effect on a
+    method that does not explore."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))
@@ -847,6 +857,10 @@ class ControlPreset:
             raise AbshapeError(f"dqn.replay_exploration=true replays the exploration's ground steps one by one, but "
                                f"the learner holds each action for shaping.action_repeat={self.shaping.action_repeat} "
                                "steps: give --set dqn.replay_exploration=false or --set shaping.action_repeat=1")
+        if dqn.exploration_in_budget and not dqn.replay_exploration:
+            raise AbshapeError("dqn.exploration_in_budget=true counts the exploration's episodes as the learner's "
+                               "first, which it learns from only by replaying them: add --set "
+                               "dqn.replay_exploration=true, or give --set dqn.exploration_in_budget=false")
         check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
                      f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))
 

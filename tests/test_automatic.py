@@ -452,3 +452,38 @@ def test_replaying_the_exploration_needs_the_learner_to_act_every_step():
     replaying = dataclasses.replace(chosen, dqn=dataclasses.replace(chosen.dqn, replay_exploration=True))
     with pytest.raises(AbshapeError, match="dqn.replay_exploration=false or --set shaping.action_repeat=1"):
         dataclasses.replace(replaying, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))
+
+
+def test_counting_the_exploration_in_the_budget_needs_the_replay_and_episodes_left():
+    from abshape_cli.errors import AbshapeError
+    from abshape_cli.methods import method
+
+    chosen = automatic_preset("CartPole-v1")
+    counted = dataclasses.replace(chosen.dqn, exploration_in_budget=True)
+    with pytest.raises(AbshapeError, match="add --set dqn.replay_exploration=true"):
+        dataclasses.replace(chosen, dqn=counted)
+    counted = dataclasses.replace(counted, replay_exploration=True)
+    too_long = dataclasses.replace(chosen, dqn=counted, explore=dataclasses.replace(chosen.explore, episode_share=0.0,
+                                                                                      episodes=300))
+    method("dqn").recipe("CartPole-v1").check(too_long)  # the unshaped learner does not explore
+    with pytest.raises(AbshapeError, match="leaves the learner dqn.episodes=300 minus"):
+        method("upsa").recipe("CartPole-v1").check(too_long)
+
+
+def test_the_learner_goes_on_with_the_schedule_from_the_explorations_episodes():
+    """``dqn.exploration_in_budget``: a method that explores trains the budget's remaining episodes, at the
+    ε the whole schedule has from the exploration's last episode on; one that does not is unchanged."""
+    from abshape_cli.agents.dqn import epsilon_at
+    from abshape_cli.pipeline.training import batch_key, learner_config
+
+    chosen = automatic_preset("Acrobot-v1")
+    preset = dataclasses.replace(chosen, dqn=dataclasses.replace(chosen.dqn, replay_exploration=True,
+                                                                 exploration_in_budget=True))
+    explored = preset.explore.episodes
+    assert explored == 15  # a twentieth of 300
+    learner = learner_config(preset, explores=True)
+    assert learner.episodes == 300 - 15 and learner_config(preset, explores=False) == preset.dqn
+    for episode in (0, 1, 100, learner.episodes - 1):
+        assert epsilon_at(episode, learner) == pytest.approx(epsilon_at(explored + episode, preset.dqn))
+    assert batch_key("upsa", preset) == ("Acrobot-v1", learner) != batch_key("dqn", preset)
+

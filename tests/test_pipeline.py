@@ -118,6 +118,20 @@ def test_the_learner_updates_on_the_replayed_exploration_before_its_first_episod
     assert loss[replayed["id"]][0] > 0 and loss[plain["id"]][0] is None  # none: no update
 
 
+def test_the_exploration_counted_in_the_budget_leaves_the_learner_the_rest(cli, tmp_path):
+    """``dqn.exploration_in_budget``: UPSA's learner trains the episodes its exploration left of the budget
+    (two seeds in one batch), the unshaped learner, which does not explore, all of them; an exploration as
+    long as the budget is refused."""
+    counted = ["--env", "CartPole-v1", "--episodes", "4", "--seeds", "0-1", "--set", "dqn.replay_exploration=true",
+               "--set", "dqn.exploration_in_budget=true"]
+    assert_user_error(cli, tmp_path / STORE, ["train", "--method", "upsa", *counted],
+                      "leaves the learner dqn.episodes=4 minus the exploration's explore.episodes=10")
+    upsa = run_json(cli, "train", "--method", "upsa", *counted, "--set", "explore.range_episodes=1")
+    dqn = run_json(cli, "train", "--method", "dqn", *counted)
+    assert [run["summary"]["episodes"] for run in upsa + dqn] == [3, 3, 4, 4]
+    assert upsa[0]["summary"]["batch_seeds"] == 2
+
+
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [auto] = run_json(cli, "train", "--method", "upsa", "--preset", "auto", "--episodes", "1", "--explore-episodes",
                       "3", "--allow-flat-potential")

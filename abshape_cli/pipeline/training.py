@@ -22,7 +22,7 @@ import torch
 from abshape_cli.abstraction.partition import UniformPartition
 from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.checkpoint import Checkpoint
-from abshape_cli.agents.dqn import DQNResult, eval_seed, evaluate, train_dqn
+from abshape_cli.agents.dqn import DQNResult, epsilon_at, eval_seed, evaluate, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda as qlambda
 from abshape_cli.agents.replay import Batch
 from abshape_cli.agents.world_models import (
@@ -149,13 +149,27 @@ def exploration_replay(env: PotentialShaping, explored: Explored) -> Batch:
                                             for e in episodes]))
 
 
+def learner_config(preset: ControlPreset, explores: bool) -> DQNConfig:
+    """The DQN configuration a seed's learner trains under: the preset's; for a method that ``explores``
+    under ``dqn.exploration_in_budget``, the episodes the exploration left of the budget, its ε schedule
+    going on from the exploration's last episode (ε is linear in the episode, so the schedule from
+    ε(E) over the last N − E episodes is the whole schedule's from episode E on)."""
+    cfg = preset.dqn
+    if not (explores and cfg.exploration_in_budget):
+        return cfg
+    explored = preset.explore.episodes
+    return dataclasses.replace(cfg, episodes=cfg.episodes - explored, epsilon_start=epsilon_at(explored, cfg))
+
+
 def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
-    """What seeds must share to train in one batch (:func:`train_control`): the environment and the whole
-    DQN configuration; None for a method without a batched form. Seeds of different methods (plain,
-    UPSA, MRL; any ω) may share a batch: each has its own environment and shaping wrapper."""
-    if not isinstance(preset, ControlPreset) or not method(method_name).recipe(preset.env).batched:
+    """What seeds must share to train in one batch (:func:`train_control`): the environment and the
+    learner's whole DQN configuration (:func:`learner_config`); None for a method without a batched form.
+    Seeds of different methods (plain, UPSA, MRL; any ω) may share a batch: each has its own environment
+    and shaping wrapper."""
+    recipe = method(method_name).recipe(preset.env)
+    if not isinstance(preset, ControlPreset) or not recipe.batched:
         return None
-    return (preset.env, preset.dqn)
+    return (preset.env, learner_config(preset, "explore" in recipe.upstream(preset)))
 
 
 def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
@@ -167,8 +181,9 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     presets = [cast(ControlPreset, run.preset) for run in runs]  # batch_key: control tasks only
-    cfg = presets[0].dqn
-    if any(p.dqn != cfg or p.env != presets[0].env for p in presets):
+    configs = [learner_config(p, run.upstream.explored is not None) for run, p in zip(runs, presets)]
+    cfg = configs[0]
+    if any(c != cfg or p.env != presets[0].env for c, p in zip(configs, presets)):
         raise ValueError("seeds of one batch need one environment and one DQN configuration (batch_key)")
     potentials = []
     envs: list[gym.Env] = []
