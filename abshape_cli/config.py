@@ -384,10 +384,11 @@ class DQNConfig:
     ``none``: never (the replayed steps fill the replay and count towards ``learning_starts``, and the
     learner makes only its own steps' updates). Ours, ``before`` by default."""
     exploration_in_budget: bool = False
-    """Ours (with :attr:`replay_exploration`): a method that explores counts the exploration's episodes as
+    """Ours: a method that explores counts the exploration's episodes (its budget, ``explore.episodes``) as
     its learner's first ones. The learner trains the rest of :attr:`episodes`, its ε schedule going on from
     the episode the exploration ends at, so that the shaped and the unshaped learner spend one budget of
-    episodes and act with one ε at the same episode. Why: ε is annealed over the episodes, so the ε-greedy
+    episodes and act with one ε at the same episode; with :attr:`replay_exploration` it also learns from
+    the exploration's steps. Why: ε is annealed over the episodes, so the ε-greedy
     returns follow the episode index; a learner whose schedule starts after the exploration is a schedule
     behind at every step, whatever it learnt from the exploration's steps (Acrobot: a DQN given 15 random
     episodes in its replay before its own was as far behind as one that never saw them). No effect on a
@@ -857,10 +858,6 @@ class ControlPreset:
             raise AbshapeError(f"dqn.replay_exploration=true replays the exploration's ground steps one by one, but "
                                f"the learner holds each action for shaping.action_repeat={self.shaping.action_repeat} "
                                "steps: give --set dqn.replay_exploration=false or --set shaping.action_repeat=1")
-        if dqn.exploration_in_budget and not dqn.replay_exploration:
-            raise AbshapeError("dqn.exploration_in_budget=true counts the exploration's episodes as the learner's "
-                               "first, which it learns from only by replaying them: add --set "
-                               "dqn.replay_exploration=true, or give --set dqn.exploration_in_budget=false")
         check_memory(f"dqn.hidden={','.join(map(str, dqn.hidden))} with dqn.buffer_size={dqn.buffer_size:,} on "
                      f"{dimensions} dimensions", dqn_bytes(dqn.hidden, dqn.buffer_size, dqn.batch_size, dimensions))
 

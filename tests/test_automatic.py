@@ -454,15 +454,12 @@ def test_replaying_the_exploration_needs_the_learner_to_act_every_step():
         dataclasses.replace(replaying, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))
 
 
-def test_counting_the_exploration_in_the_budget_needs_the_replay_and_episodes_left():
+def test_counting_the_exploration_in_the_budget_needs_episodes_left():
     from abshape_cli.errors import AbshapeError
     from abshape_cli.methods import method
 
     chosen = automatic_preset("CartPole-v1")
     counted = dataclasses.replace(chosen.dqn, exploration_in_budget=True)
-    with pytest.raises(AbshapeError, match="add --set dqn.replay_exploration=true"):
-        dataclasses.replace(chosen, dqn=counted)
-    counted = dataclasses.replace(counted, replay_exploration=True)
     too_long = dataclasses.replace(chosen, dqn=counted, explore=dataclasses.replace(chosen.explore, episode_share=0.0,
                                                                                       episodes=300))
     method("dqn").recipe("CartPole-v1").check(too_long)  # the unshaped learner does not explore
