@@ -137,17 +137,31 @@ results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/results/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds; then the same with the interpolated potential, against both, with termination as an abstract action (amdp.termination=end-state) and with the learner replaying the exploration (dqn.replay_exploration), abshape's DQN (about 9 h on 2 cores)
-	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS)
+NOT_COUNTED = --set dqn.replay_exploration=false --set dqn.exploration_in_budget=false
+# the automatic rules before the exploration became the learner's start: the runs of docs/results/automatic.json,
+# which the other passes are compared with
+
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, abshape's DQN and SB3's at rl-baselines3-zoo's values, 10 seeds; then the same with the interpolated potential, against both, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, abshape's DQN (about 10 h on 2 cores)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--set shaping.interpolate=true --versus docs/results/automatic.json \
+		$(NOT_COUNTED)
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		$(NOT_COUNTED) --set shaping.interpolate=true --versus docs/results/automatic.json \
 		--json docs/results/automatic-interpolated.json --figures docs/figures/automatic-interpolated
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --set amdp.termination=end-state --versus docs/results/automatic.json \
+		--learners dqn $(NOT_COUNTED) --set amdp.termination=end-state --versus docs/results/automatic.json \
 		--json docs/results/automatic-end-state.json --figures docs/figures/automatic-end-state
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --set dqn.replay_exploration=true --versus docs/results/automatic.json \
+		--learners dqn --set dqn.replay_exploration=true --set dqn.exploration_in_budget=false \
+		--versus docs/results/automatic.json \
 		--json docs/results/automatic-replay.json --figures docs/figures/automatic-replay
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --set dqn.exploration_in_budget=true --set dqn.replay_exploration=false \
+		--versus docs/results/automatic.json \
+		--json docs/results/automatic-budget.json --figures docs/figures/automatic-budget
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --set dqn.exploration_in_budget=true --set dqn.replay_exploration=true \
+		--versus docs/results/automatic.json \
+		--json docs/results/automatic-budget-replay.json --figures docs/figures/automatic-budget-replay
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

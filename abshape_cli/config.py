@@ -375,8 +375,9 @@ class DQNConfig:
     exploration's ground steps, each reward shaped by the potential solved from them, and makes the
     updates due at those steps (when: :attr:`replay_updates`), so that the steps the exploration spent are
     learnt from as the unshaped learner's first steps are. No effect on a method that does not explore.
-    Off by default, the automatic rules' included: on seeds 0–9 it failed two more CartPole seeds than the
-    default (docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
+    Off by default; on under the automatic rules, with :attr:`exploration_in_budget` (alone, on seeds 0–9
+    it failed two more CartPole seeds than without it:
+    docs/results-automatic.md#the-learner-replaying-the-exploration-on-the-six-tasks)."""
     replay_updates: str = "before"
     """When the updates due at the replayed steps are made: ``before`` the first episode, at once;
     ``spread``, one after each of the learner's own first steps (beside its own) until all are made (a run
@@ -387,12 +388,13 @@ class DQNConfig:
     """Ours: a method that explores counts the exploration's episodes (its budget, ``explore.episodes``) as
     its learner's first ones. The learner trains the rest of :attr:`episodes`, its ε schedule going on from
     the episode the exploration ends at, so that the shaped and the unshaped learner spend one budget of
-    episodes and act with one ε at the same episode; with :attr:`replay_exploration` it also learns from
-    the exploration's steps. Why: ε is annealed over the episodes, so the ε-greedy
-    returns follow the episode index; a learner whose schedule starts after the exploration is a schedule
-    behind at every step, whatever it learnt from the exploration's steps (Acrobot: a DQN given 15 random
-    episodes in its replay before its own was as far behind as one that never saw them). No effect on a
-    method that does not explore."""
+    episodes and act with one ε at the same episode (a budget no longer than the exploration leaves the
+    learner one episode); with :attr:`replay_exploration` it also learns from the exploration's steps.
+    On, with the replay, under the automatic rules (docs/results-automatic.md). Why: ε is annealed over
+    the episodes, so the ε-greedy returns follow the episode index; a learner whose schedule starts after
+    the exploration is a schedule behind at every step, whatever it learnt from the exploration's steps
+    (Acrobot: a DQN given 15 random episodes in its replay before its own was as far behind as one that
+    never saw them). No effect on a method that does not explore."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "batch_size <= buffer_size", (self.batch_size, self.buffer_size))

@@ -126,17 +126,6 @@ def _check_sb3_discount(preset: AnyPreset) -> None:
                            f"--set solve.gamma={preset.sb3.gamma:g} (or --set sb3.gamma={preset.solve.gamma:g})")
 
 
-def _check_exploration_budget(preset: AnyPreset) -> None:
-    """Under ``dqn.exploration_in_budget`` the exploration's episodes come out of the learner's: some must be
-    left."""
-    if isinstance(preset, ControlPreset) and preset.dqn.exploration_in_budget:
-        explored, episodes = preset.explore.episodes, preset.dqn.episodes
-        if explored >= episodes:
-            raise AbshapeError(f"dqn.exploration_in_budget=true leaves the learner dqn.episodes={episodes} minus the "
-                               f"exploration's explore.episodes={explored}, none: give more --episodes, or fewer "
-                               "exploration episodes")
-
-
 _MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat")
 """What MRL reads of the shaping section (``pipeline.train_control``'s wrapper)."""
 
@@ -147,7 +136,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     }),
     Method("upsa", "DQN shaped by UPSA: explore, build the AMDP, solve it, shape (thesis Chapter 4)", {
         "control": Recipe("training.train_control", "dqn", ("dqn", "shaping"), _always("explore", "amdp", "solve"),
-                          check=_check_exploration_budget, batched=True, potential="training.upsa_potential"),
+                          batched=True, potential="training.upsa_potential"),
     }),
     Method("mrl", "DQN shaped by MultiGrid RL's online coarse-tile values (thesis §2.6.4, §4.4)", {
         # the shaping wrapper's fields only: UPSA's scale and revision mean nothing to MRL's learned potential

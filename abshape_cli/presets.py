@@ -123,9 +123,13 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
     ground reward's units, offset to 0 where the task ends and clipped to the episode returns exploration
     saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``), and the exploration a
     twentieth of the learner's training episodes (``explore.episode_share``), the AMDP learning where the
-    task ends from the learner's episodes after it. Everything else (γ, the DQN) stays ``chosen``'s."""
+    task ends from the learner's episodes after it; the exploration's episodes count as the DQN's first
+    ones and its steps start the DQN's replay (``dqn.exploration_in_budget``, ``dqn.replay_exploration``;
+    the unshaped DQN, which does not explore, is unchanged by them). Everything else (γ, the DQN's
+    hyper-parameters) stays ``chosen``'s."""
     return override(
         chosen,
+        dqn=override(chosen.dqn, replay_exploration=True, exploration_in_budget=True),
         explore=override(chosen.explore, partitions=(), explore_partitions=(), bounds="auto",
                          abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES,
                          episode_share=AUTO_EPISODE_SHARE),

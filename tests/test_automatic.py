@@ -410,9 +410,10 @@ def test_automatic_rules_need_nothing_hand_set(env):
     assert chosen.explore.abstract_bins == auto_bins(d, 2500)
     # the exploration a twentieth of the learner's episodes (at least the range episodes)
     assert chosen.explore.episodes == max(10, -(-chosen.dqn.episodes // 20))
-    assert not chosen.dqn.replay_exploration  # an option, measured, not a rule
+    assert chosen.dqn.replay_exploration and chosen.dqn.exploration_in_budget  # the exploration is the learner's start
     if env in THESIS:  # the thesis's budgets of training episodes, γ and DQN stay
-        assert chosen.dqn == PRESETS[env].dqn and chosen.solve == PRESETS[env].solve
+        thesis = dataclasses.replace(PRESETS[env].dqn, replay_exploration=True, exploration_in_budget=True)
+        assert chosen.dqn == thesis and chosen.solve == PRESETS[env].solve
 
 
 def test_the_exploration_share_follows_the_learner_budget_and_given_episodes_win():
@@ -454,19 +455,6 @@ def test_replaying_the_exploration_needs_the_learner_to_act_every_step():
         dataclasses.replace(replaying, shaping=dataclasses.replace(chosen.shaping, action_repeat=4))
 
 
-def test_counting_the_exploration_in_the_budget_needs_episodes_left():
-    from abshape_cli.errors import AbshapeError
-    from abshape_cli.methods import method
-
-    chosen = automatic_preset("CartPole-v1")
-    counted = dataclasses.replace(chosen.dqn, exploration_in_budget=True)
-    too_long = dataclasses.replace(chosen, dqn=counted, explore=dataclasses.replace(chosen.explore, episode_share=0.0,
-                                                                                      episodes=300))
-    method("dqn").recipe("CartPole-v1").check(too_long)  # the unshaped learner does not explore
-    with pytest.raises(AbshapeError, match="leaves the learner dqn.episodes=300 minus"):
-        method("upsa").recipe("CartPole-v1").check(too_long)
-
-
 def test_the_learner_goes_on_with_the_schedule_from_the_explorations_episodes():
     """``dqn.exploration_in_budget``: a method that explores trains the budget's remaining episodes, at the
     ε the whole schedule has from the exploration's last episode on; one that does not is unchanged."""
@@ -483,4 +471,7 @@ def test_the_learner_goes_on_with_the_schedule_from_the_explorations_episodes():
     for episode in (0, 1, 100, learner.episodes - 1):
         assert epsilon_at(episode, learner) == pytest.approx(epsilon_at(explored + episode, preset.dqn))
     assert batch_key("upsa", preset) == ("Acrobot-v1", learner) != batch_key("dqn", preset)
+    short = dataclasses.replace(preset, dqn=dataclasses.replace(preset.dqn, episodes=4))  # 10 range episodes
+    assert short.explore.episodes == 10 and learner_config(short, explores=True).episodes == 1
+    assert learner_config(short, explores=True).epsilon_start == pytest.approx(short.dqn.epsilon_end)
 

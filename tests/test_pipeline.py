@@ -104,8 +104,8 @@ def test_the_learner_updates_on_the_replayed_exploration_before_its_first_episod
 
     args = ["--method", "upsa", "--env", "CartPole-v1", "--episodes", "1", "--explore-episodes", "10",
             "--set", "dqn.learning_starts=120"]
-    [replayed] = run_json(cli, "train", *args, "--set", "dqn.replay_exploration=true")
-    [plain] = run_json(cli, "train", *args)
+    [replayed] = run_json(cli, "train", *args)  # an automatic rule on a task without a preset
+    [plain] = run_json(cli, "train", *args, "--set", "dqn.replay_exploration=false")
     explored = run_json(cli, "runs", "show", run_json(cli, "runs", "show", run_json(
         cli, "runs", "show", replayed["parents"][0])["parents"][0])["parents"][0])
     assert replayed["summary"]["replayed_steps"] == explored["summary"]["env_steps"]
@@ -118,18 +118,16 @@ def test_the_learner_updates_on_the_replayed_exploration_before_its_first_episod
     assert loss[replayed["id"]][0] > 0 and loss[plain["id"]][0] is None  # none: no update
 
 
-def test_the_exploration_counted_in_the_budget_leaves_the_learner_the_rest(cli, tmp_path):
-    """``dqn.exploration_in_budget``: UPSA's learner trains the episodes its exploration left of the budget
-    (two seeds in one batch), the unshaped learner, which does not explore, all of them; an exploration as
-    long as the budget is refused."""
-    counted = ["--env", "CartPole-v1", "--episodes", "4", "--seeds", "0-1", "--set", "dqn.replay_exploration=true",
-               "--set", "dqn.exploration_in_budget=true"]
-    assert_user_error(cli, tmp_path / STORE, ["train", "--method", "upsa", *counted],
-                      "leaves the learner dqn.episodes=4 minus the exploration's explore.episodes=10")
+def test_the_exploration_counted_in_the_budget_leaves_the_learner_the_rest(cli):
+    """``dqn.exploration_in_budget`` (an automatic rule): UPSA's learner trains the episodes its exploration
+    left of the budget (two seeds in one batch), at least one; the unshaped learner, which does not
+    explore, all of them."""
+    counted = ["--env", "CartPole-v1", "--episodes", "4", "--seeds", "0-1"]
     upsa = run_json(cli, "train", "--method", "upsa", *counted, "--set", "explore.range_episodes=1")
     dqn = run_json(cli, "train", "--method", "dqn", *counted)
-    assert [run["summary"]["episodes"] for run in upsa + dqn] == [3, 3, 4, 4]
-    assert upsa[0]["summary"]["batch_seeds"] == 2
+    [short] = run_json(cli, "train", "--method", "upsa", *counted[:4])  # 10 range episodes
+    assert [run["summary"]["episodes"] for run in upsa + dqn + [short]] == [3, 3, 4, 4, 1]
+    assert upsa[0]["summary"]["batch_seeds"] == 2 and upsa[0]["config"]["dqn"]["exploration_in_budget"]
 
 
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
@@ -138,6 +136,7 @@ def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [thesis] = run_json(cli, "train", "--method", "upsa", "--episodes", "1", "--explore-episodes", "3",
                         "--allow-flat-potential")
     assert auto["config"]["shaping"]["scale"] == "auto" and thesis["config"]["shaping"]["scale"] == "value"
-    assert auto["config"]["dqn"] == thesis["config"]["dqn"]  # Table 4.1's learner either way
+    counted = {"replay_exploration": True, "exploration_in_budget": True}  # the exploration is the learner's start
+    assert auto["config"]["dqn"] == thesis["config"]["dqn"] | counted  # Table 4.1's learner either way
     amdp = run_json(cli, "runs", "show", run_json(cli, "runs", "show", auto["parents"][0])["parents"][0])
     assert amdp["config"]["goal"] == ""

@@ -153,11 +153,13 @@ def learner_config(preset: ControlPreset, explores: bool) -> DQNConfig:
     """The DQN configuration a seed's learner trains under: the preset's; for a method that ``explores``
     under ``dqn.exploration_in_budget``, the episodes the exploration left of the budget, its ε schedule
     going on from the exploration's last episode (ε is linear in the episode, so the schedule from
-    ε(E) over the last N − E episodes is the whole schedule's from episode E on)."""
+    ε(E) over the last N − E episodes is the whole schedule's from episode E on). The exploration counts
+    for at most N − 1 of the N episodes: a budget no longer than the exploration leaves the learner one,
+    at the schedule's last ε."""
     cfg = preset.dqn
     if not (explores and cfg.exploration_in_budget):
         return cfg
-    explored = preset.explore.episodes
+    explored = min(preset.explore.episodes, cfg.episodes - 1)
     return dataclasses.replace(cfg, episodes=cfg.episodes - explored, epsilon_start=epsilon_at(explored, cfg))
 
 
