@@ -50,7 +50,8 @@ def profiles(get: Callable[[Any], Any]) -> str:
 STORE_HELP = "Run store folder (default: $ABSHAPE_STORE if set, else ./abshape-runs)."
 EPISODES_HELP = (f"Training episodes (default: {control(lambda p: p.dqn.episodes)}; Flag Collection "
                  f"{QLambdaConfig().episodes}; CarRacing, by profile: {profiles(lambda p: p.ground.episodes)}, "
-                 f"--method abstract {profiles(lambda p: p.abstract.episodes)}).")
+                 f"--method abstract {profiles(lambda p: p.abstract.episodes)}). Under the automatic rules "
+                 "UPSA's exploration episodes count among them (dqn.exploration_in_budget).")
 PARTITIONS_HELP = (f"Abstract-state bins per dimension (default, Table 4.1 \"Abs. Size\": "
                    f"{control(lambda p: p.explore.partitions, 'required')}).")
 EXPLORE_PARTITIONS_HELP = (f"Exploration-state bins per dimension, coarser (default, Table 4.1 \"Exp. Size\": "
