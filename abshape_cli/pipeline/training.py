@@ -168,10 +168,10 @@ def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
     learner's whole DQN configuration (:func:`learner_config`); None for a method without a batched form.
     Seeds of different methods (plain, UPSA, MRL; any ω) may share a batch: each has its own environment
     and shaping wrapper."""
-    recipe = method(method_name).recipe(preset.env)
-    if not isinstance(preset, ControlPreset) or not recipe.batched:
+    if not isinstance(preset, ControlPreset):
         return None
-    return (preset.env, learner_config(preset, "explore" in recipe.upstream(preset)))
+    recipe = method(method_name).recipe(preset.env)
+    return (preset.env, learner_config(preset, "explore" in recipe.upstream(preset))) if recipe.batched else None
 
 
 def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
