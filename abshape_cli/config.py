@@ -408,8 +408,9 @@ class DQNConfig:
                buffer_size=count(1, MAX_COUNT), learning_starts=count(0, MAX_STEPS), gamma=DISCOUNT,
                target_update_interval=count(1, MAX_STEPS), train_freq=count(1, MAX_STEPS),
                gradient_steps=Rule(lambda v: v == -1 or 1 <= v <= MAX_STEPS, "{key} -1 (as many as steps) or >= 1"),
-               exploration_fraction=real(0.0, 1.0, low_open=True), exploration_final_eps=PROBABILITY,
-               net_arch=WIDTHS, eval_every=count(0), eval_episodes=count(1))
+               exploration_fraction=real(0.0, 1.0, low_open=True), exploration_initial_eps=PROBABILITY,
+               exploration_final_eps=PROBABILITY, net_arch=WIDTHS, eval_every=count(0), eval_episodes=count(1),
+               replay_exploration=FLAG, exploration_in_budget=FLAG)
 class SB3Config:
     """stable-baselines3's DQN as the learner (``--method sb3dqn``, ``sb3upsa``): a strong baseline of another
     library, shaped through :func:`abshape_cli.api.shaped`. Field for field SB3's ``DQN`` arguments; the
@@ -429,11 +430,24 @@ class SB3Config:
     gradient_steps: int = -1
     """Gradient steps per rollout (-1: as many as environment steps, SB3's convention)."""
     exploration_fraction: float = 0.12
+    """The share of :attr:`n_timesteps` over which ε falls linearly from the initial to the final ε."""
+    exploration_initial_eps: float = 1.0
     exploration_final_eps: float = 0.1
     net_arch: tuple[int, ...] = (256, 256)
     eval_every: int = 10
     """Greedy evaluation after every this many training episodes (0: none), as the DQN's ``eval_every``."""
     eval_episodes: int = 5
+    replay_exploration: bool = False
+    """Ours: as :attr:`DQNConfig.replay_exploration`: a method that explores (``sb3upsa``) puts the
+    exploration's ground steps, each reward shaped by the potential solved from them, into SB3's replay
+    buffer before the learner's first step. On under the automatic rules."""
+    exploration_in_budget: bool = False
+    """Ours: as :attr:`DQNConfig.exploration_in_budget`, over steps, since SB3's budget and ε schedule are
+    over steps: a method that explores counts the exploration's environment steps among
+    :attr:`n_timesteps`; the learner trains the rest, its ε schedule and ``learning_starts`` going on from
+    the step the exploration ends at (:func:`abshape_cli.pipeline.training.sb3_learner_config`), so that the
+    shaped and the unshaped learner spend one budget of steps and act with one ε at the same step. On under
+    the automatic rules."""
 
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "sb3.batch_size <= sb3.buffer_size",

@@ -125,11 +125,13 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
     twentieth of the learner's training episodes (``explore.episode_share``), the AMDP learning where the
     task ends from the learner's episodes after it; the exploration's episodes count as the DQN's first
     ones and its steps start the DQN's replay (``dqn.exploration_in_budget``, ``dqn.replay_exploration``;
-    the unshaped DQN, which does not explore, is unchanged by them). Everything else (γ, the DQN's
+    for SB3's DQN, whose budget is of steps, the exploration's steps: ``sb3.*``; the unshaped learners,
+    which do not explore, are unchanged by them). Everything else (γ, the DQN's
     hyper-parameters) stays ``chosen``'s."""
     return override(
         chosen,
         dqn=override(chosen.dqn, replay_exploration=True, exploration_in_budget=True),
+        sb3=override(chosen.sb3, replay_exploration=True, exploration_in_budget=True),
         explore=override(chosen.explore, partitions=(), explore_partitions=(), bounds="auto",
                          abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES,
                          episode_share=AUTO_EPISODE_SHARE),
@@ -144,7 +146,7 @@ def task_preset(env: str | EnvSpec, names: tuple[str, ...] | None = None) -> Con
     the AMDP's terminal states and Φ's scale and offset come from the rules of :func:`automatic`; the rest
     are the usual small-control defaults. ``--partitions``, ``--goal`` and the settings still override."""
     spec = env_spec(env, names) if isinstance(env, str) else env
-    return _with_zoo(automatic(ControlPreset(
+    return automatic(_with_zoo(ControlPreset(
         # ours: 200 exploration episodes, each action held for 4 steps — Mountain Car showed that
         # least-count exploration without a repeat dithers in place (docs/readings.md)
         explore=_explore(spec, (), (), episodes=200, action_repeat=4),

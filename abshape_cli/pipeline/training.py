@@ -33,7 +33,15 @@ from abshape_cli.agents.world_models import (
     failed_episode,
     train_controller,
 )
-from abshape_cli.config import AnyPreset, ControlPreset, DQNConfig, FlagPreset, LPSAPreset, ShapingConfig
+from abshape_cli.config import (
+    AnyPreset,
+    ControlPreset,
+    DQNConfig,
+    FlagPreset,
+    LPSAPreset,
+    SB3Config,
+    ShapingConfig,
+)
 from abshape_cli.envs.car_racing import ground_observations
 from abshape_cli.envs.make import make_env
 from abshape_cli.errors import AbshapeError
@@ -163,6 +171,28 @@ def learner_config(preset: ControlPreset, explores: bool) -> DQNConfig:
     return dataclasses.replace(cfg, episodes=cfg.episodes - explored, epsilon_start=epsilon_at(explored, cfg))
 
 
+def sb3_learner_config(cfg: SB3Config, exploration_steps: int) -> SB3Config:
+    """The SB3 configuration a seed's learner trains under: ``cfg``; for a method whose exploration took
+    ``exploration_steps`` environment steps, under ``sb3.exploration_in_budget``, the steps it left of
+    ``n_timesteps``, the ε schedule (linear in the step, falling over ``exploration_fraction`` of the
+    budget) and ``learning_starts`` going on from the exploration's last step."""
+    if not (exploration_steps and cfg.exploration_in_budget):
+        return cfg
+    spent = exploration_steps
+    if spent >= cfg.n_timesteps:
+        raise AbshapeError(f"the exploration took {spent:,} steps, all of sb3.n_timesteps={cfg.n_timesteps:,}, which "
+                           "sb3.exploration_in_budget=true counts them in: give more steps, or "
+                           "--set sb3.exploration_in_budget=false")
+    left = cfg.n_timesteps - spent
+    falling = cfg.exploration_fraction * cfg.n_timesteps  # the steps over which the whole schedule's ε falls
+    done = min(spent / falling, 1.0)
+    epsilon = cfg.exploration_initial_eps + done * (cfg.exploration_final_eps - cfg.exploration_initial_eps)
+    # SB3's fraction lies in (0, 1]; a schedule already at its final ε is flat whatever the fraction
+    fraction = (falling - spent) / left if spent < falling else 1.0
+    return dataclasses.replace(cfg, n_timesteps=left, exploration_initial_eps=epsilon, exploration_fraction=fraction,
+                               learning_starts=max(cfg.learning_starts - spent, 0))
+
+
 def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
     """What seeds must share to train in one batch (:func:`train_control`): the environment and the
     learner's whole DQN configuration (:func:`learner_config`); None for a method without a batched form.
@@ -255,6 +285,7 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     inside the shaping, so the returns logged are the task's own."""
     try:
         from stable_baselines3 import DQN
+        from stable_baselines3.common.buffers import ReplayBuffer
         from stable_baselines3.common.callbacks import BaseCallback
     except ImportError:
         raise AbshapeError("--method sb3dqn and sb3upsa train stable-baselines3's DQN, which is not installed: "
@@ -262,12 +293,16 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     from abshape_cli.api import shaped
 
     torch.set_num_threads(1)
-    cfg = preset.sb3
     potential = upsa_potential(preset, upstream) if upstream.abstraction is not None else None
+    explored = upstream.explored if potential is not None else None
+    exploration_steps = int(explored.exploration.episode_length.sum()) if explored is not None else 0
+    cfg = sb3_learner_config(preset.sb3, exploration_steps)
     env = make_env(preset.env)
     shaping = preset.shaping
     learner_env = (with_episode_statistics(env) if potential is None else
                    shaped(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
+    replayed = (exploration_replay(cast(PotentialShaping, learner_env), explored)
+                if cfg.replay_exploration and explored is not None and potential is not None else None)
     eval_env = make_env(preset.env)
     tick = progress(report, f"{'sb3upsa' if potential else 'sb3dqn'} seed {seed}", cfg.n_timesteps)
     episodes: dict[str, list[float]] = {"return": [], "length": [], "time_s": [], "eval_return": []}
@@ -299,8 +334,15 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
                 buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts, gamma=cfg.gamma,
                 target_update_interval=cfg.target_update_interval, train_freq=cfg.train_freq,
                 gradient_steps=cfg.gradient_steps, exploration_fraction=cfg.exploration_fraction,
+                exploration_initial_eps=cfg.exploration_initial_eps,
                 exploration_final_eps=cfg.exploration_final_eps, policy_kwargs={"net_arch": list(cfg.net_arch)},
                 seed=seed, device="cpu", verbose=0)
+    if replayed is not None:  # terminal where the episode terminated; a time limit's last step bootstraps
+        buffer = cast(ReplayBuffer, model.replay_buffer)  # made with the model
+        for obs, action, reward, next_obs, terminated in zip(replayed.obs, replayed.action, replayed.reward,
+                                                             replayed.next_obs, replayed.terminated):
+            buffer.add(obs[None], next_obs[None], np.array([action]), np.array([reward]),
+                                    np.array([terminated]), [{}])
     model.learn(total_timesteps=cfg.n_timesteps, callback=Record())
     columns = {key: np.array(values) for key, values in episodes.items()}
     if not len(columns["return"]):
@@ -316,7 +358,10 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
                  "steps_per_s": steps / seconds, "best_mean_return_100": float(means.max()),
                  "final_mean_return_100": float(means[-1]),
                  **({"final_eval_return": float(ran[-1]), "best_eval_return": float(ran.max())} if len(ran) else {}),
-                 **(potential.summary() if potential else {})},
+                 **(potential.summary() if potential else {}),
+                 **({"learner_timesteps": cfg.n_timesteps, "exploration_steps": exploration_steps}
+                    if cfg != preset.sb3 else {}),
+                 **({"replayed_steps": len(replayed.action)} if replayed is not None else {})},
     )
 
 

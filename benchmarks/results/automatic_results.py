@@ -77,8 +77,9 @@ def requests(task: str, learners: list[str], quick: bool, settings: dict | None 
     assert isinstance(base, ControlPreset) and isinstance(automatic, ControlPreset)
     if quick:
         base, automatic = tiny_control(base), tiny_control(automatic)
-        base = override(base, sb3=override(base.sb3, n_timesteps=300, learning_starts=0, buffer_size=1_000))
-        automatic = override(automatic, sb3=base.sb3)
+        # enough steps for a few episodes after a tiny exploration, whose steps the budget counts
+        base, automatic = (override(p, sb3=override(p.sb3, n_timesteps=1_000, learning_starts=0, buffer_size=1_000))
+                           for p in (base, automatic))
     out: list[tuple[str, str, AnyPreset]] = []
     for learner in learners:
         unshaped, shaped = LEARNERS[learner]
