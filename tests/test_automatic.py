@@ -15,9 +15,9 @@ from abshape_cli.abstraction.bounds import choose_bounds, resolve_bounds, robust
 from abshape_cli.abstraction.exploration import Exploration, explore, observed_range
 from abshape_cli.abstraction.partition import UniformPartition, auto_bins
 from abshape_cli.abstraction.value_iteration import value_iteration
-from abshape_cli.config import AMDPConfig, ExploreConfig, ShapingConfig, apply_settings
+from abshape_cli.config import AMDPConfig, ExploreConfig, SB3Config, ShapingConfig, apply_settings
 from abshape_cli.errors import AbshapeError
-from abshape_cli.presets import PRESETS, automatic_preset, task_preset
+from abshape_cli.presets import PRESETS, ZOO, automatic_preset, task_preset
 from abshape_cli.shaping.amdp_potential import AMDPPotential, potential_clip, potential_offset
 from abshape_cli.shaping.wrapper import PotentialShaping
 
@@ -411,6 +411,9 @@ def test_automatic_rules_need_nothing_hand_set(env):
     # the exploration a twentieth of the learner's episodes (at least the range episodes)
     assert chosen.explore.episodes == max(10, -(-chosen.dqn.episodes // 20))
     assert chosen.dqn.replay_exploration and chosen.dqn.exploration_in_budget  # the exploration is the learner's start
+    assert chosen.sb3.replay_exploration and chosen.sb3.exploration_in_budget  # SB3's too, the zoo's values kept
+    assert chosen.sb3 == dataclasses.replace(ZOO.get(env, SB3Config()), replay_exploration=True,
+                                             exploration_in_budget=True)
     if env in THESIS:  # the thesis's budgets of training episodes, γ and DQN stay
         thesis = dataclasses.replace(PRESETS[env].dqn, replay_exploration=True, exploration_in_budget=True)
         assert chosen.dqn == thesis and chosen.solve == PRESETS[env].solve
@@ -475,3 +478,40 @@ def test_the_learner_goes_on_with_the_schedule_from_the_explorations_episodes():
     assert short.explore.episodes == 10 and learner_config(short, explores=True).episodes == 1
     assert learner_config(short, explores=True).epsilon_start == pytest.approx(short.dqn.epsilon_end)
 
+
+
+@pytest.mark.parametrize("spent", [0, 1_000, 9_000, 20_000, 99_999])
+def test_sb3s_learner_goes_on_with_the_schedule_from_the_explorations_steps(spent):
+    """``sb3.exploration_in_budget``: SB3's learner trains the steps the exploration left of ``n_timesteps``,
+    with the ε SB3's whole schedule has from the exploration's last step on (before and after the schedule
+    reaches its final ε), and its ``learning_starts`` counted from the same step."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.utils import LinearSchedule
+
+    from abshape_cli.pipeline.training import sb3_learner_config
+
+    whole = dataclasses.replace(automatic_preset("MountainCar-v0").sb3, n_timesteps=100_000)  # ε falls over 20 000
+    assert whole.exploration_in_budget and whole.learning_starts == 1_000
+    learner = sb3_learner_config(whole, spent)
+    if not spent:
+        assert learner == whole
+        return
+    assert learner.n_timesteps == whole.n_timesteps - spent
+    assert learner.learning_starts == max(whole.learning_starts - spent, 0)
+
+    def epsilon(cfg, step: int) -> float:  # SB3's ε after ``step`` of the cfg's steps
+        schedule = LinearSchedule(cfg.exploration_initial_eps, cfg.exploration_final_eps, cfg.exploration_fraction)
+        return schedule(1.0 - step / cfg.n_timesteps)
+
+    for step in (0, 1, 5_000, 10_999, learner.n_timesteps - 1):
+        assert epsilon(learner, step) == pytest.approx(epsilon(whole, spent + step))
+    assert dataclasses.replace(whole, exploration_in_budget=False) == sb3_learner_config(
+        dataclasses.replace(whole, exploration_in_budget=False), spent)
+
+
+def test_an_exploration_longer_than_sb3s_budget_is_refused_with_what_to_do():
+    from abshape_cli.pipeline.training import sb3_learner_config
+
+    whole = dataclasses.replace(automatic_preset("Acrobot-v1").sb3, n_timesteps=3_000)
+    with pytest.raises(AbshapeError, match="give more steps, or --set sb3.exploration_in_budget=false"):
+        sb3_learner_config(whole, 3_000)

@@ -130,6 +130,22 @@ def test_the_exploration_counted_in_the_budget_leaves_the_learner_the_rest(cli):
     assert upsa[0]["summary"]["batch_seeds"] == 2 and upsa[0]["config"]["dqn"]["exploration_in_budget"]
 
 
+def test_sb3s_learner_counts_the_explorations_steps_and_replays_them(cli):
+    """``sb3.exploration_in_budget`` and ``sb3.replay_exploration`` (automatic rules): SB3's shaped learner
+    trains the steps its exploration left of ``sb3.n_timesteps``, its replay started with the exploration's
+    steps; the unshaped one, which does not explore, all of them."""
+    pytest.importorskip("stable_baselines3")
+    sb3 = ["--env", "CartPole-v1", "--set", "sb3.n_timesteps=1500", "--set", "sb3.net_arch=8",
+           "--set", "sb3.train_freq=4", "--set", "sb3.gradient_steps=1", "--set", "sb3.eval_every=0"]
+    [shaped] = run_json(cli, "train", "--method", "sb3upsa", *sb3)
+    [plain] = run_json(cli, "train", "--method", "sb3dqn", *sb3)
+    summary = shaped["summary"]
+    assert summary["exploration_steps"] == summary["replayed_steps"] > 0
+    assert summary["learner_timesteps"] == 1500 - summary["exploration_steps"]
+    assert shaped["config"]["sb3"]["exploration_in_budget"] and shaped["config"]["sb3"]["replay_exploration"]
+    assert "learner_timesteps" not in plain["summary"] and "replayed_steps" not in plain["summary"]
+
+
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [auto] = run_json(cli, "train", "--method", "upsa", "--preset", "auto", "--episodes", "1", "--explore-episodes",
                       "3", "--allow-flat-potential")
