@@ -128,9 +128,10 @@ def test_frame_agent_resumes_with_its_frame_replay():
 
 # -- through the run store: Ctrl-C mid-training, then the same command again ----------------------------
 
-def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0, episodes=6):
-    """train_stage for dqn on Mountain Car; ``stop_at=(seed, episode)``: Ctrl-C as that seed's progress
-    reaches that episode (in the driver, where a user's Ctrl-C lands)."""
+def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0, episodes=6, method="dqn", config=None):
+    """train_stage for ``method`` (dqn) on ``config`` (Mountain Car's preset at ``episodes``);
+    ``stop_at=(seed, episode)``: Ctrl-C as that seed's progress reaches that episode (in the driver, where
+    a user's Ctrl-C lands)."""
     from abshape_cli.pipeline.stages import train_stage
     from abshape_cli.presets import preset
 
@@ -138,8 +139,9 @@ def _train(store, seeds, *, jobs=1, stop_at=None, checkpoint_every=0.0, episodes
         if stop_at and label.endswith(f"seed {stop_at[0]}") and done == stop_at[1]:
             raise KeyboardInterrupt
 
-    config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": episodes, "dqn.learning_starts": 100})
-    return train_stage(store, "dqn", config, seeds, jobs=jobs, report=report, checkpoint_every=checkpoint_every)
+    if config is None:
+        config = apply_settings(preset("MountainCar-v0"), {"dqn.episodes": episodes, "dqn.learning_starts": 100})
+    return train_stage(store, method, config, seeds, jobs=jobs, report=report, checkpoint_every=checkpoint_every)
 
 
 def _returns(store, stage_id):
@@ -171,6 +173,33 @@ def test_an_interrupted_training_continues_from_its_checkpoint(tmp_path, jobs):
     clean = RunStore(tmp_path / "clean", code_version=CODE_VERSION)
     for record, uninterrupted in zip(records, _train(clean, [0, 1], jobs=1, episodes=episodes)):
         assert record["id"] == uninterrupted["id"]
+        assert _returns(store, record["id"]) == _returns(clean, uninterrupted["id"])
+
+
+def test_upsa_under_the_automatic_rules_resumes_into_the_uninterrupted_run(tmp_path):
+    """UPSA under the automatic rules (its exploration replayed and counted in the learner's budget of
+    episodes), two seeds in one batch, Ctrl-C at a seed's third episode: the same request again stores what
+    an uninterrupted run stores, the learner's episodes the budget's rest."""
+    from abshape_cli.presets import automatic_preset
+    from registry import RunStore
+
+    config = apply_settings(automatic_preset("CartPole-v1"), {"dqn.episodes": 8, "dqn.learning_starts": 50,
+                                                              "explore.range_episodes": 1})
+    assert config.dqn.exploration_in_budget and config.dqn.replay_exploration and config.explore.episodes == 1
+    store = RunStore(tmp_path / "s", code_version=CODE_VERSION)
+    with pytest.raises(KeyboardInterrupt):
+        _train(store, [0, 1], stop_at=(1, 3), method="upsa", config=config)
+    stopped = [s for s in store.stages(kind="train") if s["seed"] == 1][0]
+    assert stopped["status"] == "interrupted" and stopped["progress"] == {"episode": 3, "episodes": 7}
+    from abshape_cli.pipeline.stages import train_stage
+
+    seen: list[tuple[str, int]] = []
+    records = train_stage(store, "upsa", config, [0, 1], checkpoint_every=0.0,
+                          report=lambda label, done, total: seen.append((label, done)))
+    assert min(done for label, done in seen if label.endswith("seed 1")) > 1  # from its checkpoint on
+    clean = RunStore(tmp_path / "clean", code_version=CODE_VERSION)
+    for record, uninterrupted in zip(records, _train(clean, [0, 1], method="upsa", config=config)):
+        assert record["id"] == uninterrupted["id"] and record["summary"]["episodes"] == 7
         assert _returns(store, record["id"]) == _returns(clean, uninterrupted["id"])
 
 
