@@ -75,6 +75,8 @@ def test_evaluations_are_cut_by_the_same_rule():
     assert ahead_at_the_end(drawn) == "upsa"
     episodes, band = by_episode["dqn"]
     assert list(episodes[:3]) == [10, 20, 30] and len(episodes) == 30
+    explored = next(c for c in curves if c.label == "upsa").explore_episodes
+    assert explored > 0 and list(by_episode["upsa"][0][:2]) == [explored + 10, explored + 20]  # exploration's first
     np.testing.assert_allclose(band.mean, np.mean([c.eval_returns for c in curves if c.label == "dqn"], axis=0))
 
 
@@ -84,6 +86,9 @@ def test_the_figure_draws_steps_by_default_and_bands_fit(tmp_path):
     panels = _draw_row(axes, curves, window=25, points=200)
     assert set(panels) == {"raw", "steps", "time"}
     assert "environment steps" in axes[0].get_xlabel() and "seconds" in axes[2].get_xlabel()
+    firsts = {line.get_label().split(" (")[0]: line.get_xdata()[0] for line in axes[3].get_lines()
+              if " (n=" in line.get_label()}
+    assert firsts["DQN"] == 1 and firsts["UPSA"] == 21  # episodes: UPSA's 20 exploration episodes first
     for ax, drawn in zip(axes[:3], panels.values()):
         low, high = ax.get_ylim()
         for band in drawn.bands.values():

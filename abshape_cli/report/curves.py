@@ -11,6 +11,8 @@ layer's job. Three rules keep the axes from being gamed by scheduling:
   charged its share of the batch's updates, so a seed left alone in a batch has a clock twice as long;
   the median over the method's seeds is that of the usual batch, and every seed of a method runs on
   the same cost.
+- **Episodes** count the same way: the exploration's episodes first, so that a learner whose
+  exploration counts in its budget is drawn at the episodes of the budget it plays.
 - **The cut**: each method's curve ends at its median seed's finish (seeds done sooner hold their last
   value); the axis ends at the latest of those, so no method is cut short, least of all by one
   configuration that ends early.
@@ -65,6 +67,11 @@ class RunCurve:
     """Training episodes done at each greedy evaluation (1-based; empty without evaluations)."""
     eval_returns: np.ndarray = field(default_factory=lambda: _EMPTY)
     """Mean unshaped return of each evaluation's greedy episodes."""
+
+    @property
+    def explore_episodes(self) -> int:
+        """Episodes played before the learner began (UPSA: its exploration's; 0 without one)."""
+        return len(self.explore_steps)
 
 
 def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
@@ -194,7 +201,8 @@ def _draw_panel(ax, curves: list[RunCurve], axis: str, window: int | None, point
 
 def _draw_row(axes, curves: list[RunCurve], window: int, points: int, axis: str = "steps") -> dict[str, Panel]:
     """One environment's four panels: raw and smoothed return against ``axis``, smoothed against the
-    other axis, smoothed against training episodes. Returns the three x-axis panels by name."""
+    other axis, smoothed against episodes (the learner's after its exploration's). Returns the three x-axis
+    panels by name."""
     other = AXES[1] if axis == AXES[0] else AXES[0]
     panels = {"raw": _draw_panel(axes[0], curves, axis, None, points),
               axis: _draw_panel(axes[1], curves, axis, window, points),
@@ -205,21 +213,24 @@ def _draw_row(axes, curves: list[RunCurve], window: int, points: int, axis: str 
     for m, runs in by_label.items():
         episodes = min(len(c.returns) for c in runs)
         band = Band(*mean_ci(np.stack([smooth(c.returns[:episodes], window) for c in runs])))
-        _draw_band(axes[3], np.arange(1, episodes + 1), band, look[m], _legend(m, runs))
+        x = runs[0].explore_episodes + np.arange(1, episodes + 1)  # one exploration budget for a method's seeds
+        _draw_band(axes[3], x, band, look[m], _legend(m, runs))
         bands.append(band)
     band_limits(axes[3], bands)
     env = curves[0].env
     axes[0].set_title(f"{env}: raw, against {axis}")
     axes[1].set_title(f"smoothed, against {axis}")
     axes[2].set_title(f"smoothed, against {other}")
-    axes[3].set_title("smoothed, against training episodes")
-    axes[3].set_xlabel("training episode\n(each method to its fewest seed's episodes)")
+    axes[3].set_title("smoothed, against episodes")
+    axes[3].set_xlabel(f"{EPISODE_AXIS_TEXT}\n(each method to its fewest seed's episodes)")
     for ax in axes:
         ax.set_ylabel("episode return (unshaped)")
         ax.grid(alpha=0.3)
     axes[3].legend(loc="best", fontsize=8)
     return panels
 
+
+EPISODE_AXIS_TEXT = "episode, exploration's first (the learner's start after them)"
 
 CAPTION = ("mean ± 95 % CI (Student t) across seeds; smoothed: trailing mean of {window} episodes. Steps: every "
            "environment step, exploration's first (dotted line: exploration, AMDP and solve done). Time: the "
@@ -231,8 +242,8 @@ CAPTION = ("mean ± 95 % CI (Student t) across seeds; smoothed: trailing mean of
 def plot_comparison(curves: list[RunCurve], out: Path, *, window: int = 25, points: int = 400,
                     axis: str = "steps") -> list[Path]:
     """One row per environment (thesis Fig 4.4 with ``axis="time"``): raw and smoothed reward against
-    ``axis`` (environment steps by default), smoothed against the other, and against training episodes.
-    Saved as ``out.png`` and ``out.pdf``."""
+    ``axis`` (environment steps by default), smoothed against the other, and against episodes (the
+    exploration's first, as on the steps axis). Saved as ``out.png`` and ``out.pdf``."""
     if axis not in AXES:
         raise ValueError(f"Expect axis in {AXES}, actually: {axis!r}")
     envs = sorted({c.env for c in curves})
@@ -254,7 +265,8 @@ def evaluation_series(curve: RunCurve) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluation_panels(curves: list[RunCurve], points: int = 400) -> tuple[Panel, dict[str, tuple[np.ndarray, Band]]]:
     """The evaluation figure's numbers: against steps (a :class:`Panel`, by :func:`panel`'s cut rule),
-    and against training episodes (label → episodes evaluated by every seed, and their band)."""
+    and against episodes, the exploration's counted first (label → episodes done at the evaluations every
+    seed made, and their band)."""
     by_label = _by_label([c for c in curves if len(c.eval_episodes)])
     finishes = {m: float(np.median([evaluation_series(c)[0][-1] for c in runs])) for m, runs in by_label.items()}
     end = max(finishes.values())
@@ -265,14 +277,14 @@ def evaluation_panels(curves: list[RunCurve], points: int = 400) -> tuple[Panel,
         past = grid > finishes[m]
         bands[m] = Band(np.where(past, np.nan, mean), np.where(past, np.nan, half))
         common = min(len(c.eval_episodes) for c in runs)
-        by_episode[m] = (runs[0].eval_episodes[:common],
+        by_episode[m] = (runs[0].explore_episodes + runs[0].eval_episodes[:common],
                          Band(*mean_ci(np.stack([c.eval_returns[:common] for c in runs]))))
     return Panel(grid, bands, finishes, end), by_episode
 
 
 def plot_evaluation(curves: list[RunCurve], out: Path, *, points: int = 400) -> list[Path]:
     """Per environment: the mean greedy evaluation return (mean ± 95 % CI across seeds) against
-    environment steps and against training episodes. Runs without evaluations are left out."""
+    environment steps and against episodes (the exploration's first). Runs without evaluations are left out."""
     curves = [c for c in curves if len(c.eval_episodes)]
     if not curves:
         raise ValueError("none of these runs has evaluations")
@@ -291,8 +303,8 @@ def plot_evaluation(curves: list[RunCurve], out: Path, *, points: int = 400) -> 
         band_limits(episodes_ax, [band for _, band in by_episode.values()])
         steps_ax.set_title(f"{env}: greedy evaluation, against environment steps")
         steps_ax.set_xlabel(f"{AXIS_TEXT['steps']}\naxis ends at the latest median finish, {drawn.end:,.0f} steps")
-        episodes_ax.set_title("greedy evaluation, against training episodes")
-        episodes_ax.set_xlabel("training episodes done")
+        episodes_ax.set_title("greedy evaluation, against episodes")
+        episodes_ax.set_xlabel(f"{EPISODE_AXIS_TEXT}, done")
         for ax in (steps_ax, episodes_ax):
             ax.set_ylabel("mean greedy return (unshaped)")
             ax.grid(alpha=0.3)
