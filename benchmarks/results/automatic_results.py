@@ -9,8 +9,9 @@ Tasks: the thesis's MountainCar-v0, abshape/PuddleWorld-v0 and abshape/Catcher-v
 budgets), and Acrobot-v1, CartPole-v1 and LunarLander-v3 (the task preset's). Learners:
 
 - ``dqn``: abshape's DQN, unshaped (``dqn``) and shaped (``upsa``), every seed's exploration included;
-- ``sb3``: stable-baselines3's DQN at rl-baselines3-zoo's tuned values, on the four tasks the zoo has
-  (``sb3dqn``, ``sb3upsa``; the potential solved with SB3's γ).
+- ``sb3``: stable-baselines3's DQN (``sb3dqn``, ``sb3upsa``; the potential solved with SB3's γ) at
+  rl-baselines3-zoo's tuned values on the four tasks the zoo has, and at :class:`SB3Config`'s defaults
+  (ours: the zoo's Acrobot and LunarLander values, 100 000 steps) on Puddle World and Catcher.
 
 On the thesis's domains it also trains UPSA under the same rules but with the hand-written goal of
 Table 4.1 (``--goal``), to show what the goal-free AMDP costs or gains.
@@ -84,8 +85,6 @@ def requests(task: str, learners: list[str], quick: bool, settings: dict | None 
     for learner in learners:
         unshaped, shaped = LEARNERS[learner]
         if learner == "sb3":
-            if task not in ZOO_TASKS:
-                continue
             automatic_sb3 = override(automatic, solve=override(automatic.solve, gamma=automatic.sb3.gamma))
             out += [(unshaped, unshaped, base), (shaped, shaped, automatic_sb3)]
         else:
@@ -95,8 +94,6 @@ def requests(task: str, learners: list[str], quick: bool, settings: dict | None 
                 out.append((HAND_GOAL, shaped, override(automatic, amdp=thesis.amdp)))
     return out
 
-
-ZOO_TASKS = ("MountainCar-v0", "Acrobot-v1", "CartPole-v1", "LunarLander-v3")
 
 
 def pretraining_of(store, run: dict) -> tuple[np.ndarray, np.ndarray]:
