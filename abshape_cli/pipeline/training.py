@@ -282,7 +282,9 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     """stable-baselines3's DQN at the preset's ``sb3`` values (rl-baselines3-zoo's where the zoo has the task):
     unshaped, or, where the chain solved an AMDP, shaped by UPSA's potential through
     :func:`abshape_cli.api.shaped` — the potential's γ checked against SB3's, the episode statistics recorded
-    inside the shaping, so the returns logged are the task's own."""
+    inside the shaping, so the returns logged are the task's own. A shaped learner trains under
+    :func:`sb3_learner_config` (``sb3.exploration_in_budget``) and, under ``sb3.replay_exploration``, starts
+    SB3's replay buffer with the exploration's steps (:func:`exploration_replay`)."""
     try:
         from stable_baselines3 import DQN
         from stable_baselines3.common.buffers import ReplayBuffer
@@ -302,7 +304,7 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     learner_env = (with_episode_statistics(env) if potential is None else
                    shaped(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on))
     replayed = (exploration_replay(cast(PotentialShaping, learner_env), explored)
-                if cfg.replay_exploration and explored is not None and potential is not None else None)
+                if cfg.replay_exploration and explored is not None else None)
     eval_env = make_env(preset.env)
     tick = progress(report, f"{'sb3upsa' if potential else 'sb3dqn'} seed {seed}", cfg.n_timesteps)
     episodes: dict[str, list[float]] = {"return": [], "length": [], "time_s": [], "eval_return": []}
