@@ -343,8 +343,8 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
         buffer = cast(ReplayBuffer, model.replay_buffer)  # made with the model
         for obs, action, reward, next_obs, terminated in zip(replayed.obs, replayed.action, replayed.reward,
                                                              replayed.next_obs, replayed.terminated):
-            buffer.add(obs[None], next_obs[None], np.array([action]), np.array([reward]),
-                                    np.array([terminated]), [{}])
+            buffer.add(obs[None], next_obs[None], np.array([action]), np.array([reward]), np.array([terminated]),
+                       [{}])
     model.learn(total_timesteps=cfg.n_timesteps, callback=Record())
     columns = {key: np.array(values) for key, values in episodes.items()}
     if not len(columns["return"]):
