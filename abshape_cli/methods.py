@@ -61,6 +61,10 @@ class Recipe:
     """Stored stages the user names by id (``vae``): the first stage's parent."""
     check: Callable[[AnyPreset], None] = lambda preset: None
     """Refuses a preset the training cannot run on, before anything is written."""
+    check_upstream: str | None = None
+    """Refuses a training that its upstream stages' results make impossible, once they are done and before
+    the training stage is recorded (``training.check_sb3_budget``: :func:`resolve` finds it):
+    ``(preset, upstream) -> None``."""
     resumable: bool = True
     """Its training saves checkpoints and a rerun continues from the last one, to the same result (the
     DQN trainings, hours long at the paper's budgets, and World Models' CMA-ES). Q(λ)'s runs take seconds
@@ -148,7 +152,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     }),
     Method("sb3upsa", "stable-baselines3's DQN shaped by UPSA's potential (through abshape.shaped)", {
         "control": Recipe("training.train_sb3", "sb3", ("sb3", "shaping"), _always("explore", "amdp", "solve"),
-                          check=_check_sb3_discount, resumable=False),
+                          check=_check_sb3_discount, check_upstream="training.check_sb3_budget", resumable=False),
     }),
     Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
         "flag": Recipe("training.train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream, resumable=False),

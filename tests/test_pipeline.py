@@ -146,6 +146,20 @@ def test_sb3s_learner_counts_the_explorations_steps_and_replays_them(cli):
     assert "learner_timesteps" not in plain["summary"] and "replayed_steps" not in plain["summary"]
 
 
+def test_an_exploration_that_takes_sb3s_whole_budget_records_no_training(cli, tmp_path):
+    """Found once the exploration is done, before the training stage is recorded: one line, exit 2; the
+    exploration, AMDP and solve stay for the corrected command, and a second try changes nothing."""
+    pytest.importorskip("stable_baselines3")
+    short = ["train", "--method", "sb3upsa", "--env", "Acrobot-v1", "--set", "sb3.n_timesteps=300",
+             "--set", "sb3.net_arch=8"]
+    code, _, err = cli(*short, "--json")  # the exploration's progress, then the error
+    assert code == 2 and err.strip().splitlines()[-1].endswith("give more steps, or --set "
+                                                               "sb3.exploration_in_budget=false"), err
+    kinds = [row["kind"] for row in run_json(cli, "runs", "list")]
+    assert "train" not in kinds and {"explore", "amdp", "solve"} <= set(kinds)
+    assert_user_error(cli, tmp_path / STORE, short, "sb3.exploration_in_budget=false")
+
+
 def test_preset_auto_applies_the_rules_on_a_thesis_domain(cli):
     [auto] = run_json(cli, "train", "--method", "upsa", "--preset", "auto", "--episodes", "1", "--explore-episodes",
                       "3", "--allow-flat-potential")

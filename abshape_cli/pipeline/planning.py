@@ -65,7 +65,10 @@ def check_stage(run: SeedRun, key: StageKey, upstream: Upstream) -> None:
         if check is not None:
             resolve(check)(run.preset, upstream)
         return
-    method(run.method).recipe(run.preset.env).check(run.preset)
+    recipe = method(run.method).recipe(run.preset.env)
+    recipe.check(run.preset)
+    if recipe.check_upstream is not None:
+        resolve(recipe.check_upstream)(run.preset, upstream)
     if flat_potential(upstream) and flat_refused(run):
         solved = upstream.need("abstraction").stage_id
         raise AbshapeError(f"the solved AMDP {solved} has the same value in every abstract state, so shaping with "

@@ -193,6 +193,19 @@ def sb3_learner_config(cfg: SB3Config, exploration_steps: int) -> SB3Config:
                                learning_starts=max(cfg.learning_starts - spent, 0))
 
 
+def exploration_steps(upstream: Upstream) -> int:
+    """The environment steps of the exploration a chain ran before its training (0 without one)."""
+    explored = upstream.explored
+    return int(explored.exploration.episode_length.sum()) if explored is not None else 0
+
+
+def check_sb3_budget(preset: ControlPreset, upstream: Upstream) -> None:
+    """Refuse, before the training stage is recorded, an SB3 learner whose exploration took its whole budget
+    (:func:`sb3_learner_config`)."""
+    if upstream.abstraction is not None:
+        sb3_learner_config(preset.sb3, exploration_steps(upstream))
+
+
 def batch_key(method_name: str, preset: AnyPreset) -> tuple | None:
     """What seeds must share to train in one batch (:func:`train_control`): the environment and the
     learner's whole DQN configuration (:func:`learner_config`); None for a method without a batched form.
@@ -297,8 +310,8 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     torch.set_num_threads(1)
     potential = upsa_potential(preset, upstream) if upstream.abstraction is not None else None
     explored = upstream.explored if potential is not None else None
-    exploration_steps = int(explored.exploration.episode_length.sum()) if explored is not None else 0
-    cfg = sb3_learner_config(preset.sb3, exploration_steps)
+    spent = exploration_steps(upstream) if potential is not None else 0
+    cfg = sb3_learner_config(preset.sb3, spent)
     env = make_env(preset.env)
     shaping = preset.shaping
     learner_env = (with_episode_statistics(env) if potential is None else
@@ -361,7 +374,7 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
                  "final_mean_return_100": float(means[-1]),
                  **({"final_eval_return": float(ran[-1]), "best_eval_return": float(ran.max())} if len(ran) else {}),
                  **(potential.summary() if potential else {}),
-                 **({"learner_timesteps": cfg.n_timesteps, "exploration_steps": exploration_steps}
+                 **({"learner_timesteps": cfg.n_timesteps, "exploration_steps": spent}
                     if cfg != preset.sb3 else {}),
                  **({"replayed_steps": len(replayed.action)} if replayed is not None else {})},
     )
