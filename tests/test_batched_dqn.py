@@ -227,7 +227,7 @@ def test_a_sweep_batches_the_seeds_of_every_method_on_one_task_together(cli, tmp
                              "--set", "explore.explore_partitions=3,3", "--set", "dqn.learning_starts=100",
                              "--allow-flat-potential", "--store", store, "--json", *extra)
         assert code == 0, err
-        return json.loads(out)
+        return json.loads(out)["points"]
 
     together, alone = sweep("a"), sweep("b", "--no-batch-seeds")
     assert [r["id"] for r in together] == [r["id"] for r in alone]

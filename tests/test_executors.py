@@ -106,15 +106,15 @@ def test_ray_and_local_executors_give_the_same_stages(cli, tmp_path):
     """The same sweep in this process, on 2 worker processes and on a local Ray instance of 2 CPUs: the same
     stage ids, and identical metrics and weights (the clock aside)."""
     pytest.importorskip("ray")
-    inline = run_json(cli, *SWEEP, "--store", "inline")
-    pool = run_json(cli, *SWEEP, "--store", "pool", "--jobs", "2")
-    on_ray = run_json(cli, *SWEEP, "--store", "ray", "--executor", "ray", "--jobs", "2")
+    inline = run_json(cli, *SWEEP, "--store", "inline")["points"]
+    pool = run_json(cli, *SWEEP, "--store", "pool", "--jobs", "2")["points"]
+    on_ray = run_json(cli, *SWEEP, "--store", "ray", "--executor", "ray", "--jobs", "2")["points"]
     assert [r["id"] for r in inline] == [r["id"] for r in pool] == [r["id"] for r in on_ray]
     assert [[s["id"] for s in r["stages"]] for r in inline] == [[s["id"] for s in r["stages"]] for r in on_ray]
     assert all(s["status"] == "done" and not s["reused"] for r in on_ray for s in r["stages"])
     _same_runs(tmp_path, "inline", "ray", inline)
     _same_runs(tmp_path, "inline", "pool", inline)
-    again = run_json(cli, *SWEEP, "--store", "ray", "--executor", "ray")  # all reused: Ray is never started
+    again = run_json(cli, *SWEEP, "--store", "ray", "--executor", "ray")["points"]  # all reused: Ray is never started
     assert all(r["reused"] for r in again)
     [trained] = run_json(cli, "train", "--method", "upsa", "--seed", "2", "--set", "shaping.omega=1", *TINY,
                          "--store", "train-ray", "--executor", "ray")
@@ -149,7 +149,7 @@ def test_a_worker_killed_mid_task_is_retried_and_no_partial_stage_is_stored(tmp_
     assert process.returncode == 0, err
     local = subprocess.run([_abshape(), *args, "--store", str(tmp_path / "local")], capture_output=True, text=True)
     assert local.returncode == 0, local.stderr
-    on_ray, alone = json.loads(out), json.loads(local.stdout)
+    on_ray, alone = json.loads(out)["points"], json.loads(local.stdout)["points"]
     assert [r["id"] for r in on_ray] == [r["id"] for r in alone] and all(r["status"] == "done" for r in on_ray)
     from abshape_cli.results import metrics_frame
     from abshape_cli.store import open_store

@@ -51,7 +51,7 @@ def test_a_shaped_run_logs_its_shaped_return_and_td_loss(cli, tmp_path):
 
 def test_sweep_logs_every_point(cli, tmp_path):
     records = run_json(cli, "sweep", "--method", "dqn", "--env", "CartPole-v1", "--episodes", "2", "--seeds", "0-1",
-                       "--grid", "dqn.learning_rate=1e-3,3e-4", "--tensorboard", "tb")
+                       "--grid", "dqn.learning_rate=1e-3,3e-4", "--tensorboard", "tb")["points"]
     runs = sorted(p.name for p in (tmp_path / "tb").iterdir())
     assert len(runs) == len(records) == 4 and all(r.startswith("dqn-CartPole-seed") for r in runs)
 

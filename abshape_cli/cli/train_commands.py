@@ -176,7 +176,8 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
     Stages already in the store are reused, so an interrupted sweep continues where it stopped, and a
     stage that several points share (one exploration under several ω) is computed once. A --grid key
     that changes none of a method's stages (ω for plain DQN) leaves that method one point; one that
-    changes no stage at all is refused. --json lists every stage id of every point."""
+    changes no stage at all is refused. --json gives every point with every stage id of its chain under
+    "points", and under "statistics" the table the sweep prints (null for a dry run)."""
     with user_errors(as_json):
         chosen = requests.seeds(seed, seeds)
         requests.check_executor(jobs, executor, ray_address)
@@ -197,22 +198,27 @@ def sweep(method: Annotated[list[str] | None, typer.Option("--method", help="Met
                                              allow_flat_potential=allow_flat_potential, dry_run=dry_run,
                                              report=report, checkpoint_every=checkpoint_every)
             logged += [r["id"] for r in records if r.get("status") == "done" or r.get("reused")]
-    _show_sweep(records, as_json, dry_run)
-    if not (as_json or dry_run):
-        sweep_statistics(run_store, records)
+    statistics = None if dry_run else sweep_statistics(run_store, records)
+    if as_json:
+        typer.echo(json.dumps({"points": records, "statistics": statistics}, default=str, indent=2))
+        return
+    _show_sweep(records, dry_run)
+    if statistics:
+        from abshape_cli.cli.plot_commands import print_statistics
+
+        print_statistics(statistics)
 
 
-def sweep_statistics(run_store, records: list[dict]) -> None:
-    """The ``plot --stats`` table of the sweep's finished training runs: per environment, every point's
+def sweep_statistics(run_store, records: list[dict]) -> list[dict]:
+    """The ``plot --stats`` rows of the sweep's finished training runs: per environment, every point's
     curve against the unshaped learner where the sweep has it (else the first curve)."""
     ids = list(dict.fromkeys(r["id"] for r in records if r.get("reused") or r.get("status") == "done"))
     if not ids:
-        return
+        return []
     from abshape_cli import results
-    from abshape_cli.cli.plot_commands import print_statistics
 
     groups = results.group_runs(results.select_runs(run_store, ids, None))
-    print_statistics(results.group_statistics(run_store, groups))
+    return results.group_statistics(run_store, groups)
 
 
 def pipeline_sweep():
@@ -231,10 +237,7 @@ def _sweep_store(path, dry_run: bool, needs_existing: bool):
     return existing_store(path) if dry_run or needs_existing else open_store(path)
 
 
-def _show_sweep(records: list[dict], as_json: bool, dry_run: bool) -> None:
-    if as_json:
-        typer.echo(json.dumps(records, default=str, indent=2))
-        return
+def _show_sweep(records: list[dict], dry_run: bool) -> None:
     table = Table("id", "method", "env", "seed", "grid", "action" if dry_run else "status", "upstream stages",
                   box=None, pad_edge=False, header_style="bold")
     envs = short_envs([r["env"] for r in records])
