@@ -716,7 +716,8 @@ class ExploreConfig:
 
 
 @dataclass(frozen=True)
-@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT, termination=choice(TERMINATIONS))
+@configuration("amdp", reward_mode=choice(REWARD_MODES), goal=ANY_TEXT, termination=choice(TERMINATIONS),
+               terminal_share=PROBABILITY)
 class AMDPConfig:
     reward_mode: str
     """``mean-return`` (Mountain Car, §4.6.4) or ``step-penalty`` (−1 per abstract transition)."""
@@ -731,6 +732,12 @@ class AMDPConfig:
     episode, and no abstract state is fixed; it removes the trap that V = 0 makes of a place where episodes
     happen to end when the task's returns are negative (docs/upsa.md#the-goal-free-amdps-terminal-trap).
     Default ``states``, the rule the stored results were made with."""
+    terminal_share: float = 0.0
+    """Ours, ``termination = states`` only: an abstract state is terminal where, of the entries into it (an
+    episode starting there or an abstract transition arriving), at least this share ended in an episode
+    terminating there. 0 (the default): any state where one exploration episode terminated. A share keeps
+    a state where episodes end only now and then (Catcher's paddle against a wall when the last life is
+    lost) from being fixed at V = 0, the top of V where the task's returns are negative."""
 
     @property
     def goal_free(self) -> bool:
@@ -747,6 +754,10 @@ class AMDPConfig:
         if not self.goal_free and self.termination != "states":
             raise AbshapeError(f"{env}: amdp.termination={self.termination} is a rule of an AMDP without a goal; "
                                "drop --goal, or use --set amdp.termination=states")
+        if self.terminal_share and (not self.goal_free or self.termination != "states"):
+            raise AbshapeError(f"{env}: amdp.terminal_share is a rule of an AMDP without a goal whose terminal "
+                               "states are where episodes ended (amdp.termination=states); drop --goal or "
+                               "--set amdp.terminal_share=0")
 
 
 @dataclass(frozen=True)

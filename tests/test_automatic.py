@@ -126,6 +126,32 @@ def test_exploration_records_where_each_episode_ended():
     assert not mask[list(cut_only)].any()
 
 
+def test_a_terminal_share_keeps_only_the_states_where_most_entries_ended_the_episode():
+    """Entries: episodes starting in a state and abstract transitions into it; a terminating step that stayed
+    in its state is no entry. Catcher-like: state 2 (the paddle at a wall) is entered 4 times and one of
+    them ended the episode; state 3 (a fall) ends the episode every time it is entered."""
+    src, dst = np.array([0, 1, 2, 1, 2, 2, 1, 2, 0]), np.array([1, 2, 1, 2, 2, 1, 2, 3, 2])
+    result = Exploration(src=src, dst=dst, reward=np.zeros(9), steps=np.ones(9, dtype=np.int64),
+                         starts=np.array([0, 0]), episode_return=np.zeros(2), episode_length=np.ones(2),
+                         episode_time=np.zeros(2), episode_terminated=np.array([True, True]),
+                         episode_end=np.array([2, 3]))
+    entries = result.entries(4)
+    assert entries.tolist() == [2, 3, 4, 1]  # the row 2 → 2 is not an entry
+    anywhere = terminal_states(4, result.episode_end, result.episode_terminated)
+    assert anywhere.tolist() == [False, False, True, True]
+    def at(share: float) -> list[bool]:
+        return terminal_states(4, result.episode_end, result.episode_terminated, entries, share).tolist()
+
+    assert at(0.25) == anywhere.tolist() and at(0.5) == [False, False, False, True]
+    with pytest.raises(ValueError, match="entries"):
+        terminal_states(4, result.episode_end, result.episode_terminated, None, 0.5)
+    with pytest.raises(AbshapeError, match="terminal_share"):  # a rule of the goal-free AMDP's `states` ends
+        AMDPConfig(reward_mode="mean-return", goal="x0 > 1", terminal_share=0.5).require_goal("CartPole-v1")
+    with pytest.raises(AbshapeError, match="terminal_share"):
+        AMDPConfig(reward_mode="mean-return", goal="", termination="end-state",
+                   terminal_share=0.5).require_goal("CartPole-v1")
+
+
 def test_old_explorations_load_without_episode_ends():
     arrays = {k: np.zeros(2, dtype=np.int64) for k in Exploration._fields if k != "episode_end"}
     old = Exploration.from_arrays(arrays)
@@ -378,7 +404,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
     "abshape/Catcher-v0": {"explore": {"env": "abshape/Catcher-v0", "partitions": [20, 10, 20, 10], "explore_partitions": [10, 5, 10, 5], "episodes": 500, "action_repeat": 16, "names": ["paddle_x", "paddle_velocity", "fruit_x", "fruit_y"], "low": [0.0, -12.1, 8.0, -28.0], "high": [51.0, 12.1, 52.0, 66.0], "epsilon": 0.1, "range_episodes": 10, "stop": "episodes", "goal_visits": 20, "patience": 50, "min_growth": 0.01}, "amdp": {"reward_mode": "step-penalty", "goal": "abs(paddle_x - fruit_x) < 10 and abs(paddle_velocity) < 3"}, "solve": {"gamma": 0.95, "tol": 1e-06, "unseen": "worst"}, "shaping": {"omega": 1.0, "scale": "value", "shape_on": "every-step", "revise": True, "action_repeat": 1}},  # noqa: E501
 }
 THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
-                    "amdp": {"termination": "states"},
+                    "amdp": {"termination": "states", "terminal_share": 0.0},
                     "shaping": {"offset": "none", "clip": "none", "interpolate": False}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 

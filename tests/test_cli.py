@@ -51,7 +51,7 @@ def test_goal_and_reward_options_make_a_new_amdp(cli, pipeline):
                      "--goal", "position > 0.3 and velocity > 0")
     assert other["id"] != amdp["id"] and other["config"] == {"reward_mode": "step-penalty",
                                                              "goal": "position > 0.3 and velocity > 0",
-                                                             "termination": "states"}
+                                                             "termination": "states", "terminal_share": 0.0}
 
 
 def test_tiny_end_to_end_train_plot_and_export(cli, tmp_path):

@@ -88,7 +88,7 @@ def test_upsa_runs_on_lunar_lander_with_nothing_hand_set(cli):
     solve = run_json(cli, "runs", "show", run["parents"][0])
     amdp = run_json(cli, "runs", "show", solve["parents"][0])
     explored = run_json(cli, "runs", "show", amdp["parents"][0])
-    assert amdp["config"] == {"reward_mode": "mean-return", "goal": "", "termination": "states"}
+    assert amdp["config"] == {"reward_mode": "mean-return", "goal": "", "termination": "states", "terminal_share": 0.0}
     assert explored["config"]["bounds"] == "auto" and explored["config"]["abstract_states"] == 2500
     assert len(explored["summary"]["bounds"]["source"]) == 8  # which bound each dimension took
     # the random episodes that measured the bounds are the exploration's own, within its 3 episodes

@@ -98,10 +98,13 @@ def build_amdp(
                 goal=np.asarray(goal, dtype=bool), seen=seen, reward_unit=unit)
 
 
-def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: np.ndarray) -> np.ndarray:
+def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: np.ndarray,
+                    entries: np.ndarray | None = None, min_share: float = 0.0) -> np.ndarray:
     """A goal-free AMDP's terminal states (ours): the abstract states in which an exploration episode
     *terminated*, bool (n_states,). An episode cut by the time limit ends nowhere in particular, so its
-    last abstract state is not terminal. Given to :func:`build_amdp` as its goal mask, with
+    last abstract state is not terminal. With ``min_share`` > 0 a state is terminal only where at least
+    that share of its ``entries`` (the times the exploration entered it, int (n_states,)) ended in an
+    episode terminating there. Given to :func:`build_amdp` as its goal mask, with
     ``mean-return`` rewards: V(s̄) is then the best return of the task's own rewards from s̄ to where the
     task ends. Where termination is the goal (Mountain Car, Acrobot, Puddle World) the terminal states are
     the goal's; where it is failure and the rewards are positive (CartPole's +1 a step), V ≥ 0 rises with
@@ -111,14 +114,19 @@ def terminal_states(n_states: int, episode_end: np.ndarray, episode_terminated: 
     Example:
         >>> terminal_states(4, np.array([3, 1, 3]), np.array([True, False, True])).tolist()
         [False, False, False, True]
+        >>> terminal_states(4, np.array([3, 2]), np.array([True, True]), np.array([1, 0, 4, 1]), 0.5).tolist()
+        [False, False, False, True]
     """
     episode_end, episode_terminated = np.asarray(episode_end), np.asarray(episode_terminated, dtype=bool)
     if len(episode_end) != len(episode_terminated):
         raise ValueError(f"Expect one end per episode, actually: {len(episode_end)} ends, "
                          f"{len(episode_terminated)} episodes")
-    mask = np.zeros(n_states, dtype=bool)
-    mask[episode_end[episode_terminated]] = True
-    return mask
+    ended = np.bincount(episode_end[episode_terminated], minlength=n_states)
+    if min_share <= 0:
+        return ended > 0
+    if entries is None or len(entries) != n_states:
+        raise ValueError(f"Expect the entries into each of the {n_states} abstract states with min_share > 0")
+    return (ended > 0) & (ended >= min_share * np.asarray(entries))
 
 
 def end_state_amdp(n_states: int, src: np.ndarray, dst: np.ndarray, reward: np.ndarray, terminal: np.ndarray,

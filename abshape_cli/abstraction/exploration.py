@@ -73,6 +73,13 @@ class Exploration(NamedTuple):
         recorded loads with it empty."""
         return cls(**{k: arrays[k] for k in cls._fields if k in arrays})
 
+    def entries(self, n_states: int) -> np.ndarray:
+        """How often the exploration entered each abstract state, int64 (n_states,): the episodes that
+        started in it and the abstract transitions into it (a terminating step's row that stayed in its
+        state is no entry)."""
+        moved = self.dst[self.dst != self.src]
+        return np.bincount(self.starts, minlength=n_states) + np.bincount(moved, minlength=n_states)
+
     @property
     def has_episode_ends(self) -> bool:
         """True when ``episode_end`` holds one abstract state per episode."""

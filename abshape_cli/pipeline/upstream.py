@@ -131,7 +131,8 @@ def compute_amdp(preset: ControlPreset, seed: int, upstream: Upstream, report: R
                 raise AbshapeError(f"exploration {explored.stage_id} was stored before the abstract state of each "
                                    "episode's end was recorded, which an AMDP without a goal needs; re-explore "
                                    "(explore --force)")
-            goal = terminal_states(partition.n_states, e.episode_end, e.episode_terminated)
+            goal = terminal_states(partition.n_states, e.episode_end, e.episode_terminated,
+                                   e.entries(partition.n_states), cfg.terminal_share)
         elif goal is None:
             goal = goal_mask(cfg.goal, partition.names, partition.centres())
         amdp = build_amdp(partition.n_states, e.src, e.dst, e.reward, e.starts, goal, cfg.reward_mode)

@@ -66,7 +66,8 @@ def diagnose(chosen, seed: int) -> dict:
     potential = upsa_potential(chosen, upstream)
     phi = np.asarray(potential.values)
     n = partition.n_states
-    ends = terminal_states(n, result.episode_end, result.episode_terminated)
+    entries = result.entries(n)
+    ends = terminal_states(n, result.episode_end, result.episode_terminated, entries, chosen.amdp.terminal_share)
     goal, seen = amdp.goal[:n], amdp.abstract_seen  # the partition's states (an END state is none of them)
     terminated = result.episode_terminated
     end_phi = phi[result.episode_end[terminated]]
@@ -76,7 +77,6 @@ def diagnose(chosen, seed: int) -> dict:
     # task ends at a place (a goal, a fall), low where it ends for a reason the state does not show (Catcher's
     # lives running out while the paddle rests against a wall), which makes that place a trap
     peak = np.logical_or(*local_maxima(np.where(seen, phi, -np.inf), partition.bins, ~seen)) & ends
-    entries = np.bincount(np.concatenate([result.dst, result.starts]), minlength=n)
     share = np.bincount(result.episode_end[terminated], minlength=n) / np.maximum(entries, 1)
     return {
         "seed": seed, "bins": list(partition.bins), "bounds": explored.summary.get("bounds", {}).get("source"),
