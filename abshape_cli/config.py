@@ -440,7 +440,10 @@ class SB3Config:
     replay_exploration: bool = False
     """Ours: as :attr:`DQNConfig.replay_exploration`: a method that explores (``sb3upsa``) puts the
     exploration's ground steps, each reward shaped by the potential solved from them, into SB3's replay
-    buffer before the learner's first step. On under the automatic rules."""
+    buffer before the learner's first step. SB3 makes no gradient step for them (it trains on its own
+    steps' schedule), as ``dqn.replay_updates = none`` would: at the exploration's last step the shaped
+    learner holds the unshaped one's number of transitions but has made none of its updates. On under the
+    automatic rules."""
     exploration_in_budget: bool = False
     """Ours: as :attr:`DQNConfig.exploration_in_budget`, over steps, since SB3's budget and ε schedule are
     over steps: a method that explores counts the exploration's environment steps among
