@@ -47,6 +47,8 @@ EXPLORE_STOPS = ("episodes", "coverage")
 """When exploration ends: after ``explore.episodes`` (Table 4.1), or once coverage is enough (ours)."""
 REPLAY_UPDATES = ("before", "spread", "none")
 """When a learner makes the updates due at the exploration's replayed steps (:attr:`DQNConfig.replay_updates`)."""
+SB3_REPLAY_UPDATES = ("before", "none")
+"""The same for stable-baselines3's learner (:attr:`SB3Config.replay_updates`)."""
 SHAPE_ON = ("every-step", "abstract-change")
 """When F is paid: on every transition (standard PBRS) or only on a change of abstract state (§4.3)."""
 ABSTRACTIONS = ("none", "tiling", "rooms")
@@ -410,7 +412,7 @@ class DQNConfig:
                gradient_steps=Rule(lambda v: v == -1 or 1 <= v <= MAX_STEPS, "{key} -1 (as many as steps) or >= 1"),
                exploration_fraction=real(0.0, 1.0, low_open=True), exploration_initial_eps=PROBABILITY,
                exploration_final_eps=PROBABILITY, net_arch=WIDTHS, eval_every=count(0), eval_episodes=count(1),
-               replay_exploration=FLAG, exploration_in_budget=FLAG)
+               replay_exploration=FLAG, replay_updates=choice(SB3_REPLAY_UPDATES), exploration_in_budget=FLAG)
 class SB3Config:
     """stable-baselines3's DQN as the learner (``--method sb3dqn``, ``sb3upsa``): a strong baseline of another
     library, shaped through :func:`abshape_cli.api.shaped`. Field for field SB3's ``DQN`` arguments; the
@@ -440,10 +442,13 @@ class SB3Config:
     replay_exploration: bool = False
     """Ours: as :attr:`DQNConfig.replay_exploration`: a method that explores (``sb3upsa``) puts the
     exploration's ground steps, each reward shaped by the potential solved from them, into SB3's replay
-    buffer before the learner's first step. SB3 makes no gradient step for them (it trains on its own
-    steps' schedule), as ``dqn.replay_updates = none`` would: at the exploration's last step the shaped
-    learner holds the unshaped one's number of transitions but has made none of its updates. On under the
-    automatic rules."""
+    buffer before the learner's first step. On under the automatic rules."""
+    replay_updates: str = "none"
+    """Ours: the gradient steps due at the replayed steps (:func:`abshape_cli.pipeline.training.sb3_replay_schedule`).
+    ``none`` (the default): SB3 makes none (it trains on its own steps' schedule), as ``dqn.replay_updates =
+    none``; at its first step the shaped learner then holds the unshaped one's number of transitions but
+    none of its updates. ``before``: they are made before the learner's first step, with the target
+    network synced where SB3 would have synced it, as ``dqn.replay_updates = before``."""
     exploration_in_budget: bool = False
     """Ours: as :attr:`DQNConfig.exploration_in_budget`, over steps, since SB3's budget and ε schedule are
     over steps: a method that explores counts the exploration's environment steps among
@@ -455,6 +460,9 @@ class SB3Config:
     def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
         check(self.batch_size <= self.buffer_size, "sb3.batch_size <= sb3.buffer_size",
               (self.batch_size, self.buffer_size))
+        if self.replay_updates != "none" and not self.replay_exploration:
+            raise AbshapeError(f"sb3.replay_updates={self.replay_updates} makes the updates of replayed exploration "
+                               "steps; add --set sb3.replay_exploration=true, or drop it")
         check_memory(f"sb3.net_arch={','.join(map(str, self.net_arch))} with sb3.buffer_size={self.buffer_size:,}",
                      dqn_bytes(self.net_arch, self.buffer_size, self.batch_size))
 

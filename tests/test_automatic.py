@@ -535,6 +535,39 @@ def test_sb3s_learner_goes_on_with_the_schedule_from_the_explorations_steps(spen
         dataclasses.replace(whole, exploration_in_budget=False), spent)
 
 
+@pytest.mark.parametrize("gradient_steps, learning_starts", [(-1, 0), (3, 50)])
+def test_the_replayed_steps_updates_are_those_sb3_makes_over_as_many_steps_of_its_own(gradient_steps, learning_starts):
+    """``sb3.replay_updates = before``: the runs of gradient steps between target syncs that
+    :func:`sb3_replay_schedule` gives for N steps are the ones SB3's DQN makes when it trains N steps itself."""
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import DQN
+
+    from abshape_cli.pipeline.training import sb3_replay_schedule
+
+    cfg = SB3Config(n_timesteps=230, train_freq=4, gradient_steps=gradient_steps, target_update_interval=30,
+                    learning_starts=learning_starts, batch_size=8, buffer_size=1_000, net_arch=(8,))
+    made = [0]
+
+    class Counting(DQN):
+        def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+            made[-1] += gradient_steps
+            super().train(gradient_steps, batch_size)
+
+        def _on_step(self) -> None:
+            if (self._n_calls + 1) % self.target_update_interval == 0:  # the step DQN._on_step syncs at
+                made.append(0)
+            super()._on_step()
+
+    model = Counting("MlpPolicy", gym.make("CartPole-v1"), learning_starts=cfg.learning_starts, batch_size=8,
+                     buffer_size=1_000, train_freq=cfg.train_freq, gradient_steps=cfg.gradient_steps,
+                     target_update_interval=cfg.target_update_interval, policy_kwargs={"net_arch": [8]}, seed=0,
+                     device="cpu")
+    model.learn(total_timesteps=cfg.n_timesteps)  # SB3 ends on a whole rollout: 232 steps
+    assert made == sb3_replay_schedule(cfg, model.num_timesteps) and sum(made) > 0
+    with pytest.raises(AbshapeError, match="sb3.replay_exploration=true"):
+        SB3Config(replay_updates="before")
+
+
 def test_an_exploration_longer_than_sb3s_budget_is_refused_with_what_to_do():
     from abshape_cli.pipeline.training import sb3_learner_config
 

@@ -144,6 +144,11 @@ def test_sb3s_learner_counts_the_explorations_steps_and_replays_them(cli):
     assert summary["learner_timesteps"] == 1500 - summary["exploration_steps"]
     assert shaped["config"]["sb3"]["exploration_in_budget"] and shaped["config"]["sb3"]["replay_exploration"]
     assert "learner_timesteps" not in plain["summary"] and "replayed_steps" not in plain["summary"]
+    assert summary["replayed_updates"] == 0  # sb3.replay_updates = none: SB3 trains on its own steps only
+    [updated] = run_json(cli, "train", "--method", "sb3upsa", *sb3, "--set", "sb3.replay_updates=before",
+                         "--set", "sb3.learning_starts=0")  # CartPole's zoo values wait 1 000 steps
+    assert updated["parents"] == shaped["parents"]  # the same exploration and potential
+    assert updated["summary"]["replayed_updates"] == summary["replayed_steps"] // 4  # one per train_freq steps
 
 
 def test_an_exploration_that_takes_sb3s_whole_budget_records_no_training(cli, tmp_path):

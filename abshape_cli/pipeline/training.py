@@ -193,6 +193,29 @@ def sb3_learner_config(cfg: SB3Config, exploration_steps: int) -> SB3Config:
                                learning_starts=max(cfg.learning_starts - spent, 0))
 
 
+def sb3_replay_schedule(cfg: SB3Config, steps: int) -> list[int]:
+    """The gradient steps SB3's DQN would have made over ``steps`` environment steps of its own, as runs of
+    updates between target-network syncs: ``[u1, u2, …]`` means u1 updates, a sync, u2 updates, a sync, …
+    (a last run without a sync after it). SB3 syncs after every ``target_update_interval``-th step and, at
+    the end of every ``train_freq`` steps past ``learning_starts``, makes ``gradient_steps`` updates (-1: as
+    many as the rollout's steps); within one step the sync comes first. ``cfg`` is the whole budget's
+    configuration (its ``learning_starts`` counted from step 0), for ``sb3.replay_updates = before``.
+
+    Example:
+        >>> sb3_replay_schedule(SB3Config(train_freq=4, gradient_steps=2, target_update_interval=6,
+        ...                               learning_starts=4), 13)
+        [0, 2, 2]
+    """
+    per_rollout = cfg.train_freq if cfg.gradient_steps == -1 else cfg.gradient_steps
+    runs = [0]
+    for step in range(1, steps + 1):
+        if step % cfg.target_update_interval == 0:
+            runs.append(0)
+        if step % cfg.train_freq == 0 and step > cfg.learning_starts:
+            runs[-1] += per_rollout
+    return runs
+
+
 def exploration_steps(upstream: Upstream) -> int:
     """The environment steps of the exploration a chain ran before its training (0 without one)."""
     explored = upstream.explored
@@ -302,6 +325,7 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
         from stable_baselines3 import DQN
         from stable_baselines3.common.buffers import ReplayBuffer
         from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.utils import polyak_update
     except ImportError:
         raise AbshapeError("--method sb3dqn and sb3upsa train stable-baselines3's DQN, which is not installed: "
                            "pip install stable-baselines3") from None
@@ -323,9 +347,22 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
     episodes: dict[str, list[float]] = {"return": [], "length": [], "time_s": [], "eval_return": []}
     t0 = time.perf_counter()
 
+    schedule = (sb3_replay_schedule(preset.sb3, len(replayed.action))
+                if replayed is not None and cfg.replay_updates == "before" else [])
+
     class Record(BaseCallback):
         """Each episode's raw return and length (from the statistics inside the shaping), and every
-        ``eval_every`` episodes the mean of ``eval_episodes`` greedy episodes on an unshaped copy."""
+        ``eval_every`` episodes the mean of ``eval_episodes`` greedy episodes on an unshaped copy; before the
+        first step, the replayed steps' updates (``sb3.replay_updates = before``)."""
+
+        def _on_training_start(self) -> None:  # after SB3's set-up of the run, before its first step
+            model = cast(DQN, self.model)
+            for k, updates in enumerate(schedule):
+                if updates:
+                    model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+                if k < len(schedule) - 1:  # SB3's target update (DQN._on_step)
+                    polyak_update(model.q_net.parameters(), model.q_net_target.parameters(), model.tau)
+                    polyak_update(model.batch_norm_stats, model.batch_norm_stats_target, 1.0)
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
@@ -376,7 +413,8 @@ def train_sb3(preset: ControlPreset, seed: int, upstream: Upstream, report: Repo
                  **(potential.summary() if potential else {}),
                  **({"learner_timesteps": cfg.n_timesteps, "exploration_steps": spent}
                     if cfg != preset.sb3 else {}),
-                 **({"replayed_steps": len(replayed.action)} if replayed is not None else {})},
+                 **({"replayed_steps": len(replayed.action), "replayed_updates": sum(schedule)}
+                    if replayed is not None else {})},
     )
 
 
