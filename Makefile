@@ -92,7 +92,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/results/potential_diagnostics.py --quick
 	$(BIN)/python benchmarks/results/automatic_results.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 13 h on 2 cores, 8 h of it results-automatic; SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 14 h on 2 cores, 9 h of it results-automatic; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -141,7 +141,7 @@ NOT_COUNTED = --set dqn.replay_exploration=false --set dqn.exploration_in_budget
 # the automatic rules before the exploration became the learner's start: the runs of docs/results/automatic.json,
 # which the other passes are compared with
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay; and SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) under the current rules, on all six tasks (about 8 h on 2 cores)
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, and with terminal states only where most entries ended (amdp.terminal_share); and SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) under the current rules, on all six tasks (about 9 h on 2 cores)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--learners dqn $(NOT_COUNTED)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -162,6 +162,10 @@ results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--prese
 		--learners dqn --set dqn.exploration_in_budget=true --set dqn.replay_exploration=true \
 		--versus docs/results/automatic.json \
 		--json docs/results/automatic-budget-replay.json --figures docs/figures/automatic-budget-replay
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --tasks abshape/Catcher-v0,Acrobot-v1,LunarLander-v3,CartPole-v1 --set amdp.terminal_share=0.5 \
+		--versus docs/results/automatic-budget-replay.json \
+		--json docs/results/automatic-terminal-share.json --figures docs/figures/automatic-terminal-share
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--learners sb3 --tasks MountainCar-v0,Acrobot-v1,CartPole-v1,LunarLander-v3 \
 		--json docs/results/automatic-sb3-budget-replay.json --figures docs/figures/automatic-sb3-budget-replay
