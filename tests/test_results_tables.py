@@ -73,3 +73,15 @@ def test_versus_compares_each_shaped_method_with_the_earlier_runs_of_that_method
     earlier["tasks"]["CartPole-v1"]["runs"]["upsa"] = [{"id": "missing-1"}]
     with pytest.raises(SystemExit, match="--versus-store"):
         script.versus("CartPole-v1", now, earlier, Store())
+
+
+def test_requests_leave_out_the_hand_goal_variant_when_asked(monkeypatch):
+    """``automatic_results.py --no-goal``: the thesis's domains train UPSA with Table 4.1's goal beside the
+    goal-free one unless it is left out; a task without a thesis preset never has it."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
+    script = importlib.import_module("automatic_results")
+    labels = [label for label, _, _ in script.requests("abshape/Catcher-v0", ["dqn", "sb3"], quick=False)]
+    assert labels == ["dqn", "upsa", "upsa-goal", "sb3dqn", "sb3upsa"]
+    labels = [label for label, _, _ in script.requests("abshape/Catcher-v0", ["dqn"], quick=False, goal=False)]
+    assert labels == ["dqn", "upsa"]
+    assert [label for label, _, _ in script.requests("Acrobot-v1", ["dqn"], quick=False)] == ["dqn", "upsa"]

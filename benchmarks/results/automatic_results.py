@@ -14,7 +14,7 @@ budgets), and Acrobot-v1, CartPole-v1 and LunarLander-v3 (the task preset's). Le
   (ours: the zoo's Acrobot and LunarLander values, 100 000 steps) on Puddle World and Catcher.
 
 On the thesis's domains it also trains UPSA under the same rules but with the hand-written goal of
-Table 4.1 (``--goal``), to show what the goal-free AMDP costs or gains.
+Table 4.1 (``--goal``), to show what the goal-free AMDP costs or gains (``--no-goal`` leaves it out).
 
 Per seed, on the environment-steps axis (exploration steps counted): the steps until the trailing
 20-episode mean return first reaches the task's threshold (never: the run's total, and the run "fails"),
@@ -70,10 +70,11 @@ HAND_GOAL = "upsa-goal"
 """The label of UPSA under the automatic rules but with Table 4.1's goal and reward (the thesis's domains)."""
 
 
-def requests(task: str, learners: list[str], quick: bool, settings: dict | None = None
+def requests(task: str, learners: list[str], quick: bool, settings: dict | None = None, goal: bool = True
              ) -> list[tuple[str, str, AnyPreset]]:
     """(label, method, configuration) for every run on ``task``, each with ``settings`` (``--set``) applied: a
-    setting changes only the runs whose method reads it (``shaping.*`` the shaped ones)."""
+    setting changes only the runs whose method reads it (``shaping.*`` the shaped ones). ``goal``: also UPSA
+    with Table 4.1's goal on the thesis's domains (abshape's DQN only)."""
     base, automatic = (apply_settings(chosen, settings or {}) for chosen in (preset(task), automatic_preset(task)))
     assert isinstance(base, ControlPreset) and isinstance(automatic, ControlPreset)
     if quick:
@@ -89,7 +90,7 @@ def requests(task: str, learners: list[str], quick: bool, settings: dict | None 
             out += [(unshaped, unshaped, base), (shaped, shaped, automatic_sb3)]
         else:
             out += [(unshaped, unshaped, base), (shaped, shaped, automatic)]
-            if task in PRESETS and not quick:  # a smoke run's few range episodes may bound the goal out
+            if goal and task in PRESETS and not quick:  # a smoke run's few range episodes may bound the goal out
                 thesis = PRESETS[task]
                 out.append((HAND_GOAL, shaped, override(automatic, amdp=thesis.amdp)))
     return out
@@ -273,6 +274,8 @@ def main() -> None:
     parser.add_argument("--versus", metavar="JSON", help="also compare each shaped method with the same method "
                         "in this script's json of an earlier run (another rule, another --set), seed for seed")
     parser.add_argument("--versus-store", metavar="DIR", help="--versus: the store that run trained in [--store]")
+    parser.add_argument("--no-goal", action="store_true", help="leave out UPSA with Table 4.1's goal (upsa-goal) on "
+                        "the thesis's domains: for a rule that does not change it, whose goal comparison is known")
     add_quick(parser)
     add_settings(parser)
     add_executor(parser)
@@ -299,7 +302,7 @@ def main() -> None:
             earlier_store = store if args.versus_store in (None, args.store) else \
                 existing_store(args.versus_store, read_only=True)
         for task in tasks:
-            runs = requests(task, learners, args.quick, settings)
+            runs = requests(task, learners, args.quick, settings, goal=not args.no_goal)
             # a seed whose AMDP came out flat trains as the unshaped learner would: it is one of the results
             train_all(store, [(method, config) for _, method, config in runs], seeds, args, allow_flat_potential=True)
             by_label: dict[str, list[dict]] = {}
