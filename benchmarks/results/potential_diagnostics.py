@@ -21,6 +21,7 @@ import json
 import time
 
 import numpy as np
+from scipy.stats import spearmanr
 
 import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import terminal_states
@@ -51,6 +52,36 @@ def local_maxima(phi: np.ndarray, grid: tuple[int, ...], exempt: np.ndarray) -> 
             some_lower |= v > rolled
     free = ~exempt.reshape(grid)
     return (above & free).ravel(), (at_least & ~above & some_lower & free).ravel()
+
+
+def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = Σ_k γ^k r_{t+k} over one episode's rewards."""
+    out = np.zeros(len(rewards))
+    running = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        running = rewards[t] + gamma * running
+        out[t] = running
+    return out
+
+
+def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -> dict:
+    """Φ against what followed, on every ground step of the exploration: Spearman's ρ between Φ(s_t) and the
+    discounted return G_t from s_t, the shaping term's standard deviation per step and the reward's standard
+    deviation and mean magnitude (Φ = 0 after a terminating step, as the shaping wrapper gives it)."""
+    phi, future, shaping, rewards = [], [], [], []
+    for episode in exploration.ground_episodes():
+        values = np.array([potential.value(potential.abstract_state(obs)) for obs in episode.obs])
+        if episode.terminated:
+            values[-1] = 0.0
+        phi.append(values[:-1])
+        future.append(returns_to_go(episode.rewards, gamma))
+        shaping.append(omega * (gamma * values[1:] - values[:-1]))
+        rewards.append(episode.rewards)
+    phi_all, future_all = np.concatenate(phi), np.concatenate(future)
+    rho = spearmanr(phi_all, future_all).statistic if np.ptp(phi_all) > 0 and np.ptp(future_all) > 0 else float("nan")
+    return {"phi_return_rho": round(float(rho), 3), "shaping_std": round(float(np.concatenate(shaping).std()), 4),
+            "reward_std": round(float(np.concatenate(rewards).std()), 4),
+            "reward_abs_mean": round(float(np.abs(np.concatenate(rewards)).mean()), 4)}
 
 
 def diagnose(chosen, seed: int) -> dict:
@@ -92,6 +123,8 @@ def diagnose(chosen, seed: int) -> dict:
         "local_maxima_strict": int(strict.sum()), "local_maxima_plateau": int(plateau.sum()),
         "local_maxima_seen_strict": int(seen_strict.sum()), "terminal_maxima": int(peak.sum()),
         "terminal_maxima_ended_share": float(np.median(share[peak])) if peak.any() else None,
+        **(shaping_on_exploration(potential, result, chosen.solve.gamma, chosen.shaping.omega)
+           if result.has_ground_steps else {}),
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
