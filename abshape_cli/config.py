@@ -800,7 +800,7 @@ def _omega_refusal(omega: float) -> str:
 @dataclass(frozen=True)
 @configuration("shaping", omega=OMEGA, scale=choice(POTENTIAL_SCALES), offset=choice(POTENTIAL_OFFSETS),
                clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6),
-               interpolate=FLAG)
+               interpolate=FLAG, loudness=real(0.0))
 class ShapingConfig:
     omega: float = 1.0
     """Scale ω of F (Table 4.1: 1 in every domain)."""
@@ -835,6 +835,11 @@ class ShapingConfig:
     centres surround it, instead of its own abstract state's value (a constant over each abstract state,
     with a jump at its boundary); uniform partitions only. Off by default and in every preset
     (docs/upsa.md#an-interpolated-potential has the evidence for it)."""
+    loudness: float = 0.0
+    """Ours: the largest ratio of the potential's step differences γΦ(s') − Φ(s) to the task's rewards, each
+    measured as its root mean square over the exploration's ground steps; a louder Φ is scaled down to it
+    (:func:`abshape_cli.shaping.amdp_potential.loudness_factor`). 0: no cap (the default and every preset's;
+    docs/upsa.md#a-cap-on-the-potentials-loudness has the evidence)."""
 
 
 @dataclass(frozen=True)

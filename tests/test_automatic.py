@@ -18,7 +18,7 @@ from abshape_cli.abstraction.value_iteration import value_iteration
 from abshape_cli.config import AMDPConfig, ExploreConfig, SB3Config, ShapingConfig, apply_settings
 from abshape_cli.errors import AbshapeError
 from abshape_cli.presets import PRESETS, ZOO, automatic_preset, task_preset
-from abshape_cli.shaping.amdp_potential import AMDPPotential, potential_clip, potential_offset
+from abshape_cli.shaping.amdp_potential import AMDPPotential, loudness_factor, potential_clip, potential_offset
 from abshape_cli.shaping.wrapper import PotentialShaping
 
 # -- bounds from data --------------------------------------------------------------------------------
@@ -396,6 +396,20 @@ def test_clip_bounds_phi_by_the_exploration_returns_and_keeps_it_through_revisio
     assert phi.summary()["potential_bounds"] == [0.0, 60.0]
 
 
+def test_the_loudness_cap_scales_phi_down_to_the_rewards_and_never_up():
+    # Φ rising 0, 10, 20 against rewards of 1: step differences of 10 (γ = 1), ten times the rewards
+    phi, rewards = [np.array([0.0, 10.0, 20.0])], [np.array([1.0, 1.0])]
+    assert loudness_factor(phi, [False], rewards, 1.0, 1.0) == pytest.approx(0.1)
+    assert loudness_factor(phi, [False], rewards, 1.0, 2.0) == pytest.approx(0.2)
+    assert loudness_factor(phi, [False], rewards, 1.0, 20.0) == 1.0  # quieter than the cap: unchanged
+    assert loudness_factor(phi, [False], rewards, 1.0, 0.0) == 1.0  # 0: no cap
+    assert loudness_factor(phi, [False], [np.zeros(2)], 1.0, 1.0) == 1.0  # no reward to measure against
+    # a terminating step pays −Φ(s): differences 10 and −10, the same loudness
+    assert loudness_factor(phi, [True], rewards, 1.0, 1.0) == pytest.approx(0.1)
+    # the differences are γΦ(s') − Φ(s): a flat Φ of 10 under γ = 0.5 differs by −5 a step
+    assert loudness_factor([np.full(3, 10.0)], [False], rewards, 0.5, 1.0) == pytest.approx(0.2)
+
+
 # -- the presets ------------------------------------------------------------------------------------
 
 THESIS = {  # the stage configurations the thesis presets had before the automatic rules existed
@@ -405,7 +419,7 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
 }
 THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
                     "amdp": {"termination": "states", "terminal_share": 0.0},
-                    "shaping": {"offset": "none", "clip": "none", "interpolate": False}}
+                    "shaping": {"offset": "none", "clip": "none", "interpolate": False, "loudness": 0.0}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 
 

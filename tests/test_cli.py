@@ -221,6 +221,22 @@ def test_scale_auto_is_recorded_and_makes_a_run_of_its_own(cli, tmp_path):
     assert store_state(tmp_path / STORE) == before
 
 
+def test_the_loudness_cap_is_recorded_and_scales_the_potential_down(cli, tmp_path):
+    common = ["--method", "upsa", "--env", "CartPole-v1", "--episodes", "2", "--explore-episodes", "10"]
+    [free] = run_json(cli, "train", *common)
+    [capped] = run_json(cli, "train", *common, "--set", "shaping.loudness=0.01")
+    assert capped["id"] != free["id"] and capped["parents"] == free["parents"]  # the same solved AMDP
+    assert capped["config"]["shaping"]["loudness"] == 0.01 and free["config"]["shaping"]["loudness"] == 0.0
+    assert 0 < capped["summary"]["potential_scale"] < free["summary"]["potential_scale"]
+    low, high = free["summary"]["potential_bounds"]
+    factor = capped["summary"]["potential_scale"] / free["summary"]["potential_scale"]
+    assert capped["summary"]["potential_bounds"] == pytest.approx([low * factor, high * factor])
+    before = store_state(tmp_path / STORE)
+    code, _, err = cli("train", *common, "--set", "shaping.loudness=-1")
+    assert code == 2 and "shaping.loudness" in err and len(err.strip().splitlines()) == 1
+    assert store_state(tmp_path / STORE) == before
+
+
 def test_coverage_aware_exploration_reports_coverage_and_records_its_goal(cli):
     common = ["explore", "--env", "abshape/PuddleWorld-v0", "--partitions", "10,10", "--explore-partitions", "2,2",
               "--episodes", "1000"]

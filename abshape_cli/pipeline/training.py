@@ -10,6 +10,7 @@ DQN plain or shaped by LPSA, and World Models' controller.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import time
 from collections.abc import Callable
@@ -62,7 +63,7 @@ from abshape_cli.pipeline.records import (
 from abshape_cli.pipeline.upstream import configured_bounds
 from abshape_cli.report.statistics import trailing_means
 from abshape_cli.shaping import AMDPPotential, MRLPotential, PotentialShaping
-from abshape_cli.shaping.amdp_potential import potential_clip, potential_offset, potential_scale
+from abshape_cli.shaping.amdp_potential import loudness_factor, potential_clip, potential_offset, potential_scale
 from abshape_cli.shaping.latent import LatentEncoder, LatentObservations, LatentShaping
 from abshape_cli.shaping.wrapper import with_episode_statistics
 
@@ -102,8 +103,9 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
                           explored: Explored | None = None) -> AMDPPotential:
     """Φ from a solved abstraction, re-solved under the rules it was solved under (γ, reward mode, unseen
     rule, tolerance), in the units, offset and range ``shaping``'s rules give (:func:`potential_scale`,
-    :func:`potential_offset`, :func:`potential_clip`; the defaults: Φ = V, the thesis's). The offset and
-    the range read the exploration the AMDP was built from (``explored``)."""
+    :func:`potential_offset`, :func:`potential_clip`, :func:`loudness_factor`; the defaults: Φ = V, the
+    thesis's). The offset, the range and the loudness read the exploration the AMDP was built from
+    (``explored``)."""
     shaping = shaping or ShapingConfig()
     offset, bounds = 0.0, None
     if shaping.offset != "none" or shaping.clip != "none":
@@ -115,10 +117,23 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
         # an END-state AMDP's episodes end in END, whose V is 0: the offset the rule gives is 0 by construction
         offset = 0.0 if a.amdp.end else potential_offset(a.values, e.episode_end, e.episode_terminated, shaping.offset)
         bounds = potential_clip(e.episode_return, shaping.clip)
-    return AMDPPotential(a.partition, a.amdp, a.values, gamma=a.solve.gamma, reward_mode=a.reward_mode,
-                         unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
-                         scale=potential_scale(a.amdp, shaping.scale), offset=offset, bounds=bounds,
-                         interpolate=shaping.interpolate)
+    made = functools.partial(AMDPPotential, a.partition, a.amdp, a.values, gamma=a.solve.gamma,
+                             reward_mode=a.reward_mode, unseen=a.solve.unseen, tol=a.solve.tol, revise=revise,
+                             offset=offset, interpolate=shaping.interpolate)
+    scale = potential_scale(a.amdp, shaping.scale)
+    potential = made(scale=scale, bounds=bounds)
+    if shaping.loudness:
+        if explored is None or not explored.exploration.has_ground_steps:
+            raise AbshapeError(f"shaping.loudness reads the ground steps of the exploration the AMDP was built from; "
+                               f"solve {a.stage_id} has none: explore again, or use --set shaping.loudness=0")
+        episodes = explored.exploration.ground_episodes()
+        phi = [np.array([potential.value_at(obs, potential.abstract_state(obs)) for obs in e.obs]) for e in episodes]
+        factor = loudness_factor(phi, [e.terminated for e in episodes], [e.rewards for e in episodes], a.solve.gamma,
+                                 shaping.loudness)
+        if factor < 1:
+            quiet = None if bounds is None else (bounds[0] * factor, bounds[1] * factor)
+            potential = made(scale=scale * factor, bounds=quiet)
+    return potential
 
 
 def upsa_potential(preset: ControlPreset, upstream: Upstream) -> AMDPPotential:

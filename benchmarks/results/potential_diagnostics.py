@@ -66,8 +66,8 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -> dict:
     """Φ against what followed, on every ground step of the exploration: Spearman's ρ between Φ(s_t) and the
-    discounted return G_t from s_t, the shaping term's standard deviation per step and the reward's standard
-    deviation and mean magnitude (Φ = 0 after a terminating step, as the shaping wrapper gives it)."""
+    discounted return G_t from s_t, and the root mean squares of the shaping term and of the reward per step
+    (Φ = 0 after a terminating step, as the shaping wrapper gives it)."""
     phi, future, shaping, rewards = [], [], [], []
     for episode in exploration.ground_episodes():
         values = np.array([potential.value(potential.abstract_state(obs)) for obs in episode.obs])
@@ -79,9 +79,9 @@ def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -
         rewards.append(episode.rewards)
     phi_all, future_all = np.concatenate(phi), np.concatenate(future)
     rho = spearmanr(phi_all, future_all).statistic if np.ptp(phi_all) > 0 and np.ptp(future_all) > 0 else float("nan")
-    return {"phi_return_rho": round(float(rho), 3), "shaping_std": round(float(np.concatenate(shaping).std()), 4),
-            "reward_std": round(float(np.concatenate(rewards).std()), 4),
-            "reward_abs_mean": round(float(np.abs(np.concatenate(rewards)).mean()), 4)}
+    shaping_rms, reward_rms = (float(np.sqrt(np.mean(np.square(np.concatenate(x))))) for x in (shaping, rewards))
+    return {"phi_return_rho": round(float(rho), 3), "shaping_rms": round(shaping_rms, 4),
+            "reward_rms": round(reward_rms, 4), "loudness": round(shaping_rms / reward_rms, 3) if reward_rms else None}
 
 
 def diagnose(chosen, seed: int) -> dict:
