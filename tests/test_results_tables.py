@@ -85,3 +85,13 @@ def test_requests_leave_out_the_hand_goal_variant_when_asked(monkeypatch):
     labels = [label for label, _, _ in script.requests("abshape/Catcher-v0", ["dqn"], quick=False, goal=False)]
     assert labels == ["dqn", "upsa"]
     assert [label for label, _, _ in script.requests("Acrobot-v1", ["dqn"], quick=False)] == ["dqn", "upsa"]
+
+
+def test_an_unknown_task_is_refused_before_anything_trains(monkeypatch, capsys, tmp_path):
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
+    script = importlib.import_module("automatic_results")
+    monkeypatch.setattr(sys, "argv", ["automatic_results", "--tasks", "Catcher", "--store", str(tmp_path / "store")])
+    with pytest.raises(SystemExit) as refused:
+        script.main()
+    assert refused.value.code == 2 and "abshape/Catcher-v0" in capsys.readouterr().err
+    assert not (tmp_path / "store").exists()

@@ -284,6 +284,9 @@ def main() -> None:
     if args.tables_from:
         print(tables(json.loads(Path(args.tables_from).read_text())))
         return
+    unknown = [task for task in args.tasks.split(",") if task and task not in TASKS]
+    if unknown:
+        parser.error(f"--tasks {','.join(unknown)}: not one of this page's tasks; give some of {','.join(TASKS)}")
     if args.versus is not None and not Path(args.versus).is_file():
         parser.error(f"--versus {args.versus}: no such file; give a json this script wrote")
     if args.versus_store is not None and args.versus is None:
