@@ -95,3 +95,20 @@ def test_an_unknown_task_is_refused_before_anything_trains(monkeypatch, capsys, 
         script.main()
     assert refused.value.code == 2 and "abshape/Catcher-v0" in capsys.readouterr().err
     assert not (tmp_path / "store").exists()
+
+
+def test_each_learner_has_its_own_horizon(monkeypatch):
+    """Both learners in one run: abshape's DQN's areas over its runs' shortest total, SB3's over its own (their
+    budgets differ), not over the shortest run of all."""
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
+    script = importlib.import_module("automatic_results")
+
+    def run(early: float, late: float, steps: float) -> dict:  # episodes ending at a quarter, a half, the end
+        return {"total_steps": steps, "curve": {"steps": [steps / 4, steps / 2, steps], "returns": [early, late, late]}}
+
+    by_label = {"dqn": [run(0.0, 0.0, 1000.0)], "upsa": [run(1.0, 1.0, 1200.0)],
+                "sb3dqn": [run(0.0, 10.0, 8000.0)], "sb3upsa": [run(0.0, 10.0, 8000.0)]}
+    assert script.learner_horizons(by_label) == {"dqn": 1000.0, "sb3": 8000.0}
+    # SB3's area sees its whole run (0 until its second episode ends, 10 after), not its first 1 000 steps
+    assert by_label["sb3dqn"][0]["area"] == pytest.approx(5.0, abs=0.05)
+    assert by_label["upsa"][0]["area"] == 1.0

@@ -18,7 +18,8 @@ Table 4.1 (``--goal``), to show what the goal-free AMDP costs or gains (``--no-g
 
 Per seed, on the environment-steps axis (exploration steps counted): the steps until the trailing
 20-episode mean return first reaches the task's threshold (never: the run's total, and the run "fails"),
-the area under the return-against-steps curve over the task's common horizon (the mean return per step,
+the area under the return-against-steps curve over the learner's common horizon on the task (the shortest
+of its runs, shaped and unshaped; each learner its own: their budgets differ; the mean return per step,
 the most recent episode's return at each step), and the best and final greedy evaluation return. Per task
 and learner: each method's IQM with its stratified bootstrap 95 % interval, the difference of means with
 Welch's interval, and P(shaped > unshaped) with its bootstrap interval (docs/statistics.md). Writes
@@ -137,6 +138,21 @@ def areas(runs: list[dict], horizon: float) -> None:
         steps, returns = np.asarray(run["curve"]["steps"]), np.asarray(run["curve"]["returns"])
         index = np.clip(np.searchsorted(steps, grid, side="right") - 1, 0, len(returns) - 1)
         run["area"] = float(returns[index].mean())
+
+
+def learner_horizons(by_label: dict[str, list[dict]]) -> dict[str, float]:
+    """Each learner's areas (:func:`areas`) over its common horizon on a task: the shortest of its runs'
+    total steps, the unshaped method's, the shaped one's and, for abshape's DQN, the hand goal's. A learner's
+    horizon is its own, since the learners' budgets differ (CartPole: 300 episodes, some 13 000 steps, for
+    abshape's DQN; the zoo's 50 000 steps for SB3's)."""
+    horizons = {}
+    for learner, pair in LEARNERS.items():
+        labels = [label for label in (*pair, HAND_GOAL if learner == "dqn" else None) if label in by_label]
+        if labels:
+            horizons[learner] = min(run["total_steps"] for label in labels for run in by_label[label])
+            for label in labels:
+                areas(by_label[label], horizons[learner])
+    return horizons
 
 
 SCORES = {"steps_to_threshold": "steps to threshold", "area": "area (mean return per step)",
@@ -312,14 +328,12 @@ def main() -> None:
             for label, method, config in runs:
                 trained = train_stage(store, method, config, seeds, allow_flat_potential=True)  # reused
                 by_label[label] = [per_seed(store, run, THRESHOLDS[task]) for run in trained]
-            horizon = min(run["total_steps"] for group in by_label.values() for run in group)
-            for group in by_label.values():
-                areas(group, horizon)
+            horizons = learner_horizons(by_label)
             comparisons = {learner: compare(by_label[LEARNERS[learner][1]], by_label[LEARNERS[learner][0]])
                            for learner in learners if LEARNERS[learner][0] in by_label}
             if HAND_GOAL in by_label:
                 comparisons["goal"] = compare(by_label["upsa"], by_label[HAND_GOAL])
-            results["tasks"][task] = {"threshold": THRESHOLDS[task], "horizon": horizon, "runs": by_label,
+            results["tasks"][task] = {"threshold": THRESHOLDS[task], "horizon": horizons, "runs": by_label,
                                       "comparisons": comparisons}
             if earlier is not None:
                 results["tasks"][task]["versus"] = versus(task, by_label, earlier, earlier_store)
