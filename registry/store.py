@@ -229,6 +229,25 @@ def _store_errors(method: Callable[_P, _R]) -> Callable[_P, _R]:
     return wrapper
 
 
+BUSY_TIMEOUT_S = 30.0
+"""How long a command waits for another's lock on the index before it gives up (SQLite's busy timeout)."""
+
+
+def _enable_wal(conn: sqlite3.Connection) -> None:
+    """Switch the index to write-ahead logging (persistent: once switched it stays so). SQLite answers "locked"
+    at once, without its busy timeout, while another connection holds a lock (two commands opening a new
+    store together), so the switch is retried here until :data:`BUSY_TIMEOUT_S` has passed."""
+    deadline = time.monotonic() + BUSY_TIMEOUT_S
+    while True:
+        try:
+            conn.execute("PRAGMA journal_mode=wal").fetchone()
+            return
+        except sqlite3.OperationalError as error:
+            if not ("locked" in str(error) or "busy" in str(error)) or time.monotonic() > deadline:
+                raise
+        time.sleep(0.01)
+
+
 def _pid_alive(pid: int) -> bool:
     """Whether process ``pid`` runs on this machine (a zombie, dead but not yet reaped, does not)."""
     try:
@@ -315,8 +334,8 @@ class RunStore:
                 self.root.mkdir(parents=True, exist_ok=True)
                 self._check_layout()
                 # timeout is SQLite's busy timeout: concurrent writers wait instead of failing.
-                self.db = sqlite_utils.Database(sqlite3.connect(index, timeout=30.0))
-                self.db.enable_wal()
+                self.db = sqlite_utils.Database(sqlite3.connect(index, timeout=BUSY_TIMEOUT_S))
+                _enable_wal(self.db.conn)
                 if self.db.execute("PRAGMA user_version").fetchone()[0] == 0 and self._stage_folders():
                     self.db.close()
                     raise LostIndex(self._lost_index_message(index, "empty"))
@@ -383,7 +402,7 @@ class RunStore:
             raise sqlite3.OperationalError(f"there is no {DB_NAME}")
         uri = index.resolve().as_uri()
         try:
-            conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, timeout=30.0)
+            conn = sqlite3.connect(f"{uri}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S)
             conn.execute("SELECT count(*) FROM sqlite_master").fetchone()
             return conn
         except sqlite3.OperationalError:
@@ -559,7 +578,7 @@ class RunStore:
 
         def beat() -> None:
             try:
-                conn = sqlite3.connect(self.root / DB_NAME, timeout=30.0)
+                conn = sqlite3.connect(self.root / DB_NAME, timeout=BUSY_TIMEOUT_S)
             except sqlite3.Error:
                 return
             try:

@@ -86,6 +86,31 @@ def test_two_processes_starting_one_stage_get_one_writer(tmp_path):
     assert total == ROUNDS * STEPS
 
 
+def _open_new_store(path: str, barrier, outcomes) -> None:
+    barrier.wait()  # both open the store that does not exist yet
+    try:
+        RunStore(path, code_version="t").close()
+        outcomes.put("opened")
+    except Exception as error:  # noqa: BLE001 - the outcome is what the test reads
+        outcomes.put(f"{type(error).__name__}: {error}")
+
+
+def test_two_processes_opening_a_new_store_at_once_both_open_it(tmp_path):
+    """SQLite refuses the switch to write-ahead logging at once (no busy wait) while another connection holds
+    a lock: two commands creating one store together must both wait their turn, not say it is locked."""
+    context = multiprocessing.get_context("spawn")
+    outcomes = context.Queue()
+    for attempt in range(12):  # the race is lost in some tenths of attempts without the retry
+        barrier = context.Barrier(2, timeout=60)
+        workers = [context.Process(target=_open_new_store, args=(str(tmp_path / str(attempt)), barrier, outcomes))
+                   for _ in range(2)]
+        for p in workers:
+            p.start()
+        for p in workers:
+            p.join(timeout=60)
+        assert [outcomes.get(timeout=60) for _ in workers] == ["opened", "opened"], attempt
+
+
 def test_add_metrics_replaces_a_stage_s_rows(fresh_store):
     sid = fresh_store.start("train", {})
     rows = [{"step": s, "key": "return", "value": -float(s)} for s in range(5)]
