@@ -143,13 +143,32 @@ def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_termin
     return float(-np.asarray(values)[ends].mean()) if len(ends) else 0.0
 
 
+def loudness(phi: list[np.ndarray], terminated: list[bool], rewards: list[np.ndarray],
+             gamma: float) -> tuple[float, float]:
+    """The root mean squares of Φ's step differences γΦ(s') − Φ(s) and of the task's rewards over some
+    episodes (``phi``: Φ at each episode's observations, one more than its ``rewards``; Φ = 0 after a step
+    that ``terminated`` it, as the shaping gives it): how loud the shaping is against the rewards.
+
+    Example:
+        >>> loudness([np.array([0.0, 4.0, 8.0])], [False], [np.array([1.0, 1.0])], 1.0)
+        (4.0, 1.0)
+    """
+    differences = []
+    for values, end in zip(phi, terminated):
+        following = np.array(values[1:], dtype=np.float64)
+        if end and len(following):
+            following[-1] = 0.0
+        differences.append(gamma * following - values[:-1])
+    shaping_rms, reward_rms = (float(np.sqrt(np.mean(np.square(np.concatenate(x))))) if x else 0.0
+                               for x in (differences, rewards))
+    return shaping_rms, reward_rms
+
+
 def loudness_factor(phi: list[np.ndarray], terminated: list[bool], rewards: list[np.ndarray], gamma: float,
                     cap: float) -> float:
-    """The factor f ≤ 1 that brings Φ's step differences γΦ(s') − Φ(s) down to at most ``cap`` times the
-    task's rewards, both measured by their root mean square over some episodes (``phi``: Φ at each
-    episode's observations, one more than its ``rewards``; Φ = 0 after a step that ``terminated`` it, as the
-    shaping gives it). 1 where ``cap`` is 0 (no cap) or the episodes paid no reward (nothing to measure
-    against: a sparse task whose exploration never reached a reward keeps its potential).
+    """The factor f ≤ 1 that brings Φ's step differences down to at most ``cap`` times the task's rewards,
+    both measured by :func:`loudness`. 1 where ``cap`` is 0 (no cap) or the episodes paid no reward (nothing
+    to measure against: a sparse task whose exploration never reached a reward keeps its potential).
 
     Why (ours): the shaped learner must learn Q − Φ, and a network fits jumps of Φ at abstract states'
     boundaries only approximately; where those jumps are many times the rewards (CartPole: about 4 to 9
@@ -160,14 +179,7 @@ def loudness_factor(phi: list[np.ndarray], terminated: list[bool], rewards: list
         >>> loudness_factor([np.array([0.0, 4.0, 8.0])], [False], [np.array([1.0, 1.0])], 1.0, 1.0)
         0.25
     """
-    differences = []
-    for values, end in zip(phi, terminated):
-        following = np.array(values[1:], dtype=np.float64)
-        if end and len(following):
-            following[-1] = 0.0
-        differences.append(gamma * following - values[:-1])
-    reward_rms, shaping_rms = (float(np.sqrt(np.mean(np.square(np.concatenate(x))))) if x else 0.0
-                               for x in (rewards, differences))
+    shaping_rms, reward_rms = loudness(phi, terminated, rewards, gamma)
     if cap == 0 or reward_rms == 0 or shaping_rms <= cap * reward_rms:
         return 1.0
     return cap * reward_rms / shaping_rms

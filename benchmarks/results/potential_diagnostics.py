@@ -30,6 +30,7 @@ from abshape_cli.pipeline.records import Upstream
 from abshape_cli.pipeline.training import upsa_potential
 from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
 from abshape_cli.presets import automatic_preset, preset
+from abshape_cli.shaping.amdp_potential import loudness
 from quick import add_quick, pick, tiny_control
 
 
@@ -66,20 +67,17 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -> dict:
     """Φ against what followed, on every ground step of the exploration: Spearman's ρ between Φ(s_t) and the
-    discounted return G_t from s_t, and the root mean squares of the shaping term and of the reward per step
-    (Φ = 0 after a terminating step, as the shaping wrapper gives it)."""
-    phi, future, shaping, rewards = [], [], [], []
-    for episode in exploration.ground_episodes():
-        values = np.array([potential.value(potential.abstract_state(obs)) for obs in episode.obs])
-        if episode.terminated:
-            values[-1] = 0.0
-        phi.append(values[:-1])
-        future.append(returns_to_go(episode.rewards, gamma))
-        shaping.append(omega * (gamma * values[1:] - values[:-1]))
-        rewards.append(episode.rewards)
-    phi_all, future_all = np.concatenate(phi), np.concatenate(future)
+    discounted return G_t from s_t, and the root mean squares of the shaping term ω(γΦ(s') − Φ(s)) and of the
+    reward per step (:func:`loudness`)."""
+    episodes = list(exploration.ground_episodes())
+    phi = [np.array([potential.value(potential.abstract_state(obs)) for obs in e.obs]) for e in episodes]
+    terminated = [e.terminated for e in episodes]
+    rewards = [e.rewards for e in episodes]
+    phi_all = np.concatenate([values[:-1] for values in phi])
+    future_all = np.concatenate([returns_to_go(r, gamma) for r in rewards])
     rho = spearmanr(phi_all, future_all).statistic if np.ptp(phi_all) > 0 and np.ptp(future_all) > 0 else float("nan")
-    shaping_rms, reward_rms = (float(np.sqrt(np.mean(np.square(np.concatenate(x))))) for x in (shaping, rewards))
+    difference_rms, reward_rms = loudness(phi, terminated, rewards, gamma)
+    shaping_rms = abs(omega) * difference_rms
     return {"phi_return_rho": round(float(rho), 3), "shaping_rms": round(shaping_rms, 4),
             "reward_rms": round(reward_rms, 4), "loudness": round(shaping_rms / reward_rms, 3) if reward_rms else None}
 
