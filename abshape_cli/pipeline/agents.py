@@ -204,11 +204,13 @@ class Played(NamedTuple):
 
 
 def play(agent: Agent, episodes: int, seed: int, *, frame: Callable[[np.ndarray], None] | None = None,
-         video_episodes: int = 1, on_episode: Callable[[int], None] | None = None) -> Played:
+         video_episodes: int = 1, on_episode: Callable[[int], None] | None = None,
+         on_step: Callable[[Any, float, bool], None] | None = None) -> Played:
     """``episodes`` greedy episodes of ``agent`` on a fresh :meth:`Agent.make_env`, the first reset with
     ``seed``, the others continuing its generator. ``frame``: called with each rendered RGB frame of the
     first ``video_episodes`` episodes (the environment then renders ``rgb_array``; the episodes are the
-    same)."""
+    same). ``on_step(obs, reward, terminated)``: called with each episode's first observation (reward 0)
+    and after each of its steps."""
     if frame is not None:  # pygame's renderers draw off screen: no display, no SDL warning on stderr
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
     env = agent.make_env("rgb_array" if frame is not None else None)
@@ -217,6 +219,8 @@ def play(agent: Agent, episodes: int, seed: int, *, frame: Callable[[np.ndarray]
         for k in range(episodes):
             obs, _ = env.reset(seed=seed if k == 0 else None)
             agent.reset(seed if k == 0 else None)
+            if on_step:
+                on_step(obs, 0.0, False)
             film = frame if k < video_episodes else None
             if film is not None:
                 film(np.asarray(env.render()))
@@ -226,6 +230,8 @@ def play(agent: Agent, episodes: int, seed: int, *, frame: Callable[[np.ndarray]
                 returns[k] += float(reward)
                 lengths[k] += 1
                 done = bool(terminated or truncated)
+                if on_step:
+                    on_step(obs, float(reward), bool(terminated))
                 if film is not None:
                     film(np.asarray(env.render()))
             if on_episode:

@@ -143,24 +143,30 @@ def potential_offset(values: np.ndarray, episode_end: np.ndarray, episode_termin
     return float(-np.asarray(values)[ends].mean()) if len(ends) else 0.0
 
 
-def loudness(phi: list[np.ndarray], terminated: list[bool], rewards: list[np.ndarray],
-             gamma: float) -> tuple[float, float]:
-    """The root mean squares of Φ's step differences γΦ(s') − Φ(s) and of the task's rewards over some
-    episodes (``phi``: Φ at each episode's observations, one more than its ``rewards``; Φ = 0 after a step
-    that ``terminated`` it, as the shaping gives it): how loud the shaping is against the rewards.
-
-    Example:
-        >>> loudness([np.array([0.0, 4.0, 8.0])], [False], [np.array([1.0, 1.0])], 1.0)
-        (4.0, 1.0)
-    """
+def shaping_differences(phi: list[np.ndarray], terminated: list[bool], gamma: float) -> list[np.ndarray]:
+    """Each episode's γΦ(s') − Φ(s) a step (``phi``: Φ at its observations; Φ = 0 after a step that
+    ``terminated`` it, as the shaping gives it)."""
     differences = []
     for values, end in zip(phi, terminated):
         following = np.array(values[1:], dtype=np.float64)
         if end and len(following):
             following[-1] = 0.0
         differences.append(gamma * following - values[:-1])
+    return differences
+
+
+def loudness(phi: list[np.ndarray], terminated: list[bool], rewards: list[np.ndarray],
+             gamma: float) -> tuple[float, float]:
+    """The root mean squares of Φ's step differences (:func:`shaping_differences`) and of the task's rewards
+    over some episodes (``phi``: Φ at each episode's observations, one more than its ``rewards``): how loud
+    the shaping is against the rewards.
+
+    Example:
+        >>> loudness([np.array([0.0, 4.0, 8.0])], [False], [np.array([1.0, 1.0])], 1.0)
+        (4.0, 1.0)
+    """
     shaping_rms, reward_rms = (float(np.sqrt(np.mean(np.square(np.concatenate(x))))) if x else 0.0
-                               for x in (differences, rewards))
+                               for x in (shaping_differences(phi, terminated, gamma), rewards))
     return shaping_rms, reward_rms
 
 

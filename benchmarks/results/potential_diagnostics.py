@@ -7,10 +7,15 @@ maxima of Φ over the partition's grid that are neither goal nor terminal (state
 neighbour has a lower potential: a learner following Φ is held there); and the terminal states that are
 local maxima of Φ over the seen states, with the median share of the entries into them that ended the
 episode (near 1 where the task ends at that place; low where a goal-free AMDP took for terminal a place
-where episodes merely happened to end, a trap).
+where episodes merely happened to end, a trap). Its exploration's steps give the shaping's loudness (the
+RMS of ω(γΦ(s') − Φ(s)) over the rewards'). With ``--policy-store`` a trained learner's greedy play gives
+it again, with the share of that play in abstract states the exploration never saw and the play's most
+negative shaping step: what the potential says where a learner that learnt goes.
 
     python benchmarks/results/potential_diagnostics.py --env abshape/Catcher-v0 --seeds 100-104 [--automatic]
         [--set shaping.scale=auto ...]
+    python benchmarks/results/potential_diagnostics.py --env CartPole-v1 --automatic --seeds 100-109 \
+        --policy-store STORE [--policy-method sb3dqn]   # each seed's trained unshaped learner there
     python benchmarks/results/potential_diagnostics.py --env CartPole-v1 --automatic --quick   # one tiny seed (CI)
 """
 
@@ -26,11 +31,13 @@ from scipy.stats import spearmanr
 import _path  # noqa: F401  (benchmarks/ on sys.path, for quick and machine)
 from abshape_cli.abstraction.amdp import terminal_states
 from abshape_cli.config import apply_settings, parse_seeds, parse_settings
+from abshape_cli.pipeline.agents import agent_from_store, play
 from abshape_cli.pipeline.records import Upstream
 from abshape_cli.pipeline.training import upsa_potential
 from abshape_cli.pipeline.upstream import compute_amdp, compute_explore, compute_solve
 from abshape_cli.presets import automatic_preset, preset
-from abshape_cli.shaping.amdp_potential import loudness
+from abshape_cli.shaping.amdp_potential import loudness, shaping_differences
+from abshape_cli.store import existing_store
 from quick import add_quick, pick, tiny_control
 
 
@@ -65,12 +72,17 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
+def phi_at(potential, obs) -> float:
+    """Φ at a ground state, as the shaping wrapper reads it (interpolated where the potential is)."""
+    return potential.value_at(obs, potential.abstract_state(obs))
+
+
 def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -> dict:
     """Φ against what followed, on every ground step of the exploration: Spearman's ρ between Φ(s_t) and the
     discounted return G_t from s_t, and the root mean squares of the shaping term ω(γΦ(s') − Φ(s)) and of the
     reward per step (:func:`loudness`)."""
     episodes = list(exploration.ground_episodes())
-    phi = [np.array([potential.value(potential.abstract_state(obs)) for obs in e.obs]) for e in episodes]
+    phi = [np.array([phi_at(potential, obs) for obs in e.obs]) for e in episodes]
     terminated = [e.terminated for e in episodes]
     rewards = [e.rewards for e in episodes]
     phi_all = np.concatenate([values[:-1] for values in phi])
@@ -82,10 +94,42 @@ def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -
             "reward_rms": round(reward_rms, 4), "loudness": round(shaping_rms / reward_rms, 3) if reward_rms else None}
 
 
-def diagnose(chosen, seed: int) -> dict:
+def trained_policy(store, env: str, method: str, seed: int):
+    """The newest finished ``method`` training of ``env`` with ``seed`` in ``store``, as an agent."""
+    for stage in store.stages("train", status="done"):
+        config = stage["config"]
+        if config.get("method") == method and config.get("env") == env and config.get("seed") == seed:
+            return agent_from_store(store, stage["id"])
+    raise SystemExit(f"--policy-store: no finished {method} training of {env} with seed {seed} there; train it "
+                     f"(abshape train --method {method} --env {env} --seed {seed}) or give another store")
+
+
+def shaping_on_learner(potential, seen: np.ndarray, agent, episodes: int, gamma: float, omega: float) -> dict:
+    """The potential on a trained learner's greedy play (``episodes`` episodes from a seed its training never
+    used): the share of its steps into abstract states the exploration never saw, the shaping's loudness on
+    them (:func:`loudness`) and its most negative step ω(γΦ(s') − Φ(s)): where the learner meets Φ's cliffs."""
+    played: list[list[tuple]] = [[]]
+    play(agent, episodes, 10_000 + agent.seed, on_step=lambda *step: played[-1].append(step),
+         on_episode=lambda _: played.append([]))
+    episodes_played = [e for e in played if e]
+    states = [np.array([potential.abstract_state(obs) for obs, _, _ in e]) for e in episodes_played]
+    phi = [np.array([phi_at(potential, obs) for obs, _, _ in e]) for e in episodes_played]
+    terminated = [e[-1][2] for e in episodes_played]
+    rewards = [np.array([r for _, r, _ in e[1:]]) for e in episodes_played]
+    difference_rms, reward_rms = loudness(phi, terminated, rewards, gamma)
+    steps = np.concatenate(shaping_differences(phi, terminated, gamma))
+    into = np.concatenate([z_list[1:] for z_list in states])
+    return {"learner_return_mean": round(float(np.mean([r.sum() for r in rewards])), 2),
+            "learner_unseen_share": round(float(np.mean(~seen[into])), 3),
+            "learner_loudness": round(abs(omega) * difference_rms / reward_rms, 3) if reward_rms else None,
+            "learner_worst_step": round(float(omega * steps.min()) if omega >= 0 else float(omega * steps.max()), 3)}
+
+
+def diagnose(chosen, seed: int, policy_store=None, policy_method: str = "dqn", policy_episodes: int = 5) -> dict:
     """One seed's exploration, AMDP, solve and potential, computed as a training's chain computes them
     (:mod:`abshape_cli.pipeline.upstream`, :func:`abshape_cli.pipeline.training.upsa_potential`), and what
-    they show."""
+    they show; with ``policy_store``, also on the greedy play of the seed's ``policy_method`` training there
+    (:func:`shaping_on_learner`)."""
     t0 = time.perf_counter()
     explored, upstream = compute_explore(chosen, seed, Upstream(), None, "diagnostics")
     _, upstream = compute_amdp(chosen, seed, upstream, None, "diagnostics")
@@ -123,6 +167,9 @@ def diagnose(chosen, seed: int) -> dict:
         "terminal_maxima_ended_share": float(np.median(share[peak])) if peak.any() else None,
         **(shaping_on_exploration(potential, result, chosen.solve.gamma, chosen.shaping.omega)
            if result.has_ground_steps else {}),
+        **(shaping_on_learner(potential, seen, trained_policy(policy_store, chosen.env, policy_method, seed),
+                              policy_episodes, chosen.solve.gamma, chosen.shaping.omega)
+           if policy_store is not None else {}),
         "seconds": round(time.perf_counter() - t0, 1),
     }
 
@@ -133,6 +180,10 @@ def main() -> None:
     parser.add_argument("--seeds", default=None, help="[100-104] (--quick: 100)")
     parser.add_argument("--automatic", action="store_true", help="the automatic rules (automatic_preset)")
     parser.add_argument("--set", action="append", default=[], dest="settings")
+    parser.add_argument("--policy-store", metavar="DIR", help="also measure the potential on the greedy play of "
+                        "each seed's training in this store (--policy-method, its newest)")
+    parser.add_argument("--policy-method", default="dqn", help="[dqn]; e.g. sb3dqn")
+    parser.add_argument("--policy-episodes", type=int, default=5, help="greedy episodes a seed [5]")
     add_quick(parser, "one seed, 10 exploration episodes, partitions of at most 10 bins")
     args = parser.parse_args()
     args.env = pick(args.env, args.quick, "MountainCar-v0", None)
@@ -141,8 +192,9 @@ def main() -> None:
     args.seeds = pick(args.seeds, args.quick, "100", "100-104")
     chosen = automatic_preset(args.env) if args.automatic else preset(args.env)
     chosen = apply_settings(tiny_control(chosen) if args.quick else chosen, parse_settings(args.settings))
+    policy_store = existing_store(args.policy_store, read_only=True) if args.policy_store else None
     for seed in parse_seeds(None, args.seeds):
-        print(json.dumps(diagnose(chosen, seed)), flush=True)
+        print(json.dumps(diagnose(chosen, seed, policy_store, args.policy_method, args.policy_episodes)), flush=True)
 
 
 if __name__ == "__main__":
