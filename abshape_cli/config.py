@@ -27,7 +27,7 @@ TERMINATIONS = ("states", "end-state")
 """Where a goal-free AMDP's task ends: in the abstract states where exploration episodes terminated, fixed
 at V = 0, or in one added END state that every terminating step leads to (ours,
 :func:`abshape_cli.abstraction.amdp.end_state_amdp`)."""
-UNSEEN_RULES = ("worst", "zero", "nearest")
+UNSEEN_RULES = ("worst", "zero", "nearest", "best")
 """The value of an abstract state exploration never saw: the worst seen value (ours), 0 (§4.3), or the mean
 of its nearest valued neighbours in the partition's grid (ours)."""
 POTENTIAL_SCALES = ("value", "auto")

@@ -132,6 +132,17 @@ def test_nearest_gives_unseen_states_the_value_of_their_nearest_valued_neighbour
         value_iteration(amdp, 1.0, unseen="nearest")
 
 
+def test_best_gives_unseen_states_the_best_value_and_leaves_dead_ends_at_the_worst():
+    goal = np.zeros(10, dtype=bool)
+    goal[4] = True
+    seen = np.zeros(10, dtype=bool)
+    seen[[0, 2, 3, 4]] = True
+    amdp = AMDP(10, np.array([2, 3]), np.array([3, 4]), np.array([-1.0, -1.0]), goal, seen)
+    v = value_iteration(amdp, 1.0, unseen="best").values
+    assert (v[0], v[2], v[3], v[4]) == (-2.0, -2.0, -1.0, 0.0)  # the dead end 0 takes the worst finite value
+    assert all(v[z] == 0.0 for z in (1, 5, 6, 7, 8, 9))  # never seen: the best, the goal's 0
+
+
 def test_the_reward_unit_converts_abstract_steps_into_ground_reward():
     src, dst, starts = np.array([0, 1, 0]), np.array([1, 2, 1]), np.array([0])
     ground = np.array([-3.0, -1.0, 1.0])

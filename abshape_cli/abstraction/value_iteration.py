@@ -17,7 +17,9 @@ A state with no path to a goal keeps −∞ and then gets a value by rule, never
   with no observed exit is fixed at 0 like a goal when re-solving); ``unseen="worst"`` treats it like a
   dead end, which learned far better on Mountain Car (docs/readings.md: unseen states);
   ``unseen="nearest"`` (ours, docs/upsa.md) gives it the value of the nearest state in the partition's
-  grid that has one (seen, or reaching a goal) (:func:`fill_nearest`).
+  grid that has one (seen, or reaching a goal) (:func:`fill_nearest`); ``unseen="best"`` (ours) the best
+  value any of those has, an optimist's guess: where exploration could not go is worth what its best
+  state is (CartPole: the states a balancing learner drifts to, which random play never reaches).
 
 In an END-state AMDP a state that exploration saw only as the place an episode ended (:attr:`AMDP.ended`,
 never entered otherwise: the terminating step leads to END) is no unseen state: the task has been there,
@@ -118,6 +120,8 @@ def value_iteration(amdp: AMDP, gamma: float, *, tol: float = 1e-6, max_iteratio
         values[~seen & ~reaches_goal] = 0.0
     elif unseen == "nearest" and grid is not None:
         values = fill_nearest(values, seen | reaches_goal, grid)
+    elif unseen == "best" and (seen | reaches_goal).any():
+        values[~seen & ~reaches_goal] = values[seen | reaches_goal].max()
     return VIResult(values=values, reaches_goal=reaches_goal, iterations=iterations, residual=residual,
                     seconds=time.perf_counter() - t0, worst=worst)
 

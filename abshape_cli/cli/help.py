@@ -61,8 +61,8 @@ GOAL_HELP = ("Goal expression on abstract-state centres (default, §4.6: "
 REWARD_HELP = f"AMDP reward: step-penalty or mean-return (default, §4.6.4: {control(lambda p: p.amdp.reward_mode)})."
 EXPLORE_REPEAT_HELP = ("Ground steps per exploratory action (default, Table 4.1 \"Action Rep.\": "
                        f"{control(lambda p: p.explore.action_repeat)}).")
-UNSEEN_HELP = (f"Value of unexplored abstract states: worst, zero (the thesis's, §4.3) or nearest (the mean of the nearest "
-               f"valued states in the grid) (default: {TASK.solve.unseen}).")
+UNSEEN_HELP = (f"Value of unexplored abstract states: worst, zero (the thesis's, §4.3), nearest (the value of the nearest "
+               f"valued state in the grid) or best (the best value of any) (default: {TASK.solve.unseen}).")
 SCALE_HELP = (f"upsa: Φ's units: value (Φ = V, the thesis) or auto (V in the ground reward's units, so one ω = 1 "
               f"fits every task; docs/upsa.md) (default: {TASK.shaping.scale}).")
 OMEGA_HELP = (f"Shaping scale ω of the shaped methods (default: {control(lambda p: p.shaping.omega)}; Flag Collection "
