@@ -92,7 +92,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/results/potential_diagnostics.py --quick
 	$(BIN)/python benchmarks/results/automatic_results.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 14 h on 2 cores, 9 h of it results-automatic; SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 14 h 25 min on 2 cores, 9 h 25 min of it results-automatic; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -137,42 +137,51 @@ results-ch5: $(STAMP) $(RAY_STAMP)  ## Chapter 5, small profile: rollouts, VAE, 
 results-new-tasks: $(STAMP) $(RAY_STAMP)  ## UPSA vs DQN on Acrobot-v1 and CartPole-v1, tasks the thesis never used, 5 seeds (3 min on 2 cores)
 	$(BIN)/python benchmarks/results/new_tasks_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4
 
+UNCAPPED = --set shaping.loudness=0
+# the passes made before the cap on the potential's loudness was an automatic rule (it changes CartPole's and
+# two Mountain Car seeds' potentials, no other task's on seeds 0-9)
 NOT_COUNTED = --set dqn.replay_exploration=false --set dqn.exploration_in_budget=false
 # the automatic rules before the exploration became the learner's start: the runs of docs/results/automatic.json,
 # which the other passes are compared with
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, and with terminal states only where most entries ended (amdp.terminal_share); and SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) under the current rules, on all six tasks (about 9 h on 2 cores)
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, and with terminal states only where most entries ended (amdp.terminal_share); SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) on all six tasks; and both with the cap on the potential's loudness (the current rules) where it changes a potential, CartPole and Mountain Car (about 9 h 25 min on 2 cores)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn $(NOT_COUNTED)
+		--learners dqn $(NOT_COUNTED) $(UNCAPPED)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn $(NOT_COUNTED) --set shaping.interpolate=true --versus docs/results/automatic.json \
+		--learners dqn $(NOT_COUNTED) $(UNCAPPED) --set shaping.interpolate=true --versus docs/results/automatic.json \
 		--json docs/results/automatic-interpolated.json --figures docs/figures/automatic-interpolated
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn $(NOT_COUNTED) --set amdp.termination=end-state --versus docs/results/automatic.json \
+		--learners dqn $(NOT_COUNTED) $(UNCAPPED) --set amdp.termination=end-state --versus docs/results/automatic.json \
 		--json docs/results/automatic-end-state.json --figures docs/figures/automatic-end-state
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --set dqn.replay_exploration=true --set dqn.exploration_in_budget=false \
+		--learners dqn $(UNCAPPED) --set dqn.replay_exploration=true --set dqn.exploration_in_budget=false \
 		--versus docs/results/automatic.json \
 		--json docs/results/automatic-replay.json --figures docs/figures/automatic-replay
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --set dqn.exploration_in_budget=true --set dqn.replay_exploration=false \
+		--learners dqn $(UNCAPPED) --set dqn.exploration_in_budget=true --set dqn.replay_exploration=false \
 		--versus docs/results/automatic.json \
 		--json docs/results/automatic-budget.json --figures docs/figures/automatic-budget
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --set dqn.exploration_in_budget=true --set dqn.replay_exploration=true \
+		--learners dqn $(UNCAPPED) --set dqn.exploration_in_budget=true --set dqn.replay_exploration=true \
 		--versus docs/results/automatic.json \
 		--json docs/results/automatic-budget-replay.json --figures docs/figures/automatic-budget-replay
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners dqn --tasks abshape/Catcher-v0,Acrobot-v1,LunarLander-v3,CartPole-v1 --set amdp.terminal_share=0.5 \
+		--learners dqn $(UNCAPPED) --tasks abshape/Catcher-v0,Acrobot-v1,LunarLander-v3,CartPole-v1 --set amdp.terminal_share=0.5 \
 		--versus docs/results/automatic-budget-replay.json \
 		--json docs/results/automatic-terminal-share.json --figures docs/figures/automatic-terminal-share
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners sb3 --tasks MountainCar-v0,Acrobot-v1,CartPole-v1,LunarLander-v3 \
+		--learners sb3 $(UNCAPPED) --tasks MountainCar-v0,Acrobot-v1,CartPole-v1,LunarLander-v3 \
 		--json docs/results/automatic-sb3-budget-replay.json --figures docs/figures/automatic-sb3-budget-replay
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
-		--learners sb3 --tasks abshape/PuddleWorld-v0,abshape/Catcher-v0 \
+		--learners sb3 $(UNCAPPED) --tasks abshape/PuddleWorld-v0,abshape/Catcher-v0 \
 		--json docs/results/automatic-sb3-budget-replay-pw-catcher.json \
 		--figures docs/figures/automatic-sb3-budget-replay-pw-catcher
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --tasks CartPole-v1,MountainCar-v0 --no-goal --versus docs/results/automatic-budget-replay.json \
+		--json docs/results/automatic-loudness.json --figures docs/figures/automatic-loudness
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners sb3 --tasks CartPole-v1 --versus docs/results/automatic-sb3-budget-replay.json \
+		--json docs/results/automatic-sb3-loudness.json --figures docs/figures/automatic-sb3-loudness
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

@@ -838,8 +838,9 @@ class ShapingConfig:
     loudness: float = 0.0
     """Ours: the largest ratio of the potential's step differences γΦ(s') − Φ(s) to the task's rewards, each
     measured as its root mean square over the exploration's ground steps; a louder Φ is scaled down to it
-    (:func:`abshape_cli.shaping.amdp_potential.loudness_factor`). 0: no cap (the default and every preset's;
-    docs/upsa.md#a-cap-on-the-potentials-loudness has the evidence)."""
+    (:func:`abshape_cli.shaping.amdp_potential.loudness_factor`). 0: no cap (the default and the thesis
+    presets'); the automatic rules cap it at :data:`abshape_cli.presets.AUTO_LOUDNESS`
+    (docs/upsa.md#a-cap-on-the-potentials-loudness has the evidence)."""
 
 
 @dataclass(frozen=True)

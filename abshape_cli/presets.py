@@ -115,13 +115,21 @@ AUTO_EPISODE_SHARE = 0.05
 (:attr:`ExploreConfig.episode_share`): a twentieth, so that exploring costs about 5 % of a run's steps."""
 
 
+AUTO_LOUDNESS = 2.5
+"""Ours: the cap on the potential's loudness under the automatic rules (:attr:`ShapingConfig.loudness`): a Φ
+whose step differences are more than 2.5 times as loud as the task's rewards is scaled down to 2.5 times.
+Chosen on design seeds from the gap between CartPole's potentials (4.4 to 10.6 times) and every other
+task's (at most 1.9), so that it quiets the loud ones and leaves the rest as they are."""
+
+
 def automatic(chosen: ControlPreset) -> ControlPreset:
     """``chosen`` with every hand-set part of UPSA replaced by a rule (ours): partitions from the state-space
     budgets (:func:`abshape_cli.abstraction.partition.auto_bins`), bounds from the states the task visits
     where its box is missing or much wider (``explore.bounds = auto``), no goal (the AMDP's terminal states
     are where exploration episodes terminated, its rewards the task's own: ``mean-return``), and Φ in the
-    ground reward's units, offset to 0 where the task ends and clipped to the episode returns exploration
-    saw (``shaping.scale = auto``, ``offset = terminal``, ``clip = returns``), and the exploration a
+    ground reward's units, offset to 0 where the task ends, clipped to the episode returns exploration
+    saw and no louder than :data:`AUTO_LOUDNESS` times the rewards (``shaping.scale = auto``, ``offset =
+    terminal``, ``clip = returns``, ``loudness``), and the exploration a
     twentieth of the learner's training episodes (``explore.episode_share``), the AMDP learning where the
     task ends from the learner's episodes after it; the exploration's episodes count as the DQN's first
     ones and its steps start the DQN's replay (``dqn.exploration_in_budget``, ``dqn.replay_exploration``;
@@ -136,7 +144,7 @@ def automatic(chosen: ControlPreset) -> ControlPreset:
                          abstract_states=AUTO_ABSTRACT_STATES, explore_states=AUTO_EXPLORE_STATES,
                          episode_share=AUTO_EPISODE_SHARE),
         amdp=AMDPConfig(reward_mode="mean-return", goal=""),
-        shaping=override(chosen.shaping, scale="auto", offset="terminal", clip="returns"),
+        shaping=override(chosen.shaping, scale="auto", offset="terminal", clip="returns", loudness=AUTO_LOUDNESS),
     )
 
 

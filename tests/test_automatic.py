@@ -443,7 +443,8 @@ def test_automatic_rules_need_nothing_hand_set(env):
     chosen = automatic_preset(env)
     assert chosen.amdp.goal_free and chosen.amdp.reward_mode == "mean-return"
     assert chosen.explore.bounds == "auto" and chosen.explore.partitions == ()
-    assert chosen.shaping == ShapingConfig(omega=chosen.shaping.omega, scale="auto", offset="terminal", clip="returns")
+    assert chosen.shaping == ShapingConfig(omega=chosen.shaping.omega, scale="auto", offset="terminal", clip="returns",
+                                           loudness=2.5)
     chosen.explore.require_partitions()
     chosen.amdp.require_goal(env)
     d = len(chosen.explore.names)

@@ -223,11 +223,14 @@ def test_scale_auto_is_recorded_and_makes_a_run_of_its_own(cli, tmp_path):
 
 def test_the_loudness_cap_is_recorded_and_scales_the_potential_down(cli, tmp_path):
     common = ["--method", "upsa", "--env", "CartPole-v1", "--episodes", "2", "--explore-episodes", "10"]
-    [free] = run_json(cli, "train", *common)
+    [default] = run_json(cli, "train", *common)  # a task without a preset: the automatic rules' cap
+    [free] = run_json(cli, "train", *common, "--set", "shaping.loudness=0")
     [capped] = run_json(cli, "train", *common, "--set", "shaping.loudness=0.01")
-    assert capped["id"] != free["id"] and capped["parents"] == free["parents"]  # the same solved AMDP
+    assert capped["id"] != free["id"] and capped["parents"] == free["parents"] == default["parents"]  # one AMDP
+    assert default["config"]["shaping"]["loudness"] == 2.5
     assert capped["config"]["shaping"]["loudness"] == 0.01 and free["config"]["shaping"]["loudness"] == 0.0
-    assert 0 < capped["summary"]["potential_scale"] < free["summary"]["potential_scale"]
+    assert 0 < capped["summary"]["potential_scale"] < default["summary"]["potential_scale"] \
+        <= free["summary"]["potential_scale"]
     low, high = free["summary"]["potential_bounds"]
     factor = capped["summary"]["potential_scale"] / free["summary"]["potential_scale"]
     assert capped["summary"]["potential_bounds"] == pytest.approx([low * factor, high * factor])
