@@ -28,8 +28,8 @@ TERMINATIONS = ("states", "end-state")
 at V = 0, or in one added END state that every terminating step leads to (ours,
 :func:`abshape_cli.abstraction.amdp.end_state_amdp`)."""
 UNSEEN_RULES = ("worst", "zero", "nearest", "best")
-"""The value of an abstract state exploration never saw: the worst seen value (ours), 0 (§4.3), or the mean
-of its nearest valued neighbours in the partition's grid (ours)."""
+"""The value of an abstract state exploration never saw: the worst seen value (ours), 0 (§4.3), the value of
+its nearest valued neighbour in the partition's grid (ours), or the best value of any (ours)."""
 POTENTIAL_SCALES = ("value", "auto")
 """Φ's scale: Φ = V, the AMDP's values as they are (the thesis), or ``auto``, V converted into the ground
 reward's units (ours, docs/upsa.md)."""
