@@ -127,7 +127,7 @@ def abstraction_potential(a: Abstraction, *, revise: bool, shaping: ShapingConfi
             raise AbshapeError(f"shaping.loudness reads the ground steps of the exploration the AMDP was built from; "
                                f"solve {a.stage_id} has none: explore again, or use --set shaping.loudness=0")
         episodes = explored.exploration.ground_episodes()
-        phi = [np.array([potential.value_at(obs, potential.abstract_state(obs)) for obs in e.obs]) for e in episodes]
+        phi = [potential.along(e.obs) for e in episodes]
         factor = loudness_factor(phi, [e.terminated for e in episodes], [e.rewards for e in episodes], a.solve.gamma,
                                  shaping.loudness)
         if factor < 1:

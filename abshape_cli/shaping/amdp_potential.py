@@ -71,6 +71,10 @@ class AMDPPotential:
         index, weight = self._corners(obs)
         return float(weight @ self._array[index])
 
+    def along(self, observations) -> np.ndarray:
+        """Φ at each of an episode's ground ``observations``, as the shaping wrapper reads it."""
+        return np.array([self.value_at(obs, self.abstract_state(obs)) for obs in observations])
+
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:
         if terminated and self.amdp.end:  # the task ended: in an END-state AMDP that is the move into END
             if self.revise and z_next not in self._seen_or_ended:

@@ -72,17 +72,12 @@ def returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     return out
 
 
-def phi_at(potential, obs) -> float:
-    """Φ at a ground state, as the shaping wrapper reads it (interpolated where the potential is)."""
-    return potential.value_at(obs, potential.abstract_state(obs))
-
-
 def shaping_on_exploration(potential, exploration, gamma: float, omega: float) -> dict:
     """Φ against what followed, on every ground step of the exploration: Spearman's ρ between Φ(s_t) and the
     discounted return G_t from s_t, and the root mean squares of the shaping term ω(γΦ(s') − Φ(s)) and of the
     reward per step (:func:`loudness`)."""
     episodes = list(exploration.ground_episodes())
-    phi = [np.array([phi_at(potential, obs) for obs in e.obs]) for e in episodes]
+    phi = [potential.along(e.obs) for e in episodes]
     terminated = [e.terminated for e in episodes]
     rewards = [e.rewards for e in episodes]
     phi_all = np.concatenate([values[:-1] for values in phi])
@@ -113,7 +108,7 @@ def shaping_on_learner(potential, seen: np.ndarray, agent, episodes: int, gamma:
          on_episode=lambda _: played.append([]))
     episodes_played = [e for e in played if e]
     states = [np.array([potential.abstract_state(obs) for obs, _, _ in e]) for e in episodes_played]
-    phi = [np.array([phi_at(potential, obs) for obs, _, _ in e]) for e in episodes_played]
+    phi = [potential.along([obs for obs, _, _ in e]) for e in episodes_played]
     terminated = [e[-1][2] for e in episodes_played]
     rewards = [np.array([r for _, r, _ in e[1:]]) for e in episodes_played]
     difference_rms, reward_rms = loudness(phi, terminated, rewards, gamma)
