@@ -800,7 +800,7 @@ def _omega_refusal(omega: float) -> str:
 @dataclass(frozen=True)
 @configuration("shaping", omega=OMEGA, scale=choice(POTENTIAL_SCALES), offset=choice(POTENTIAL_OFFSETS),
                clip=choice(POTENTIAL_CLIPS), shape_on=choice(SHAPE_ON), revise=FLAG, action_repeat=count(1, 10 ** 6),
-               interpolate=FLAG, loudness=real(0.0))
+               interpolate=FLAG, loudness=real(0.0), relabel=FLAG)
 class ShapingConfig:
     omega: float = 1.0
     """Scale ω of F (Table 4.1: 1 in every domain)."""
@@ -841,6 +841,17 @@ class ShapingConfig:
     (:func:`abshape_cli.shaping.amdp_potential.loudness_factor`). 0: no cap (the default and the thesis
     presets'); the automatic rules cap it at :data:`abshape_cli.presets.AUTO_LOUDNESS`
     (docs/upsa.md#a-cap-on-the-potentials-loudness has the evidence)."""
+    relabel: bool = False
+    """Ours: abshape's DQN keeps the task's reward in its replay and adds F = ω(γΦ(s') − Φ(s)) under the
+    *current* potential each time it samples a transition, instead of the F paid when the step was taken; so
+    every revision of Φ reaches the transitions stored before it, and one batch never mixes potentials.
+    Every-step shaping only. Off by default and in every preset."""
+
+    def __post_init__(self) -> None:  # each field's range is its rule's; here what joins fields
+        if self.relabel and self.shape_on != "every-step":
+            raise AbshapeError(f"shaping.relabel shapes each sampled transition, which shaping.shape_on="
+                               f"{self.shape_on} does not (it shapes where the abstract state changed, along an "
+                               "episode): drop one of them")
 
 
 @dataclass(frozen=True)

@@ -122,15 +122,21 @@ def _check_mrl_tiles(preset: AnyPreset) -> None:
             raise AbshapeError(f"MRL's tiles need bounds on every dimension of {cfg.env}; give them with "
                                f"--set explore.low=... --set explore.high=... ({len(cfg.names)} values each)")
 
-def _check_sb3_discount(preset: AnyPreset) -> None:
-    """PBRS keeps the optimal policy only for a learner with the potential's γ: SB3's must be the solve's."""
-    if isinstance(preset, ControlPreset) and preset.solve.gamma != preset.sb3.gamma:
+def _check_sb3_shaping(preset: AnyPreset) -> None:
+    """PBRS keeps the optimal policy only for a learner with the potential's γ: SB3's must be the solve's.
+    SB3's replay keeps the rewards it was given: it cannot shape what it samples (``shaping.relabel``)."""
+    if not isinstance(preset, ControlPreset):
+        return
+    if preset.shaping.relabel:
+        raise AbshapeError("shaping.relabel shapes the transitions abshape's DQN samples from its replay; "
+                           "stable-baselines3's DQN keeps the rewards it was given: drop --set shaping.relabel")
+    if preset.solve.gamma != preset.sb3.gamma:
         raise AbshapeError(f"SB3's γ is {preset.sb3.gamma:g} on {preset.env} but the AMDP is solved with "
                            f"{preset.solve.gamma:g}; shaping keeps the optimal policy only with one γ: "
                            f"--set solve.gamma={preset.sb3.gamma:g} (or --set sb3.gamma={preset.solve.gamma:g})")
 
 
-_MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat")
+_MRL_SHAPING = ("shaping.omega", "shaping.shape_on", "shaping.action_repeat", "shaping.relabel")
 """What MRL reads of the shaping section (``pipeline.train_control``'s wrapper)."""
 
 METHODS: dict[str, Method] = {m.name: m for m in (
@@ -152,7 +158,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     }),
     Method("sb3upsa", "stable-baselines3's DQN shaped by UPSA's potential (through abshape.shaped)", {
         "control": Recipe("training.train_sb3", "sb3", ("sb3", "shaping"), _always("explore", "amdp", "solve"),
-                          check=_check_sb3_discount, check_upstream="training.check_sb3_budget", resumable=False),
+                          check=_check_sb3_shaping, check_upstream="training.check_sb3_budget", resumable=False),
     }),
     Method("qlambda", "Watkins' Q(λ), unshaped or shaped by a tiling or the rooms (thesis Chapter 3)", {
         "flag": Recipe("training.train_qlambda", "qlambda", _qlambda_sections, _qlambda_upstream, resumable=False),

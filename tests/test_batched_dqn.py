@@ -294,3 +294,37 @@ def test_replayed_steps_without_their_updates_only_fill_the_replay():
     assert alone.episodes.td_loss[0] != at_once.episodes.td_loss[0]  # the 21 updates before it not made
     [batched] = train_dqn_batched([make("CartPole-v1")], cfg, seeds=[7], replayed=[replayed])
     assert_same(batched, alone)
+
+
+def fixed_potential_env(relabel: bool) -> gym.Env:
+    """Mountain Car shaped by a fixed potential over a 4×4 partition (no revision): shaped when each step is
+    taken, or (``relabel``) when each transition is sampled."""
+    from abshape_cli.abstraction.amdp import AMDP
+    from abshape_cli.abstraction.partition import UniformPartition
+    from abshape_cli.shaping import AMDPPotential, PotentialShaping
+
+    partition = UniformPartition((-1.2, -0.07), (0.6, 0.07), (4, 4), ("position", "velocity"))
+    amdp = AMDP(16, np.array([0]), np.array([1]), np.array([-1.0]), np.zeros(16, bool), np.ones(16, bool))
+    potential = AMDPPotential(partition, amdp, np.linspace(-30.0, 0.0, 16), gamma=0.99, reward_mode="step-penalty",
+                              unseen="worst", tol=1e-9, revise=False)
+    return PotentialShaping(make("MountainCar-v0"), potential, gamma=0.99, relabel=relabel)
+
+
+def test_shaping_sampled_transitions_under_a_fixed_potential_is_shaping_each_step():
+    """Under a potential that does not change, adding F to each sampled transition (``sampled_shaping``) trains
+    the same learner, bit for bit, as storing the shaped reward; the batched trainer shapes each seed's batch
+    as train_dqn does. Only the learner's return differs: with relabelling the wrapper hands it the task's."""
+    cfg = DQNConfig(episodes=2, learning_starts=100, gamma=0.99)
+    stepped = train_dqn(fixed_potential_env(False), cfg, seed=0)
+    env = fixed_potential_env(True)
+    sampled = train_dqn(env, cfg, seed=0, sampled_shaping=env.sampled_shaping)
+    envs = [fixed_potential_env(True), make("MountainCar-v0")]
+    batched = train_dqn_batched(envs, cfg, seeds=[0, 1], sampled_shaping=[envs[0].sampled_shaping, None])
+    for a, b in ((stepped, sampled), (sampled, batched[0])):
+        for key in a.q_network:
+            assert torch.equal(a.q_network[key], b.q_network[key]), key
+        for field in ("episode_return", "length", "td_loss"):
+            np.testing.assert_array_equal(getattr(a.episodes, field), getattr(b.episodes, field), err_msg=field)
+    np.testing.assert_array_equal(sampled.episodes.learner_return, sampled.episodes.episode_return)
+    assert not np.array_equal(stepped.episodes.learner_return, stepped.episodes.episode_return)
+    assert_same(batched[1], train_dqn(make("MountainCar-v0"), cfg, seed=1))

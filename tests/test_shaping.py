@@ -281,3 +281,45 @@ def test_shaped_rewards_of_a_recorded_episode_are_what_the_wrapper_pays(corridor
     shaped = env.shaped_rewards(np.stack(observations), np.array(raw), True)
     np.testing.assert_allclose(shaped, paid)
     assert len(potential.observed) == calls + 1 and (env._z, env._phi) == held
+
+
+def test_a_relabelling_wrapper_returns_the_task_reward_and_shapes_sampled_transitions_as_it_would_pay(corridor):
+    """With ``relabel`` the learner gets the task's reward; ``sampled_shaping`` of each transition is the F
+    the shaping wrapper pays for it (every step, Φ = 0 after termination), and the exploration's replayed
+    rewards stay unshaped."""
+    potential = TablePotential([-5.0, -4.0, -3.0, -2.0, -1.0])
+    paying = PotentialShaping(corridor(5), potential, gamma=0.9)
+    relabelling = PotentialShaping(corridor(5), potential, gamma=0.9, relabel=True)
+    observations, raw, paid, got, ended = [], [], [], [], []
+    for env, out in ((paying, paid), (relabelling, got)):
+        obs, _ = env.reset()
+        for action in (0, 1, 1, 0, 1, 1, 1):
+            if env is paying:
+                observations.append(obs)
+            obs, reward, terminated, _, info = env.step(action)
+            out.append(reward)
+            if env is paying:
+                raw.append(info["raw_reward"])
+                ended.append(terminated)
+    assert ended[-1] and got == raw and paid != raw
+    next_obs = np.stack([*observations[1:], np.array([4])])
+    shaping = relabelling.sampled_shaping(np.stack(observations), next_obs, np.array(ended, dtype=np.float32))
+    np.testing.assert_allclose(np.array(raw) + shaping, paid)
+    np.testing.assert_array_equal(relabelling.shaped_rewards(np.stack([*observations, np.array([4])]),
+                                                             np.array(raw), True), raw)
+    with pytest.raises(ValueError, match="every-step"):
+        PotentialShaping(corridor(5), potential, gamma=0.9, shape_on="abstract-change", relabel=True)
+
+
+def test_the_potential_along_a_batch_is_its_value_at_each_observation():
+    """:meth:`AMDPPotential.along` (vectorised over a uniform partition) equals Φ read state by state,
+    inside, on and beyond the partition's bounds, plain and interpolated."""
+    partition = UniformPartition((-1.0, 0.0), (1.0, 3.0), (4, 3), ("x", "y"))
+    amdp = AMDP(12, np.array([0]), np.array([1]), np.array([-1.0]), np.zeros(12, bool), np.ones(12, bool))
+    observations = np.random.default_rng(0).uniform(-1.5, 3.5, size=(200, 2)).astype(np.float32)
+    observations[:3] = [[-1.0, 0.0], [1.0, 3.0], [-1.0000001, 2.9999]]
+    for interpolate in (False, True):
+        potential = AMDPPotential(partition, amdp, np.linspace(-7.0, 0.0, 12), gamma=1.0, reward_mode="step-penalty",
+                                  unseen="worst", tol=1e-9, revise=False, interpolate=interpolate, scale=2.0)
+        one_by_one = [potential.value_at(o, partition.index(o)) for o in observations]
+        np.testing.assert_array_equal(potential.along(observations), one_by_one)

@@ -59,7 +59,7 @@ from abshape_cli.agents.dqn import (
     update_due,
     updates_due,
 )
-from abshape_cli.agents.replay import Batch
+from abshape_cli.agents.replay import Batch, SampledShaping, shaped_batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check
 
@@ -269,13 +269,18 @@ class _Replay:
         self.position[s] = (i + 1) % self.capacity
         self.size[s] = min(self.size[s] + 1, self.capacity)
 
-    def sample(self, seeds: list[int], batch_size: int) -> tuple[torch.Tensor, ...]:
-        """One batch per seed in ``seeds`` (replay rows), stacked [len(seeds), B, …] as tensors."""
+    def sample(self, seeds: list[int], batch_size: int,
+               shaping: list[SampledShaping | None] | None = None) -> tuple[torch.Tensor, ...]:
+        """One batch per seed in ``seeds`` (replay rows), stacked [len(seeds), B, …] as tensors; the rewards
+        of seed s's batch shaped by ``shaping[s]`` where it has one (``train_dqn``'s ``sampled_shaping``)."""
         flat = np.concatenate([self.rngs[s].integers(self.size[s], size=batch_size) + s * self.capacity
                                for s in seeds])
-        return tuple(torch.from_numpy(a.reshape(-1, *a.shape[2:]).take(flat, axis=0).reshape(
-            len(seeds), batch_size, *a.shape[2:]))
-            for a in _fields(self))
+        batch = Batch(*(a.reshape(-1, *a.shape[2:]).take(flat, axis=0).reshape(len(seeds), batch_size, *a.shape[2:])
+                        for a in _fields(self)))
+        for k, s in enumerate(seeds):
+            if shaping is not None and shaping[s] is not None:
+                batch.reward[k] = shaped_batch(Batch(*(a[k] for a in batch)), shaping[s]).reward
+        return tuple(torch.from_numpy(a) for a in batch)
 
     def state(self, s: int) -> dict:
         """Seed ``s``'s replay as :meth:`ReplayBuffer.state` gives a single one's (views: encode them at once)."""
@@ -296,7 +301,8 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
                       on_episode: Callable[[int, int], None] | None = None,
                       checkpoints: list[Checkpoint | None] | None = None,
                       eval_envs: list[gym.Env | None] | None = None,
-                      replayed: list[Batch | None] | None = None) -> list[DQNResult]:
+                      replayed: list[Batch | None] | None = None,
+                      sampled_shaping: list[SampledShaping | None] | None = None) -> list[DQNResult]:
     """``train_dqn(envs[i], cfg, seed=seeds[i], checkpoint=checkpoints[i], replayed=replayed[i])`` for every
     i, in one process with one batched update per step for all seeds that update.
     ``on_episode(i, episodes_done)`` after each of seed i's episodes. Returns one :class:`DQNResult` per
@@ -310,15 +316,18 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
     step counts, and each updates when its own count says so. ``eval_envs[i]``: seed i's unshaped
     evaluation env (``train_dqn``'s ``eval_env``); its evaluations are ``train_dqn``'s, and the time
     they take is charged to no seed. ``replayed[i]``: seed i's transitions taken before training
-    (``train_dqn``'s ``replayed``), replayed and updated on as it does, the time charged to seed i."""
+    (``train_dqn``'s ``replayed``), replayed and updated on as it does, the time charged to seed i.
+    ``sampled_shaping[i]``: the term seed i adds to the rewards it samples (``train_dqn``'s)."""
     check(len(envs) == len(seeds) and len(seeds) >= 1, "one env per seed, at least one",
           (len(envs), len(seeds)))
     n_seeds = len(seeds)
     checkpoints = checkpoints or [None] * n_seeds
     eval_envs = eval_envs or [None] * n_seeds
     replayed = replayed or [None] * n_seeds
-    check(len(eval_envs) == n_seeds == len(replayed), "one evaluation env and one replayed batch (or None) per seed",
-          (len(eval_envs), len(replayed)))
+    sampled_shaping = sampled_shaping or [None] * n_seeds
+    check(len(eval_envs) == n_seeds == len(replayed) == len(sampled_shaping),
+          "one evaluation env, replayed batch and sampled shaping (or None) per seed",
+          (len(eval_envs), len(replayed), len(sampled_shaping)))
     obs_shape = cast(gym.spaces.Box, envs[0].observation_space).shape
     n_actions = int(cast(gym.spaces.Discrete, envs[0].action_space).n)
     for env in envs:
@@ -364,7 +373,7 @@ def train_dqn_batched(envs: list[gym.Env], cfg: DQNConfig, *, seeds: list[int],
 
     def batched_update(updating: list[int]) -> list[float]:
         """One gradient step for the seeds at ``updating`` (positions in ``active``); their losses by position."""
-        sampled = replay.sample([active[k] for k in updating], cfg.batch_size)
+        sampled = replay.sample([active[k] for k in updating], cfg.batch_size, sampled_shaping)
         if len(updating) == len(active):
             batch, positions = sampled, None
         else:  # the other seeds' rows are computed on zeros and discarded

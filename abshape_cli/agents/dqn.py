@@ -22,7 +22,7 @@ from torch import nn
 from abshape_cli.agents.checkpoint import Checkpoint, env_state, generator_state, restore_env
 from abshape_cli.agents.frame_replay import FrameReplay
 from abshape_cli.agents.ground_network import ground_greedy_action, ground_network, ground_q_values
-from abshape_cli.agents.replay import Batch, ReplayBuffer
+from abshape_cli.agents.replay import Batch, ReplayBuffer, SampledShaping, shaped_batch
 from abshape_cli.config import DQNConfig
 from abshape_cli.errors import check
 
@@ -238,7 +238,8 @@ def load_learner_state(learner: QLearner, state: dict) -> None:
 
 def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[int], None] | None = None,
               frames: bool = False, device: str = "cpu", checkpoint: Checkpoint | None = None,
-              eval_env: gym.Env | None = None, replayed: Batch | None = None) -> DQNResult:
+              eval_env: gym.Env | None = None, replayed: Batch | None = None,
+              sampled_shaping: SampledShaping | None = None) -> DQNResult:
     """Train for ``cfg.episodes`` episodes on ``env`` (shaped or not) and return weights and metrics.
     ``frames``: ``env`` gives stacks of uint8 frames (Chapter 5's ground agent): the convolutional
     network, and a replay that stores each frame once. ``device``: where that network learns (the replay
@@ -253,7 +254,8 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
     replay starts with as if the learner had taken them: each counts as an environment step, and the
     updates due at those steps are made before the first episode (a resumed run has them in its replay),
     with ``cfg.replay_updates = "spread"`` one of them after each of the learner's own first steps, or with
-    ``"none"`` not at all."""
+    ``"none"`` not at all. ``sampled_shaping``: a term added to the rewards of every batch the learner samples
+    (an ``env`` that returns unshaped rewards and shapes at sampling time, ``PotentialShaping(relabel=True)``)."""
     check(frames or device == "cpu", "device 'cpu' for the MLP agents", device)
     check(not (frames and replayed is not None), "no replayed transitions for the frame-stack agent", "some")
     torch.manual_seed(seed)
@@ -293,7 +295,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             buffer.add(obs_t, int(action), float(reward), next_obs, bool(terminated))
             steps += 1
             if cfg.replay_updates == "before" and update_due(steps, cfg):
-                update(buffer.sample(cfg.batch_size), learner, cfg)
+                update(shaped_batch(buffer.sample(cfg.batch_size), sampled_shaping), learner, cfg)
     for episode in range(start, cfg.episodes):
         if episode:
             obs, _ = env.reset()
@@ -314,7 +316,7 @@ def train_dqn(env: gym.Env, cfg: DQNConfig, *, seed: int, on_episode: Callable[[
             learner_return += reward
             steps += 1
             for _ in range(updates_due(steps, cfg, n_replayed, owed)):
-                losses.append(update(buffer.sample(cfg.batch_size), learner, cfg))
+                losses.append(update(shaped_batch(buffer.sample(cfg.batch_size), sampled_shaping), learner, cfg))
         stats = info.get("episode", {"r": learner_return, "l": 0})
         row = (float(stats["r"]), learner_return, int(stats["l"]), time.perf_counter() - t0, epsilon,
                float(np.mean(losses)) if losses else float("nan"))

@@ -6,6 +6,7 @@ transition bootstraps from the true final observation like any other (docs/sourc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -17,6 +18,20 @@ class Batch(NamedTuple):
     reward: np.ndarray
     next_obs: np.ndarray
     terminated: np.ndarray
+
+
+SampledShaping = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""A term added to the reward of each transition sampled from a replay, from its ``(obs, next_obs,
+terminated)``: a shaping under the potential of the moment (``PotentialShaping.sampled_shaping``)."""
+
+
+def shaped_batch(batch: Batch, shaping: SampledShaping | None) -> Batch:
+    """``batch`` with ``shaping``'s term added to its rewards (float32, as the replay stores them); as it is
+    without one."""
+    if shaping is None:
+        return batch
+    term = shaping(batch.obs, batch.next_obs, batch.terminated)
+    return batch._replace(reward=(batch.reward + term).astype(np.float32))
 
 
 class ReplayBuffer:

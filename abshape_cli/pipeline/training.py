@@ -25,7 +25,7 @@ from abshape_cli.agents.batched_dqn import train_dqn_batched
 from abshape_cli.agents.checkpoint import Checkpoint
 from abshape_cli.agents.dqn import DQNResult, epsilon_at, eval_seed, evaluate, train_dqn
 from abshape_cli.agents.qlambda import train_qlambda as qlambda
-from abshape_cli.agents.replay import Batch
+from abshape_cli.agents.replay import Batch, SampledShaping
 from abshape_cli.agents.world_models import (
     ControllerResult,
     EpisodeEvaluator,
@@ -271,13 +271,16 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
     potentials = []
     envs: list[gym.Env] = []
     replayed: list[Batch | None] = []
+    sampled_shaping: list[SampledShaping | None] = []
     for run, preset in zip(runs, presets):
         shaper = method(run.method).recipe(preset.env).potential
         potential = resolve(shaper)(preset, run.upstream) if shaper else None
         shaping = preset.shaping
         env = make_env(preset.env, action_repeat=shaping.action_repeat)
         if potential is not None:
-            env = PotentialShaping(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on)
+            env = PotentialShaping(env, potential, gamma=cfg.gamma, omega=shaping.omega, shape_on=shaping.shape_on,
+                                   relabel=shaping.relabel)
+        sampled_shaping.append(env.sampled_shaping if isinstance(env, PotentialShaping) and env.relabel else None)
         explored = run.upstream.explored
         replayed.append(exploration_replay(cast(PotentialShaping, env), explored)
                         if cfg.replay_exploration and explored is not None else None)
@@ -288,7 +291,7 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
     ticks = [progress(report, f"{run.method} seed {run.seed}", cfg.episodes) for run, report in zip(runs, reports)]
     if len(runs) == 1:
         results = [train_dqn(envs[0], cfg, seed=runs[0].seed, on_episode=ticks[0], checkpoint=checkpoints[0],
-                             eval_env=eval_envs[0], replayed=replayed[0])]
+                             eval_env=eval_envs[0], replayed=replayed[0], sampled_shaping=sampled_shaping[0])]
     else:
         def on_episode(i: int, done: int) -> None:
             tick = ticks[i]
@@ -296,7 +299,8 @@ def train_control(runs: list[SeedRun], checkpoints: list[Checkpoint | None],
                 tick(done)
 
         results = train_dqn_batched(envs, cfg, seeds=[run.seed for run in runs], on_episode=on_episode,
-                                    checkpoints=checkpoints, eval_envs=eval_envs, replayed=replayed)
+                                    checkpoints=checkpoints, eval_envs=eval_envs, replayed=replayed,
+                                    sampled_shaping=sampled_shaping)
     share = (time.perf_counter() - t0) / len(runs)  # a batched seed's duration: its share of the batch
     batch = {"batch_seeds": len(runs)} if len(runs) > 1 else {}
     outs = [_dqn_result(result, (potential.summary() if potential else {}) | batch

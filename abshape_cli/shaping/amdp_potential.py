@@ -72,7 +72,11 @@ class AMDPPotential:
         return float(weight @ self._array[index])
 
     def along(self, observations) -> np.ndarray:
-        """Φ at each of an episode's ground ``observations``, as the shaping wrapper reads it."""
+        """Φ at each of some ground ``observations`` (an episode's, a replay batch's), as the shaping wrapper
+        reads it; vectorised over a partition with :meth:`~UniformPartition.indices` when not interpolated."""
+        indices = getattr(self.partition, "indices", None)
+        if self._corners is None and indices is not None:
+            return self._array[indices(np.asarray(observations))]
         return np.array([self.value_at(obs, self.abstract_state(obs)) for obs in observations])
 
     def observe(self, z: int, z_next: int, reward: float, steps: int, terminated: bool) -> None:

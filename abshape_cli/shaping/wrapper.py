@@ -42,6 +42,10 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     ``info["raw_reward"]`` holds the environment's reward and ``info["shaping"]`` the term F.
 
+    With ``relabel=True`` the wrapper returns the environment's reward unshaped (``info["shaping"]`` still
+    says what F would have been) and a learner shapes the transitions it samples from its replay with
+    :meth:`sampled_shaping`, under the potential as it is then (``shaping.relabel``).
+
     Example:
         >>> import gymnasium as gym
         >>> class Constant:
@@ -60,14 +64,18 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
 
     def __init__(self, env: gym.Env, potential: Potential, *, gamma: float, omega: float = 1.0,
-                 shape_on: str = "every-step"):
+                 shape_on: str = "every-step", relabel: bool = False):
         if shape_on not in SHAPE_ON:
             raise ValueError(f"Expect shape_on in {SHAPE_ON}, actually: {shape_on!r}")
-        gym.utils.RecordConstructorArgs.__init__(self, gamma=gamma, omega=omega, shape_on=shape_on)
+        if relabel and shape_on != "every-step":
+            raise ValueError(f"Expect shape_on='every-step' with relabel=True, actually: {shape_on!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, gamma=gamma, omega=omega, shape_on=shape_on, relabel=relabel)
         gym.Wrapper.__init__(self, env)
-        self.potential, self.gamma, self.omega = potential, gamma, omega
+        self.potential, self.gamma, self.omega, self.relabel = potential, gamma, omega, relabel
         self.every_step = shape_on == "every-step"
         self._value_at = getattr(potential, "value_at", lambda obs, z: potential.value(z))
+        self._along = getattr(potential, "along", lambda observations: np.array(
+            [self._value_at(obs, potential.abstract_state(obs)) for obs in observations]))
         self._z, self._phi, self._tile_reward, self._tile_steps = 0, 0.0, 0.0, 0
 
     def reset(self, **kwargs):
@@ -88,7 +96,7 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if terminated or truncated:
             self.potential.end_episode()
         info["raw_reward"], info["shaping"] = reward, shaping
-        return obs, reward + shaping, terminated, truncated, info
+        return obs, reward if self.relabel else reward + shaping, terminated, truncated, info
 
     def _start(self, obs) -> None:
         self._z = self.potential.abstract_state(obs)
@@ -107,7 +115,10 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def shaped_rewards(self, obs: np.ndarray, rewards: np.ndarray, terminated: bool) -> np.ndarray:
         """The rewards a learner would have received on an episode played without the wrapper (``obs``: its
         length + 1 observations; ``terminated``: whether its last step terminated it), shaped by the current
-        potential, which it does not revise (the potential's AMDP has seen an exploration's episodes already)."""
+        potential, which it does not revise (the potential's AMDP has seen an exploration's episodes already);
+        with ``relabel``, unshaped, as :meth:`step` gives them."""
+        if self.relabel:
+            return np.asarray(rewards, dtype=np.float64)
         held = self._z, self._phi
         self._start(obs[0])
         last = len(rewards) - 1
@@ -115,6 +126,12 @@ class PotentialShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
                            for t, (o, r) in enumerate(zip(obs[1:], rewards))])
         self._z, self._phi = held
         return shaped
+
+    def sampled_shaping(self, obs: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+        """F = ω(γΦ(s') − Φ(s)) of a batch of transitions (s, s') under the current potential, Φ(s') = 0 where
+        ``terminated`` (``relabel``: what a learner adds to each reward it samples from its replay)."""
+        following = np.where(np.asarray(terminated, dtype=bool), 0.0, self._along(next_obs))
+        return self.omega * (self.gamma * following - self._along(obs))
 
     def checkpoint_state(self) -> dict:
         """What carries over to the next episode: the potential (UPSA revises it, MRL learns it)."""
