@@ -419,7 +419,8 @@ THESIS = {  # the stage configurations the thesis presets had before the automat
 }
 THESIS_BEHAVIOUR = {"explore": {"bounds": "declared", "abstract_states": 0, "explore_states": 0, "episode_share": 0.0},
                     "amdp": {"termination": "states", "terminal_share": 0.0},
-                    "shaping": {"offset": "none", "clip": "none", "interpolate": False, "loudness": 0.0}}
+                    "shaping": {"offset": "none", "clip": "none", "interpolate": False, "loudness": 0.0,
+                                "relabel": False}}
 """The new fields' values on the thesis presets: the declared box, no automatic partition, Φ = V."""
 
 
