@@ -92,7 +92,7 @@ benchmarks-smoke: $(STAMP)  ## every benchmark and results script in its quick m
 	$(BIN)/python benchmarks/results/potential_diagnostics.py --quick
 	$(BIN)/python benchmarks/results/automatic_results.py --quick
 
-reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 14 h 25 min on 2 cores, 9 h 25 min of it results-automatic; SEEDS=0-2 for a quick look)
+reproduce: results-mountaincar results-ch4 results-upsa-auto results-ch4-fidelity upsa-readings results-ch3 results-ch5 results-new-tasks results-automatic  ## every result figure and table in docs/ (about 16 h on 2 cores, 11 h of it results-automatic; SEEDS=0-2 for a quick look)
 
 results-mountaincar: $(STAMP) $(RAY_STAMP)  ## DQN, MRL and UPSA on MountainCar-v0, Table 4.1 budget (4 min for 10 seeds on 2 cores)
 	$(BIN)/python benchmarks/results/chapter4_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -144,7 +144,7 @@ NOT_COUNTED = --set dqn.replay_exploration=false --set dqn.exploration_in_budget
 # the automatic rules before the exploration became the learner's start: the runs of docs/results/automatic.json,
 # which the other passes are compared with
 
-results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, and with terminal states only where most entries ended (amdp.terminal_share); SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) on all six tasks; and both with the cap on the potential's loudness (the current rules) where it changes a potential, CartPole and Mountain Car (about 9 h 25 min on 2 cores)
+results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--preset auto) against the unshaped learner on six tasks, 10 seeds: abshape's DQN before the exploration was the learner's start, then with the interpolated potential, with termination as an abstract action (amdp.termination=end-state), with the learner replaying the exploration (dqn.replay_exploration) and with the exploration counted in the learner's budget (dqn.exploration_in_budget), without and with the replay, and with terminal states only where most entries ended (amdp.terminal_share); SB3's DQN (rl-baselines3-zoo's values where the zoo has the task) on all six tasks; both with the cap on the potential's loudness (the current rules) where it changes a potential, CartPole and Mountain Car; and abshape's DQN with unseen abstract states at the best value (solve.unseen=best) (about 11 h on 2 cores)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--learners dqn $(NOT_COUNTED) $(UNCAPPED)
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
@@ -182,6 +182,13 @@ results-automatic: $(STAMP) $(RAY_STAMP)  ## UPSA with nothing hand-set (--prese
 	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
 		--learners sb3 --tasks CartPole-v1 --versus docs/results/automatic-sb3-budget-replay.json \
 		--json docs/results/automatic-sb3-loudness.json --figures docs/figures/automatic-sb3-loudness
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --no-goal --set solve.unseen=best --versus docs/results/automatic-budget-replay.json \
+		--json docs/results/automatic-unseen-best.json --figures docs/figures/automatic-unseen-best
+	$(BIN)/python benchmarks/results/automatic_results.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds $(SEEDS) \
+		--learners dqn --tasks CartPole-v1,MountainCar-v0 --no-goal --set solve.unseen=best \
+		--versus docs/results/automatic-loudness.json \
+		--json docs/results/automatic-unseen-best-cap.json --figures docs/figures/automatic-unseen-best-cap
 
 upsa-readings: $(STAMP) $(RAY_STAMP)  ## the open readings (docs/readings.md) on MountainCar-v0, 5 seeds (6 min on 2 cores)
 	$(BIN)/python benchmarks/results/upsa_readings.py --store $(STORE) $(RUN_ON) --jobs $(JOBS) --seeds 0-4

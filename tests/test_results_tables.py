@@ -33,6 +33,8 @@ INTERVAL = re.compile(r"-?\d+\.\d+ \[-?\d+\.\d+, -?\d+\.\d+\]")
     ("automatic_results", "automatic-terminal-share", "results-automatic"),
     ("automatic_results", "automatic-loudness", "results-automatic"),
     ("automatic_results", "automatic-sb3-loudness", "results-automatic"),
+    ("automatic_results", "automatic-unseen-best", "results-automatic"),
+    ("automatic_results", "automatic-unseen-best-cap", "results-automatic"),
 ])
 def test_every_bootstrap_cell_a_script_prints_is_on_its_page(script, stored, page, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(ROOT / "benchmarks" / "results"))
